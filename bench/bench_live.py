@@ -122,31 +122,33 @@ def lockstep(node, trials: int) -> list[float]:
 
 
 def realtime(node, executor, duration_s: float, period_s: float) -> tuple[int, int, int]:
-    """(samples, controller deadline misses, twin gaps > 1.5 periods) over the run."""
-    from rclpy.qos import QoSProfile, ReliabilityPolicy
-    from sensor_msgs.msg import FluidPressure
+    """(samples, controller deadline misses, twin gaps > 1.5 periods) over the run.
+
+    The bench listens to ``controller_state`` only (one message per sample, stamped with
+    the sample's stamp) and reads the stamp straight from the CDR bytes of a raw
+    subscription, so that the observer costs the two loop processes as little CPU as
+    possible on a two-core machine.
+    """
+    from rclpy.serialization import deserialize_message
 
     from sftb_msgs.msg import ControllerState
+    from sftb_optimizer.mcap_io import leading_stamp_ns
+    from sftb_sim.rosutil import sample_qos
 
-    qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
-    stamps: list[int] = []
-    states: list[int] = []
+    raw: list[bytes] = []
     node.create_subscription(
-        FluidPressure, "/sftb/load_cell",
-        lambda m: stamps.append(m.header.stamp.sec * 10**9 + m.header.stamp.nanosec), qos,
-    )  # fmt: skip
-    node.create_subscription(
-        ControllerState, "/sftb/controller_state", lambda m: states.append(m.deadline_misses), qos
+        ControllerState, "/sftb/controller_state", raw.append, sample_qos(), raw=True
     )
-    spin_until(executor, lambda: len(states) > 100, 30, "the real-time loop")
-    first_misses = states[-1]
-    stamps.clear()
+    spin_until(executor, lambda: len(raw) > 100, 30, "the real-time loop")
+    first = deserialize_message(raw[-1], ControllerState)
+    raw.clear()
     end = time.monotonic() + duration_s
     while time.monotonic() < end:
         executor.spin_once(timeout_sec=0.05)
-    gaps = np.diff(np.asarray(stamps, dtype=np.int64))
-    late = int(np.count_nonzero(gaps > 1.5 * period_s * 1e9))
-    return len(stamps), states[-1] - first_misses, late
+    last = deserialize_message(raw[-1], ControllerState)
+    ns = np.array([leading_stamp_ns(m) for m in raw], dtype=np.int64)
+    late = int(np.count_nonzero(np.diff(ns) > 1.5 * period_s * 1e9))
+    return len(raw), last.deadline_misses - first.deadline_misses, late
 
 
 def main() -> int:
@@ -187,9 +189,13 @@ def main() -> int:
         start(env, "sftb-controller", "--ros-args", "-p", "kp:=1e-7", "-p", "ki:=1e-6"),
     ]
     try:
-        rates = lockstep(rclpy.create_node("bench_lockstep"), args.trials)
+        lockstep_node = rclpy.create_node("bench_lockstep")
+        rates = lockstep(lockstep_node, args.trials)
     finally:
         stop(procs)
+    # Observers of earlier stages would otherwise keep receiving (and costing CPU).
+    node.destroy_node()
+    lockstep_node.destroy_node()
     best = max(rates)
     verdict = "goal met" if best >= 3000 else "goal missed"
     print(
