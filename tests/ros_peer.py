@@ -31,6 +31,9 @@ def fill(msg, seed: int):
         current = getattr(msg, name)
         if hasattr(current, "get_fields_and_field_types"):
             fill(current, v)
+        elif kind.startswith("sequence<") and "/" in kind:  # a sequence of messages
+            pkg, cls = kind[len("sequence<") :].rstrip(">").split(",")[0].split("/")
+            setattr(msg, name, [fill(load_type(f"{pkg}/msg/{cls}")(), v)])
         elif kind.startswith("sequence<double") or kind.startswith("sequence<float"):
             setattr(msg, name, [v + 0.25, v + 0.5])
         elif kind.startswith("sequence<string"):

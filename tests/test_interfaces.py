@@ -21,7 +21,14 @@ MESSAGES = [
     "ChirpProfile",
     "TrialResult",
     "OptimizationResult",
+    "ChainParameters",
+    "DisturbanceSignal",
+    "DisturbanceProfile",
+    "ChannelDisturbanceResult",
+    "DisturbanceTrialResult",
 ]
+#: Parts and configuration, not samples: no header.
+HEADERLESS = ("ChirpProfile", "DisturbanceSignal", "DisturbanceProfile", "ChannelDisturbanceResult")
 PEER = str(TESTS / "ros_peer.py")
 
 
@@ -42,7 +49,7 @@ def test_message_round_trip_between_processes(procs, name):
     assert got["data"] == message_to_dict(fill(load_type(kind)(), 1))
 
 
-@pytest.mark.parametrize("name", ["RunTrial", "ResetTwin", "SetProfile"])
+@pytest.mark.parametrize("name", ["RunTrial", "ResetTwin", "SetProfile", "RunDisturbanceTrial"])
 def test_service_round_trip_between_processes(procs, name):
     kind = f"sftb_msgs/srv/{name}"
     server = procs.python(PEER, "server", kind, "--name", f"svc_{name.lower()}")
@@ -83,5 +90,5 @@ def test_dict_to_message_rejects_unknown_field():
 def test_every_sample_message_has_a_header():
     for name in MESSAGES:
         fields = load_type(f"sftb_msgs/msg/{name}")().get_fields_and_field_types()
-        if name != "ChirpProfile":  # a profile is configuration, not a sample
+        if name not in HEADERLESS:
             assert fields.get("header") == "std_msgs/Header", name

@@ -15,9 +15,15 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/ChirpProfile.msg"
   "msg/TrialResult.msg"
   "msg/OptimizationResult.msg"
+  "msg/ChainParameters.msg"
+  "msg/DisturbanceSignal.msg"
+  "msg/DisturbanceProfile.msg"
+  "msg/ChannelDisturbanceResult.msg"
+  "msg/DisturbanceTrialResult.msg"
   "srv/RunTrial.srv"
   "srv/ResetTwin.srv"
   "srv/SetProfile.srv"
+  "srv/RunDisturbanceTrial.srv"
   "action/Optimize.action"
   DEPENDENCIES std_msgs action_msgs
 )

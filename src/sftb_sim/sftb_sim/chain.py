@@ -116,9 +116,13 @@ __all__ = [
     "StepDisturbance",
     "builtin_models",
     "channel_noise_seed",
+    "description_from_text",
+    "fill_signal_msg",
     "load_description",
     "parse_description",
     "read_document",
+    "signal_from_msg",
+    "signals_from_msgs",
 ]
 
 MODEL_DIR = Path(__file__).resolve().parent / "models"
@@ -792,13 +796,40 @@ def read_document(path: str | Path) -> Any:
         raise DescriptionError(
             f"{path}: no such description file (shipped: {', '.join(builtin_models())})"
         )
+    with open(path, encoding="utf-8") as stream:
+        return _load_yaml(stream, str(path))
+
+
+def _load_yaml(stream: Any, source: str) -> Any:
+    """``yaml.load`` with :class:`_Loader`; errors become :class:`DescriptionError`s."""
     try:
-        with open(path, encoding="utf-8") as stream:
-            return yaml.load(stream, Loader=_Loader)
+        return yaml.load(stream, Loader=_Loader)
     except DescriptionError as exc:
-        raise DescriptionError(f"{path}: {exc}") from None
+        raise DescriptionError(f"{source}: {exc}") from None
     except yaml.YAMLError as exc:
-        raise DescriptionError(f"{path}: not valid YAML: {exc}") from None
+        raise DescriptionError(f"{source}: not valid YAML: {exc}") from None
+
+
+def description_from_text(text: str, source: str = "<description>") -> ChainDescription:
+    """Parse and validate a description from its YAML text (as read by :func:`read_document`).
+
+    Parameters
+    ----------
+    text
+        The YAML text of a description file (e.g. as carried by ``sftb_msgs/ChainParameters``).
+    source
+        Name used in error messages.
+
+    Returns
+    -------
+    ChainDescription
+
+    Raises
+    ------
+    DescriptionError
+        If the text is not valid YAML, repeats a key or breaks a rule.
+    """
+    return parse_description(_load_yaml(text, source), source)
 
 
 def load_description(path_or_name: str | Path) -> ChainDescription:
@@ -1165,6 +1196,12 @@ class ChainModel:
         omega = np.sqrt(-np.diag(A[n:, :n]))
         return np.concatenate([displacement, displacement * omega])
 
+    def static_gain_pa_per_v(self) -> float:
+        """Steady-state pressure per volt of held command [Pa/V], the mechanism's DC gain
+        (the load cell's own excluded, as :func:`sftb_sim.plant.static_gain_pa_per_v`)."""
+        A, B, C, _ = self.physical_state_space()
+        return float((-C @ np.linalg.solve(A, B))[0, 0])
+
     def plant_state_space(self) -> StateSpace:
         """Scaled mechanism, command u [V] to pressure [Pa] (as :func:`plant.plant_state_space`)."""
         A, B, C, D = self.physical_state_space()
@@ -1476,6 +1513,68 @@ class ChainTwin:
         physical = self.physical_state
         self._set_model(model)
         self._x[: self._n_plant] = physical / self._scale
+
+
+def signal_from_msg(msg: Any) -> tuple[str, DisturbanceSignal]:
+    """A disturbance signal from an ``sftb_msgs/DisturbanceSignal``-like object.
+
+    Parameters
+    ----------
+    msg
+        Anything with ``name``, ``kind`` (``"step"`` or ``"periodic"``), ``time_s`` [s],
+        ``height`` [m or N], ``rpm`` [1/min], ``amplitude`` [m or N] and ``phase_rad`` [rad].
+
+    Returns
+    -------
+    tuple
+        ``(input name, signal)``.
+
+    Raises
+    ------
+    DescriptionError
+        If the kind is unknown or a value breaks its rule.
+    """
+    if msg.kind == "step":
+        return str(msg.name), StepDisturbance(msg.time_s, msg.height)
+    if msg.kind == "periodic":
+        return str(msg.name), PeriodicDisturbance(msg.rpm, msg.amplitude, msg.phase_rad)
+    raise DescriptionError(
+        f"disturbance {msg.name!r}: kind must be one of {_SIGNALS} (got {msg.kind!r})"
+    )
+
+
+def signals_from_msgs(msgs: Iterable[Any]) -> dict[str, DisturbanceSignal]:
+    """The signals of a trial from ``sftb_msgs/DisturbanceSignal``-like objects, by input name.
+
+    Raises
+    ------
+    DescriptionError
+        If an input is named twice or a signal breaks its rule (:func:`signal_from_msg`).
+    """
+    signals: dict[str, DisturbanceSignal] = {}
+    for msg in msgs:
+        name, signal = signal_from_msg(msg)
+        if name in signals:
+            raise DescriptionError(f"disturbance {name!r}: given twice")
+        signals[name] = signal
+    return signals
+
+
+def fill_signal_msg(name: str, signal: DisturbanceSignal, msg: Any) -> Any:
+    """Write ``signal`` of input ``name`` into an ``sftb_msgs/DisturbanceSignal``-like object.
+
+    Returns
+    -------
+    Any
+        ``msg``, filled (the fields of the other kind left as they were).
+    """
+    msg.name = name
+    if isinstance(signal, StepDisturbance):
+        msg.kind, msg.time_s, msg.height = "step", signal.time_s, signal.height
+    else:
+        msg.kind, msg.rpm = "periodic", signal.rpm
+        msg.amplitude, msg.phase_rad = signal.amplitude, signal.phase_rad
+    return msg
 
 
 def _first_sample(time_s: float, period_ns: int) -> int:

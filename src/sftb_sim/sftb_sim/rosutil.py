@@ -5,6 +5,7 @@ Importing this module does not import rclpy; functions that need it import it la
 
 from __future__ import annotations
 
+import importlib
 import os
 from collections.abc import Mapping
 from typing import Any
@@ -59,7 +60,8 @@ def dict_to_message(data: Mapping[str, Any], msg: Any) -> Any:
     Parameters
     ----------
     data
-        Field name -> value; nested messages as nested mappings.
+        Field name -> value; nested messages as nested mappings, sequences of messages as
+        lists of mappings.
     msg
         The message instance to fill.
 
@@ -80,9 +82,18 @@ def dict_to_message(data: Mapping[str, Any], msg: Any) -> Any:
         current = getattr(msg, name)
         if hasattr(current, "get_fields_and_field_types"):
             dict_to_message(value, current)
+        elif fields[name].startswith("sequence<") and "/" in fields[name]:
+            element = _message_class(fields[name][len("sequence<") :].split(",")[0].rstrip(">"))
+            setattr(msg, name, [dict_to_message(item, element()) for item in value])
         else:
             setattr(msg, name, value)
     return msg
+
+
+def _message_class(type_name: str) -> Any:
+    """The message class of a field type ``pkg/Name`` (as in ``get_fields_and_field_types``)."""
+    package, name = type_name.split("/")
+    return getattr(importlib.import_module(f"{package}.msg"), name)
 
 
 def spin(node: Any) -> None:

@@ -1,17 +1,32 @@
-"""``sftb-twin``: the digital twin as a ROS node (thin adapter over :mod:`sftb_sim.twin_core`).
+"""``sftb-twin``: the digital twin as a ROS node (thin adapter over :mod:`sftb_sim.twin_core`
+and :mod:`sftb_sim.chain`).
 
-Publishes ``load_cell`` (sensor_msgs/FluidPressure [Pa], ``variance`` = noise variance
-[Pa^2]), the latched ``plant_parameters`` and, in lockstep, ``/clock``; subscribes
-``command`` (sftb_msgs/ActuatorCommand) and ``set_plant_parameters``; serves ``reset``
-(sftb_msgs/ResetTwin).
+The parameter ``model`` (fixed at start) chooses the plant:
 
-Lockstep (default, deterministic): the twin publishes sample k stamped ``k * period`` and
-waits for the command stamped k, then advances one period (ZOH, command delay d samples)
-and publishes sample k + 1. A sample that gets no answer within ``retransmit_s`` of wall time
-is published again (same stamp, same value), so a lost message or a late-starting
-controller never stalls the loop. Real time: a wall-clock timer at the period; the twin
-advances over the real elapsed time (whole periods, the latest command held) and counts late
-steps.
+``sftb`` (default)
+    The SFTB (:class:`sftb_sim.twin_core.DiscreteTwin`). Publishes ``load_cell``
+    (sensor_msgs/FluidPressure [Pa], ``variance`` = noise variance [Pa^2]) and the latched
+    ``plant_parameters``; subscribes ``command`` (sftb_msgs/ActuatorCommand) and
+    ``set_plant_parameters``; the plant parameters are node parameters by name.
+a description: a shipped name (``rftb``) or the path of a YAML file
+    A chain description (:func:`sftb_sim.chain.load_description`), one
+    :class:`sftb_sim.chain.ChainTwin` per channel of the description, channel ``i`` with the
+    noise seed :func:`sftb_sim.chain.channel_noise_seed` ``(seed, i)``. For every channel
+    ``<c>``: publishes ``<c>/load_cell`` and the latched ``<c>/chain_parameters``
+    (sftb_msgs/ChainParameters), subscribes ``<c>/command``; its parameters are the node
+    parameters ``<c>.<name>`` (every parameter of the description, e.g. ``left.k_roller``).
+    The read-only parameter ``channels`` lists the channels. A trial's disturbance signals
+    come with ``reset`` (none until then).
+
+Both serve ``reset`` (sftb_msgs/ResetTwin) and, in lockstep, publish ``/clock``.
+
+Lockstep (default, deterministic): the twin publishes sample k stamped ``k * period`` on every
+channel and waits for the command stamped k of every channel, then advances every channel one
+period (ZOH, command delay d samples) and publishes sample k + 1. A sample that gets no answer
+within ``retransmit_s`` of wall time is published again on the channels still waiting (same
+stamp, same value), so a lost message or a late-starting controller never stalls the loop.
+Real time: a wall-clock timer at the period; the twin advances over the real elapsed time
+(whole periods, each channel's latest command held) and counts late steps.
 """
 
 from __future__ import annotations
@@ -20,29 +35,66 @@ import argparse
 import math
 import sys
 import time
+from pathlib import Path
+from typing import Any
 
+from sftb_sim.chain import (
+    ChainModel,
+    ChainTwin,
+    DescriptionError,
+    channel_noise_seed,
+    load_description,
+    signals_from_msgs,
+)
 from sftb_sim.plant import PARAMETER_NAMES, ParameterError, PlantParameters
 from sftb_sim.rosutil import run_node, sample_qos
 from sftb_sim.twin_core import DiscreteTwin
 
 MODES = ("lockstep", "realtime")
-#: Plant-model parameters of the node (the PlantParameters fields other than the model name).
+#: Plant-model parameters of the SFTB twin (the PlantParameters fields other than the model name).
 MODEL_PARAMETERS = (*PARAMETER_NAMES, "sensor_gain", "sensor_pole", "noise_variance")
+#: The ``model`` value of the built-in SFTB twin.
+SFTB_MODEL = "sftb"
+_INVALID = (ParameterError, DescriptionError, TypeError, ValueError)
 
 
 def build_parser() -> argparse.ArgumentParser:
     """Command-line interface of ``sftb-twin``."""
     parser = argparse.ArgumentParser(
         prog="sftb-twin",
-        description="Digital twin of the SFTB. Parameters are ROS parameters "
-        "(--ros-args -p name:=value or --params-file FILE): every plant parameter "
-        f"({', '.join(MODEL_PARAMETERS)}), period [s], delay [samples], seed, "
-        f"mode {'|'.join(MODES)}, retransmit_s [s], run_steps (lockstep: samples to run "
-        "before holding, 0 = run freely).",
+        description="Digital twin of the SFTB (model sftb, the default) or of a rig given by a "
+        "chain description (model rftb or a YAML path: per-channel topics <channel>/load_cell, "
+        "<channel>/command, <channel>/chain_parameters; parameters <channel>.<name>). "
+        "Parameters are ROS parameters (--ros-args -p name:=value or --params-file FILE): "
+        f"model, every SFTB plant parameter ({', '.join(MODEL_PARAMETERS)}), period [s], "
+        f"delay [samples], seed, mode {'|'.join(MODES)}, retransmit_s [s], run_steps "
+        "(lockstep: samples to run before holding, 0 = run freely).",
     )
     parser.add_argument("--namespace", default="/sftb", help="node namespace (default /sftb)")
     parser.add_argument("--name", default="twin", help="node name (default twin)")
     return parser
+
+
+class _Channel:
+    """One load-cell channel of the twin: its plant, its topics, its answer to the sample."""
+
+    def __init__(self, name: str, twin: Any, sample_msg: Any, pub_sample: Any, pub_params: Any):
+        self.name = name
+        """Channel name ("" for the SFTB's single channel)."""
+        self.twin = twin
+        """:class:`DiscreteTwin` (SFTB) or :class:`ChainTwin`."""
+        self.msg = sample_msg
+        self.pub_sample = pub_sample
+        self.pub_params = pub_params
+        self.command_v: float | None = None
+        """Lockstep: the command [V] answering the current sample (None: awaited). Real time:
+        the latest command [V], held."""
+
+    @property
+    def noise_variance(self) -> float:
+        """Sensor noise variance [Pa^2] of the channel's current model."""
+        plant = self.twin.params if isinstance(self.twin, DiscreteTwin) else self.twin.model
+        return plant.noise_variance
 
 
 class TwinNode:
@@ -53,18 +105,12 @@ class TwinNode:
         from rcl_interfaces.msg import ParameterDescriptor
         from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
         from rosgraph_msgs.msg import Clock
-        from sensor_msgs.msg import FluidPressure
 
-        from sftb_msgs.msg import ActuatorCommand
-        from sftb_msgs.msg import PlantParameters as PlantMsg
         from sftb_msgs.srv import ResetTwin
 
         self.node = node = rclpy.node.Node(name, namespace=namespace)
         fixed = ParameterDescriptor(read_only=True)
-        nominal = PlantParameters()
-        for pname in MODEL_PARAMETERS:
-            node.declare_parameter(pname, float(getattr(nominal, pname)))
-        node.declare_parameter("model", nominal.model, fixed)
+        model = node.declare_parameter("model", SFTB_MODEL, fixed).value
         settings = {
             "period": 1e-4, "delay": 1, "seed": 0, "mode": "lockstep", "retransmit_s": 0.05,
             "run_steps": 0,
@@ -73,78 +119,185 @@ class TwinNode:
         self.mode = cfg["mode"]
         if self.mode not in MODES:
             raise SystemExit(f"sftb-twin: mode: must be one of {MODES} (got {self.mode!r})")
-        try:
-            params = nominal.replace(
-                **{n: node.get_parameter(n).value for n in MODEL_PARAMETERS},
-                model=node.get_parameter("model").value,
-            )
-            delay = int(cfg["delay"]) if self.mode == "lockstep" else 0
-            self.twin = DiscreteTwin(params, float(cfg["period"]), delay, int(cfg["seed"]))
-        except (ParameterError, ValueError, TypeError) as exc:
-            raise SystemExit(f"sftb-twin: {exc}") from None
         self.retransmit_s = float(cfg["retransmit_s"])
+        if not (math.isfinite(self.retransmit_s) and self.retransmit_s > 0.0):
+            raise SystemExit(
+                f"sftb-twin: retransmit_s: must be finite and > 0 s (got {self.retransmit_s})"
+            )
+        if int(cfg["run_steps"]) < 0:
+            raise SystemExit(f"sftb-twin: run_steps: must be >= 0 (got {cfg['run_steps']})")
         self.remaining = int(cfg["run_steps"]) or -1  # samples still to publish; -1: forever
         self.late_steps = 0
         self.rejected_commands = 0
-        self.command_v = 0.0  # real time: the latest command, held
         self._sent_wall = 0.0
-
-        reliable = sample_qos()
-        latched = QoSProfile(
-            depth=1,
-            reliability=ReliabilityPolicy.RELIABLE,
-            durability=DurabilityPolicy.TRANSIENT_LOCAL,
-        )
-        self._plant_msg_type = PlantMsg
-        self._sample_msgs = (FluidPressure(), Clock())
-        self._sample_msgs[0].header.frame_id = "load_cell"
-        self.pub_sample = node.create_publisher(FluidPressure, "load_cell", reliable)
-        self.pub_params = node.create_publisher(PlantMsg, "plant_parameters", latched)
+        self._qos = {
+            "sample": sample_qos(),
+            "latched": QoSProfile(
+                depth=1,
+                reliability=ReliabilityPolicy.RELIABLE,
+                durability=DurabilityPolicy.TRANSIENT_LOCAL,
+            ),
+        }
+        self.chain = None  # the ChainDescription of a chain twin
+        try:
+            delay = int(cfg["delay"]) if self.mode == "lockstep" else 0
+            timing = (float(cfg["period"]), delay, int(cfg["seed"]))
+            if model == SFTB_MODEL:
+                self.channels = [self._sftb_channel(*timing)]
+            else:
+                self.channels = self._chain_channels(model, *timing)
+        except _INVALID as exc:
+            raise SystemExit(f"sftb-twin: {exc}") from None
+        for channel in self.channels:
+            channel.command_v = self._rest_command()
+        self._clock = Clock()
         self.pub_clock = (
-            node.create_publisher(Clock, "/clock", reliable) if self.mode == "lockstep" else None
+            node.create_publisher(Clock, "/clock", self._qos["sample"])
+            if self.mode == "lockstep"
+            else None
         )
-        node.create_subscription(ActuatorCommand, "command", self._on_command, reliable)
-        node.create_subscription(PlantMsg, "set_plant_parameters", self._on_plant_msg, reliable)
         node.create_service(ResetTwin, "~/reset", self._on_reset)
         node.add_on_set_parameters_callback(self._on_set_parameters)
-        self._publish_params()
+        for channel in self.channels:
+            self._publish_params(channel)
+        twin = self.channels[0].twin
         if self.mode == "lockstep":
             node.create_timer(self.retransmit_s, self._retransmit)
             self._publish_sample()
         else:
             self._last_step_wall = time.monotonic()
-            node.create_timer(self.twin.period_s, self._realtime_tick)
+            node.create_timer(twin.period_s, self._realtime_tick)
         node.get_logger().info(
-            f"twin up: mode {self.mode}, period {self.twin.period_s:g} s, delay "
-            f"{self.twin.delay}, seed {self.twin.noise_seed}, model {params.model}"
+            f"twin up: mode {self.mode}, period {twin.period_s:g} s, delay {twin.delay}, "
+            f"seed {twin.noise_seed}, model {model}"
+            + (f", channels {', '.join(c.name for c in self.channels)}" if self.chain else "")
         )
 
-    # --- model ------------------------------------------------------------------------------
+    # --- construction -------------------------------------------------------------------------
 
-    def _publish_params(self) -> None:
+    def _channel(self, name: str, twin: Any, params_type: Any, params_topic: str) -> _Channel:
+        from sensor_msgs.msg import FluidPressure
+
+        from sftb_msgs.msg import ActuatorCommand
+
+        prefix = f"{name}/" if name else ""
+        sample = FluidPressure()
+        sample.header.frame_id = f"{prefix}load_cell"
+        node, qos = self.node, self._qos
+        channel = _Channel(
+            name,
+            twin,
+            sample,
+            node.create_publisher(FluidPressure, f"{prefix}load_cell", qos["sample"]),
+            node.create_publisher(params_type, f"{prefix}{params_topic}", qos["latched"]),
+        )
+        node.create_subscription(
+            ActuatorCommand,
+            f"{prefix}command",
+            lambda msg: self._on_command(channel, msg),
+            qos["sample"],
+        )
+        return channel
+
+    def _sftb_channel(self, period_s: float, delay: int, seed: int) -> _Channel:
+        from sftb_msgs.msg import PlantParameters as PlantMsg
+
+        nominal = PlantParameters()
+        for pname in MODEL_PARAMETERS:
+            self.node.declare_parameter(pname, float(getattr(nominal, pname)))
+        params = nominal.replace(**{n: self.node.get_parameter(n).value for n in MODEL_PARAMETERS})
+        twin = DiscreteTwin(params, period_s, delay, seed)
+        self._plant_msg_type = PlantMsg
+        self.node.create_subscription(
+            PlantMsg, "set_plant_parameters", self._on_plant_msg, self._qos["sample"]
+        )
+        return self._channel("", twin, PlantMsg, "plant_parameters")
+
+    def _chain_channels(self, model: str, period_s: float, delay: int, seed: int) -> list[_Channel]:
+        from rcl_interfaces.msg import ParameterDescriptor
+
+        from sftb_msgs.msg import ChainParameters
+
+        self.chain = description = load_description(model)
+        self._description_text = Path(description.source).read_text(encoding="utf-8")
+        self._plant_msg_type = ChainParameters
+        names = list(description.channels)
+        declared = self.node.declare_parameter(
+            "channels", names, ParameterDescriptor(read_only=True)
+        ).value
+        if list(declared) != names:
+            raise DescriptionError(f"channels: set by the description ({names}), not a parameter")
+        nominal = description.nominal_values()
+        channels = []
+        for index, name in enumerate(names):
+            values = {
+                p: self.node.declare_parameter(f"{name}.{p}", float(v)).value
+                for p, v in nominal.items()
+            }
+            twin = ChainTwin(
+                ChainModel(description, values),
+                period_s,
+                delay,
+                channel_noise_seed(seed, index),
+            )
+            channels.append(self._channel(name, twin, ChainParameters, "chain_parameters"))
+        return channels
+
+    def _rest_command(self) -> float | None:
+        return None if self.mode == "lockstep" else 0.0
+
+    # --- model --------------------------------------------------------------------------------
+
+    def _publish_params(self, channel: _Channel) -> None:
         msg = self._plant_msg_type()
         msg.header.stamp = self.node.get_clock().now().to_msg()
-        self.twin.params.fill_msg(msg)
-        self.pub_params.publish(msg)
+        if self.chain is None:
+            channel.twin.params.fill_msg(msg)
+        else:
+            values = channel.twin.model.values
+            msg.model, msg.channel = self.chain.name, channel.name
+            msg.description = self._description_text
+            msg.names = list(values)
+            msg.values = [float(v) for v in values.values()]
+        channel.pub_params.publish(msg)
 
-    def _change_model(self, params: PlantParameters, source: str) -> None:
-        self.twin.set_parameters(params)
-        self._publish_params()
-        self.node.get_logger().info(f"plant parameters applied ({source})")
+    def _change_model(self, channel: _Channel, params: Any, source: str) -> None:
+        if self.chain is None:
+            channel.twin.set_parameters(params)
+        else:
+            channel.twin.set_model(params)
+        self._publish_params(channel)
+        where = f" of channel {channel.name}" if channel.name else ""
+        self.node.get_logger().info(f"plant parameters{where} applied ({source})")
+
+    def _models_with(self, updates: dict[str, Any]) -> dict[int, Any]:
+        """The new model of every channel ``updates`` change (validated; nothing applied)."""
+        if self.chain is None:
+            unknown = sorted(set(updates) - set(MODEL_PARAMETERS))
+            if unknown:
+                raise ParameterError(f"{unknown[0]}: cannot be changed while running")
+            return {0: self.channels[0].twin.params.replace(**updates)}
+        index = {c.name: i for i, c in enumerate(self.channels)}
+        per_channel: dict[int, dict[str, Any]] = {}
+        for full_name, value in updates.items():
+            channel, _, pname = full_name.partition(".")
+            if channel not in index or not pname:
+                raise ParameterError(f"{full_name}: cannot be changed while running")
+            per_channel.setdefault(index[channel], {})[pname] = value
+        return {
+            i: self.channels[i].twin.model.replace(**values) for i, values in per_channel.items()
+        }
 
     def _on_set_parameters(self, changes):
         from rcl_interfaces.msg import SetParametersResult
 
-        updates = {c.name: c.value for c in changes}
         try:
-            unknown = sorted(set(updates) - set(MODEL_PARAMETERS))
-            if unknown:
-                raise ParameterError(f"{unknown[0]}: cannot be changed while running")
-            params = self.twin.params.replace(**updates)
-        except (ParameterError, TypeError, ValueError) as exc:
+            models = self._models_with({c.name: c.value for c in changes})
+        except _INVALID as exc:
             self.node.get_logger().warning(f"plant parameter change rejected: {exc}")
             return SetParametersResult(successful=False, reason=str(exc))
-        self._change_model(params, "parameter service")
+        for i, model in models.items():
+            self._change_model(self.channels[i], model, "parameter service")
         return SetParametersResult(successful=True, reason="applied")
 
     def _on_plant_msg(self, msg) -> None:
@@ -153,69 +306,101 @@ class TwinNode:
         except (ParameterError, TypeError, ValueError) as exc:
             self.node.get_logger().warning(f"plant parameters message rejected: {exc}")
             return
-        self._change_model(params, "set_plant_parameters message")
+        self._change_model(self.channels[0], params, "set_plant_parameters message")
 
     def _on_reset(self, request, response):
-        self.twin.reset(int(request.noise_seed) if request.reseed else None)
+        try:
+            signals = signals_from_msgs(request.disturbances)
+            if self.chain is None and signals:
+                raise DescriptionError(
+                    f"model {SFTB_MODEL} has no disturbance inputs (got {', '.join(signals)})"
+                )
+            for index, channel in enumerate(self.channels):
+                seed = channel_noise_seed(request.noise_seed, index) if request.reseed else None
+                if self.chain is None:
+                    channel.twin.reset(seed)
+                else:
+                    channel.twin.reset(seed, signals)  # the first one validates the signals
+        except DescriptionError as exc:
+            response.success, response.message = False, f"reset refused: {exc}"
+            self.node.get_logger().warning(response.message)
+            return response
         self.remaining = int(request.run_steps) or -1
-        self.command_v = 0.0
+        for channel in self.channels:
+            channel.command_v = self._rest_command()
         response.success = True
-        response.message = f"twin at rest, seed {self.twin.noise_seed}, " + (
+        response.message = f"twin at rest, seed {self.channels[0].twin.noise_seed}, " + (
             f"running {request.run_steps} samples" if request.run_steps else "running freely"
         )
+        if self.chain is not None:
+            response.message += f", disturbances: {', '.join(signals) or 'none'}"
         self.node.get_logger().info(response.message)
         if self.mode == "lockstep":
             self._publish_sample()
         return response
 
-    # --- samples ----------------------------------------------------------------------------
+    # --- samples ------------------------------------------------------------------------------
 
-    def _publish_sample(self) -> None:
+    def _publish_sample(self, channels: list[_Channel] | None = None) -> None:
         if self.remaining == 0:
             return
-        msg, clock = self._sample_msgs  # refilled each sample (publish serialises at once)
+        clock = self._clock  # the messages are refilled each sample (publish serialises at once)
         if self.mode == "lockstep":
-            sec, nanosec = divmod(self.twin.stamp_ns, 1_000_000_000)
-            msg.header.stamp.sec = clock.clock.sec = sec
-            msg.header.stamp.nanosec = clock.clock.nanosec = nanosec
+            sec, nanosec = divmod(self.channels[0].twin.stamp_ns, 1_000_000_000)
+            clock.clock.sec, clock.clock.nanosec = sec, nanosec
             self.pub_clock.publish(clock)
         else:
-            msg.header.stamp = self.node.get_clock().now().to_msg()
-        msg.fluid_pressure = self.twin.measure()
-        msg.variance = self.twin.params.noise_variance
-        self.pub_sample.publish(msg)
+            now = self.node.get_clock().now().to_msg()
+            sec, nanosec = now.sec, now.nanosec
+        for channel in self.channels if channels is None else channels:
+            msg = channel.msg
+            msg.header.stamp.sec, msg.header.stamp.nanosec = sec, nanosec
+            msg.fluid_pressure = channel.twin.measure()
+            msg.variance = channel.noise_variance
+            channel.pub_sample.publish(msg)
         self._sent_wall = time.monotonic()
 
-    def _on_command(self, msg) -> None:
+    def _on_command(self, channel: _Channel, msg) -> None:
         u = msg.command_v
         if not math.isfinite(u):
             self.rejected_commands += 1
             self.node.get_logger().warning(f"command rejected: not finite ({u})")
             return
         if self.mode == "realtime":
-            self.command_v = u
+            channel.command_v = u
             return
         stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
-        if stamp_ns != self.twin.stamp_ns or self.remaining == 0:
-            return  # an answer to an older sample (retransmission) or while holding
-        self.twin.apply(u)
+        if (
+            stamp_ns != channel.twin.stamp_ns
+            or self.remaining == 0
+            or channel.command_v is not None
+        ):
+            return  # an answer to an older sample (retransmission), a repeat, or while holding
+        channel.command_v = u
+        if any(c.command_v is None for c in self.channels):
+            return  # another channel's answer is still due
+        for c in self.channels:
+            c.twin.apply(c.command_v)
+            c.command_v = None
         if self.remaining > 0:
             self.remaining -= 1
         self._publish_sample()
 
     def _retransmit(self) -> None:
-        # The same sample again: measure() repeats its value within a sample.
+        # The same sample again, where it is unanswered: measure() repeats its value.
         if self.remaining != 0 and time.monotonic() - self._sent_wall > self.retransmit_s:
-            self._publish_sample()
+            self._publish_sample([c for c in self.channels if c.command_v is None])
 
     def _realtime_tick(self) -> None:
         now = time.monotonic()
-        steps = max(1, round((now - self._last_step_wall) / self.twin.period_s))
+        period_s = self.channels[0].twin.period_s
+        steps = max(1, round((now - self._last_step_wall) / period_s))
         if steps > 1:
             self.late_steps += 1
         for _ in range(steps):
-            self.twin.apply(self.command_v)
-        self._last_step_wall += steps * self.twin.period_s
+            for channel in self.channels:
+                channel.twin.apply(channel.command_v)
+        self._last_step_wall += steps * period_s
         self._publish_sample()
 
 

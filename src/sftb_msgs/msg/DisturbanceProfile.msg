@@ -1,0 +1,10 @@
+# A disturbance-rejection trial (sftb_optimizer.disturbance.DisturbanceTrial): hold a constant
+# reference from rest while the disturbance signals act.
+float64 reference_pa         # constant pressure reference [Pa] (> 0)
+float64 duration_s           # trial duration [s]; 0: the description's nominal trial (its
+                             # trial section and nominal signals; the other fields but
+                             # noise_seed are then ignored)
+uint32 noise_seed            # seed of the sensor noise (channel i: seed + i mod 2**32)
+float64 band_fraction        # recovery band as a fraction of reference_pa (0: default 0.02)
+float64 settle_window_s      # steady window when nothing turns [s] (0: default 0.5)
+DisturbanceSignal[] signals  # inputs not listed stay at zero
