@@ -11,12 +11,31 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from netwatch import RtpsWatch, interfaces
 
 ROOT = Path(__file__).resolve().parents[1]
 TESTS = ROOT / "tests"
 
 # One DDS domain per test session, so concurrent runs on a machine don't see each other.
 SESSION_DOMAIN_ID = str(random.Random(os.getpid()).randrange(100, 200))
+
+
+@pytest.fixture(scope="session", autouse=True)
+def loopback_guard() -> Iterator[RtpsWatch | None]:
+    """Fail the session if any DDS packet crosses a non-loopback interface during it.
+
+    Needs the privilege to open packet sockets (root or CAP_NET_RAW); without it the
+    guard is None and ``test_network.py`` says the capture was unavailable.
+    """
+    try:
+        watch = RtpsWatch([name for name in interfaces() if name != "lo"])
+    except PermissionError:
+        yield None
+        return
+    yield watch
+    watch.stop()
+    if leaked := watch.left_loopback():
+        pytest.fail(f"RTPS packets crossed a non-loopback interface during the tests: {leaked}")
 
 
 @pytest.fixture(scope="session")
