@@ -94,7 +94,8 @@ class ChirpProfile:
     duration_s : float
         Sweep duration T [s], > 0.
     amplitude_pa : float
-        Sine amplitude A [Pa], finite.
+        Sine amplitude A [Pa], finite.  Whether the actuator can reach it depends on the
+        plant and the command limits: :meth:`check_reach`.
     offset_pa : float
         Constant offset [Pa], finite.
     noise_seed : int
@@ -189,6 +190,47 @@ class ChirpProfile:
             raise ChirpError("custom_time_s: must be strictly increasing")
         if min(freqs) < 0.0:
             raise ChirpError(f"custom_frequency_hz: must be >= 0 (got min {min(freqs)!r})")
+
+    def check_reach(self, dc_gain_pa_per_v: float, u_min_v: float, u_max_v: float) -> None:
+        """Refuse a reference the actuator cannot hold, given the plant's DC gain.
+
+        Rule: the reference's range ``[offset - |A|, offset + |A|]`` must lie within the
+        steady-state pressures ``G*u`` that commands ``u_min_v <= u <= u_max_v`` can hold
+        through the DC gain ``G`` of the plant (e.g.
+        :func:`sftb_sim.plant.static_gain_pa_per_v`, about 1.36e7 Pa/V for Table 1 with
+        +-10 V).  A chirp's frequencies lie above DC, where a resonant plant may need more
+        or less command, so this is the necessary condition the controller can check before
+        a trial, not a guarantee that the loop tracks without saturating.
+
+        Parameters
+        ----------
+        dc_gain_pa_per_v : float
+            Plant DC gain [Pa/V], finite and non-zero.
+        u_min_v, u_max_v : float
+            Command limits [V], ``u_min_v < u_max_v``.
+
+        Raises
+        ------
+        ChirpError
+            Naming ``amplitude_pa`` and the reachable range when the peak or the trough of
+            the reference lies outside it; ``dc_gain_pa_per_v`` or ``u_min_v`` when those
+            are invalid.
+        """
+        gain = _real("dc_gain_pa_per_v", dc_gain_pa_per_v)
+        lo_v, hi_v = _real("u_min_v", u_min_v), _real("u_max_v", u_max_v)
+        if gain == 0.0:
+            raise ChirpError("dc_gain_pa_per_v: must be non-zero (got 0.0)")
+        if not lo_v < hi_v:
+            raise ChirpError(f"u_min_v: must be < u_max_v (got {lo_v!r} >= {hi_v!r})")
+        low, high = sorted((gain * lo_v, gain * hi_v))
+        peak = self.offset_pa + abs(self.amplitude_pa)
+        trough = self.offset_pa - abs(self.amplitude_pa)
+        if peak > high or trough < low:
+            raise ChirpError(
+                f"amplitude_pa: the reference [{trough:g}, {peak:g}] Pa (offset_pa +- "
+                f"|amplitude_pa|) exceeds the actuator's reach [{low:g}, {high:g}] Pa "
+                f"(commands [{lo_v:g}, {hi_v:g}] V through the DC gain {gain:g} Pa/V)"
+            )
 
     # ------------------------------------------------------------------ evaluation
 

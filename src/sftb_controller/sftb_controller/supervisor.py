@@ -5,7 +5,9 @@ live loop needs: the reference (a trial's chirp profile evaluated at the sample 
 the latest streamed setpoint), episodes (a sample stamped 0 after later ones starts a new
 trial: the PI state returns to rest), lockstep retransmissions (the same stamp again gets
 the same answer, the law is not stepped twice), faults (non-finite measurement, stamp going
-backwards, watchdog) answered with the safe command, and gain-change validation.
+backwards, watchdog) answered with the safe command, and gain-change validation. In
+lockstep a sample that skips stamps (k + 2 after k: a lost step) is answered normally, as
+the loop must go on, but flagged with :data:`FAULT_STAMP_ORDER` and the count skipped.
 """
 
 from __future__ import annotations
@@ -13,9 +15,11 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from sftb_controller.loops import closed_loop_poles
+from sftb_controller.loops import chain_closed_loop_poles, closed_loop_poles
 from sftb_controller.pi import PIConfig, PIController
+from sftb_sim.chain import ChainModel
 from sftb_sim.plant import PlantParameters
+from sftb_sim.twin_core import period_ns_from_s
 
 FAULT_NONE = 0
 FAULT_MEASUREMENT_TIMEOUT = 1
@@ -68,7 +72,7 @@ def check_gains(
     kp: float,
     ki: float,
     envelope: GainEnvelope,
-    plant: PlantParameters | None,
+    plant: PlantParameters | ChainModel | None,
     period_s: float,
     delay: int,
 ) -> None:
@@ -81,8 +85,9 @@ def check_gains(
     envelope
         Allowed ranges.
     plant
-        The twin's model when known: the deployed closed loop (this period and delay) must
-        then be stable. ``None`` skips that check (a rig without a model).
+        The twin's model when known, the SFTB's parameters or a channel's
+        :class:`sftb_sim.chain.ChainModel`: the deployed closed loop (this period and delay)
+        must then be stable. ``None`` skips that check (a rig without a model).
     period_s, delay
         The controller's actual period [s] and command delay [samples].
 
@@ -107,7 +112,11 @@ def check_gains(
             f"ki: {ki:g} is outside the gain envelope [{envelope.ki_min:g}, {envelope.ki_max:g}]"
         )
     if plant is not None:
-        poles = closed_loop_poles(plant, kp, ki, "deployed", period_s, delay)
+        poles = (
+            closed_loop_poles(plant, kp, ki, "deployed", period_s, delay)
+            if isinstance(plant, PlantParameters)
+            else chain_closed_loop_poles(plant, kp, ki, period_s, delay)
+        )
         if not poles.stable:
             raise GainRejectedError(
                 f"kp={kp:g}, ki={ki:g}: closed loop unstable at period {period_s:g} s with "
@@ -140,10 +149,14 @@ class LoopSupervisor:
     ----------
     config
         The PI law's configuration.
+    lockstep
+        Samples are stamped ``k * period`` (lockstep): flag samples that skip stamps.
     """
 
-    def __init__(self, config: PIConfig) -> None:
+    def __init__(self, config: PIConfig, lockstep: bool = False) -> None:
         self.pi = PIController(config)
+        self.lockstep = lockstep
+        self._newest_ns: int | None = None  # newest stamp answered in order (faults included)
         self.profile = None  # a ChirpProfile (sftb_controller.chirp) or None
         self.setpoint_pa = 0.0
         self._last: Outcome | None = None
@@ -200,32 +213,52 @@ class LoopSupervisor:
         last = self._last
         if last is not None and stamp_ns == last.stamp_ns:
             return last  # lockstep retransmission: answer again, don't step twice
+        gap = self._skipped(stamp_ns)
         if not math.isfinite(pressure_pa):
+            self._newest_ns = stamp_ns
             return self.fault(
                 stamp_ns, FAULT_NON_FINITE_MEASUREMENT,
                 f"measurement at {stamp_ns} ns is not finite ({pressure_pa})", pressure_pa,
             )  # fmt: skip
-        if last is not None and stamp_ns < last.stamp_ns:
+        newest = self._newest_ns
+        if newest is not None and stamp_ns < newest:
             if stamp_ns != 0:
                 return self.fault(
                     stamp_ns, FAULT_STAMP_ORDER,
-                    f"measurement stamp went backwards ({stamp_ns} ns after {last.stamp_ns} ns)",
+                    f"measurement stamp went backwards ({stamp_ns} ns after {newest} ns)",
                     pressure_pa,
                 )  # fmt: skip
             self.pi.reset()  # a sample stamped 0 starts a new episode (twin reset)
+        self._newest_ns = stamp_ns
+        code, text = (FAULT_STAMP_ORDER, gap) if gap else (FAULT_NONE, "")
         ref = self.reference_at(stamp_ns)
         err = ref - pressure_pa
         s = self.pi.step(err)
         self._last = Outcome(
             stamp_ns, ref, pressure_pa, err, s.p_term, s.i_term, s.unsaturated, s.command,
-            s.saturated, False, FAULT_NONE, "",
+            s.saturated, False, code, text,
         )  # fmt: skip
         return self._last
+
+    def _skipped(self, stamp_ns: int) -> str:
+        """Lockstep: the reason when ``stamp_ns`` skips samples after the newest one, else ""."""
+        newest = self._newest_ns
+        if not self.lockstep or newest is None or stamp_ns <= newest:
+            return ""
+        period_ns = period_ns_from_s(self.pi.config.period_s)
+        skipped = -(-(stamp_ns - newest) // period_ns) - 1  # whole periods missed
+        if skipped <= 0:
+            return ""
+        return (
+            f"measurement stamp skipped {skipped} sample(s) ({stamp_ns} ns after {newest} ns "
+            f"at period {period_ns} ns)"
+        )
 
     def reset(self) -> None:
         """Return the law to rest and forget the last sample."""
         self.pi.reset()
         self._last = None
+        self._newest_ns = None
 
 
 __all__ = [

@@ -9,6 +9,9 @@ from typing import Any
 def finite_float(name: str, value: Any, error: type[ValueError] = ValueError) -> float:
     """Return ``value`` as a finite float, or raise ``error`` naming ``name`` and the rule.
 
+    Anything ``float()`` converts is accepted except ``bool`` (``True`` is not a number of
+    this domain, e.g. ``kp: true`` in a parameter file).
+
     Parameters
     ----------
     name
@@ -18,6 +21,8 @@ def finite_float(name: str, value: Any, error: type[ValueError] = ValueError) ->
     error
         Exception class to raise (a ValueError subclass of the caller's domain).
     """
+    if isinstance(value, bool):
+        raise error(f"{name}: must be a real number (got {value!r})")
     try:
         out = float(value)
     except (TypeError, ValueError):

@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any, NoReturn, TextIO
 
 from sftb_controller.chirp import THESIS_AMPLITUDE_PA, ChirpError, thesis_chirp
+from sftb_controller.validation import finite_float
 from sftb_sim.plant import PARAMETER_NAMES, ParameterError, PlantParameters, load_params_file
 
 GAIN_NAMES = ("kp", "ki")
@@ -150,7 +151,7 @@ def _design(args: argparse.Namespace) -> tuple[PlantParameters, float, float]:
             params, extra = load_params_file(args.params, allowed_extra=GAIN_NAMES)
         except OSError as exc:
             raise UsageError(f"--params {args.params}: {exc.strerror or exc}") from None
-        gains.update({k: float(v) for k, v in extra.items()})
+        gains.update({k: finite_float(k, v, ParameterError) for k, v in extra.items()})
     overrides = dict(args.set)
     gains.update({k: overrides.pop(k) for k in GAIN_NAMES if k in overrides})
     return params.replace(**overrides), gains["kp"], gains["ki"]

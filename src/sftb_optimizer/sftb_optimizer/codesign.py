@@ -444,13 +444,27 @@ def sensitivity_ceilings(
     -------
     dict
         Name -> ceiling, in :data:`sftb_sim.plant.SENSITIVITY_NAMES` order.
+
+    Raises
+    ------
+    ValueError
+        On an unknown scheme, or when a ceiling is not finite and > 0 (a ``"relative"``
+        reference without damping, ``b1 = 0``, has ``max |S_b1| = 0``: nothing can meet it).
     """
     if scheme not in CEILING_SCHEMES:
         raise ValueError(f"ceilings: must be one of {', '.join(CEILING_SCHEMES)} (got {scheme!r})")
     if scheme == "table5":
-        return {name: TABLE5_CEILINGS[name] for name in SENSITIVITY_NAMES}
-    values = max_sensitivities(reference or PlantParameters(), band=band).values
-    return {name: RELATIVE_FACTORS[name] * values[name] for name in SENSITIVITY_NAMES}
+        ceilings = {name: TABLE5_CEILINGS[name] for name in SENSITIVITY_NAMES}
+    else:
+        values = max_sensitivities(reference or PlantParameters(), band=band).values
+        ceilings = {name: RELATIVE_FACTORS[name] * values[name] for name in SENSITIVITY_NAMES}
+    for name, ceiling in ceilings.items():
+        if not (math.isfinite(ceiling) and ceiling > 0.0):
+            raise ValueError(
+                f"ceilings: {name}: must be finite and > 0 (got {ceiling!r} from the "
+                f"{scheme!r} scheme on band {band!r})"
+            )
+    return ceilings
 
 
 def margin_clearance(L: np.ndarray, min_gm_db: float = 6.0, min_pm_deg: float = 45.0) -> np.ndarray:

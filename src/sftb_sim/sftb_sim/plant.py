@@ -274,11 +274,15 @@ def load_params_file(
     Raises
     ------
     ParameterError
-        If the file's structure is wrong, the node is missing, a key is neither a plant field
-        nor in ``allowed_extra``, or a plant value is invalid.
+        If the file is not YAML, its structure is wrong, the node is missing, a key is
+        neither a plant field nor in ``allowed_extra``, or a plant value is invalid.
     """
     with open(path, encoding="utf-8") as stream:
-        document = yaml.load(stream, Loader=_RosYamlLoader)
+        try:
+            document = yaml.load(stream, Loader=_RosYamlLoader)
+        except yaml.YAMLError as exc:
+            reason = " ".join(str(exc).split())  # one line
+            raise ParameterError(f"{path}: not valid YAML: {reason}") from None
     if not isinstance(document, dict) or not document:
         raise ParameterError(f"{path}: expected 'node_name: {{ros__parameters: {{...}}}}'")
     if node is None:
@@ -297,10 +301,10 @@ def load_params_file(
         raise ParameterError(f"{path}: {key}: expected a 'ros__parameters' mapping")
     values = entry["ros__parameters"]
     allowed = set(allowed_extra)
-    unknown = sorted(set(values) - set(FIELD_NAMES) - allowed)
+    unknown = sorted(set(map(str, values)) - set(FIELD_NAMES) - allowed)
     if unknown:
         raise ParameterError(
-            f"{', '.join(map(str, unknown))}: unknown parameter in {path} "
+            f"{', '.join(unknown)}: unknown parameter in {path} "
             f"(allowed: {', '.join((*FIELD_NAMES, *sorted(allowed)))})"
         )
     plant = {name: value for name, value in values.items() if name in FIELD_NAMES}
@@ -498,13 +502,37 @@ def plant_scale(p: PlantParameters) -> np.ndarray:
         Shape (6,): [m, m, m, m/s, m/s, m/s] per unit scaled state.
     """
     A, _, C, _ = physical_state_space(p)
-    # Static equilibrium: the stiffness block K x = k0 u (velocities vanish).
-    stiffness = -A[3:, :3] * np.array([[p.m1], [p.m2], [p.m3]])
-    x_static = np.linalg.solve(stiffness, np.array([p.k0, 0.0, 0.0]))
+    x_static = _static_displacements(p)
     x_static *= REFERENCE_PRESSURE_PA / (C[0, 2] * x_static[2])
     displacement = np.abs(x_static)
     omega = np.sqrt(-np.diag(A[3:, :3]))
     return np.concatenate([displacement, displacement * omega])
+
+
+def _static_displacements(p: PlantParameters) -> np.ndarray:
+    """Static displacements x1, x2, x3 [m] for a held command u = 1 V (velocities vanish)."""
+    A = physical_state_space(p)[0]
+    stiffness = -A[3:, :3] * np.array([[p.m1], [p.m2], [p.m3]])  # K x = k0 u
+    return np.linalg.solve(stiffness, np.array([p.k0, 0.0, 0.0]))
+
+
+def static_gain_pa_per_v(p: PlantParameters) -> float:
+    """Steady-state pressure on the sample per volt of held command [Pa/V] (DC gain).
+
+    The gain of the mechanism, ``kc*x3/cs`` at rest for ``u = 1 V``; the capacitive load
+    cell's own DC gain (0) is not included, as the pressure a command can hold is meant.
+
+    Parameters
+    ----------
+    p
+        Plant parameters.
+
+    Returns
+    -------
+    float
+        The DC gain, > 0 for every valid parameter set (about 1.36e7 Pa/V nominally).
+    """
+    return float(p.kc / p.cs * _static_displacements(p)[2])
 
 
 def plant_state_space(p: PlantParameters) -> StateSpace:
