@@ -95,9 +95,13 @@ class ControllerNode:
             raise SystemExit(f"sftb-controller: {exc}") from None
         self.check_stability = bool(p["check_stability"])
         self.plant = None
-        self.sup = LoopSupervisor(config)
+        self.sup = LoopSupervisor(config, lockstep=self.mode == "lockstep")
         self.deadline_misses = 0
         self.last_sample_wall = time.monotonic()
+        if int(p["watchdog_periods"]) < 1:
+            raise SystemExit(
+                f"sftb-controller: watchdog_periods: must be >= 1 (got {p['watchdog_periods']})"
+            )
         self.watchdog_s = int(p["watchdog_periods"]) * self.period_s
         if self.mode == "lockstep":
             self.watchdog_s = max(self.watchdog_s, LOCKSTEP_WATCHDOG_FLOOR_S)
@@ -183,9 +187,13 @@ class ControllerNode:
 
     def _on_set_profile(self, request, response):
         from sftb_controller.chirp import ChirpProfile
+        from sftb_sim.plant import static_gain_pa_per_v
 
         try:
             profile = ChirpProfile.from_msg(request.profile) if request.profile.kind else None
+            if profile is not None and self.plant is not None:  # a rig has no model to check
+                cfg = self.sup.pi.config
+                profile.check_reach(static_gain_pa_per_v(self.plant), cfg.u_min_v, cfg.u_max_v)
         except ValueError as exc:
             response.success, response.message = False, f"profile rejected: {exc}"
             self.node.get_logger().warning(response.message)

@@ -148,6 +148,33 @@ def sample_qos() -> Any:
     return QoSProfile(depth=SAMPLE_DEPTH, reliability=ReliabilityPolicy.RELIABLE)
 
 
+def parameter_type_reason(exc: Exception) -> str:
+    """One-line reason for rclpy's ``InvalidParameterTypeException``, naming the parameter.
+
+    Parameters
+    ----------
+    exc
+        The exception (its text is rclpy's "Trying to set parameter 'NAME' to 'VALUE' of
+        type 'GOT', expecting type 'WANT': NAME").
+
+    Returns
+    -------
+    str
+        ``"NAME: must be of type WANT (got GOT 'VALUE')"``, or rclpy's text if it differs.
+    """
+    import re
+
+    found = re.match(
+        r"Trying to set parameter '(.*)' to '(.*)' of type '(\w+)', "
+        r"expecting type '(?:Type\.)?(\w+)'",
+        str(exc),
+    )
+    if found is None:
+        return str(exc)
+    name, value, got, want = found.groups()
+    return f"{name}: must be of type {want} (got {got} {value!r})"
+
+
 def run_node(prog: str, parser: Any, factory: Any, argv: list[str] | None = None) -> int:
     """Entry point body shared by the nodes: parse, init rclpy, build, spin, shut down.
 
@@ -167,12 +194,19 @@ def run_node(prog: str, parser: Any, factory: Any, argv: list[str] | None = None
     -------
     int
         Exit code 0 after Ctrl-C, SIGTERM or shutdown.
+
+    Raises
+    ------
+    SystemExit
+        With the reason, when the node refuses its parameters (a parameter of the wrong
+        type, e.g. ``-p period:=1`` for a DOUBLE, included).
     """
     import sys
 
     args, ros_args = parser.parse_known_args(sys.argv[1:] if argv is None else argv)
     apply_network_defaults()
     import rclpy
+    from rclpy.exceptions import InvalidParameterTypeException
     from rclpy.executors import ExternalShutdownException
 
     rclpy.init(args=[prog, *ros_args])
@@ -180,6 +214,8 @@ def run_node(prog: str, parser: Any, factory: Any, argv: list[str] | None = None
         spin(factory(args.name, args.namespace).node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except InvalidParameterTypeException as exc:
+        raise SystemExit(f"{prog}: {parameter_type_reason(exc)}") from None
     finally:
         rclpy.try_shutdown()
     return 0
