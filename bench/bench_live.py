@@ -155,6 +155,10 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--duration", type=float, default=30.0, help="real-time run [s]")
     parser.add_argument("--trials", type=int, default=3, help="lockstep trials to time")
+    parser.add_argument(
+        "--rt-priority", type=int, default=0, metavar="N",
+        help="real-time stage: twin and controller under SCHED_FIFO priority N (0 = off)",
+    )  # fmt: skip
     parser.add_argument("--pong", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.pong:
@@ -205,7 +209,8 @@ def main() -> int:
     )
 
     period = 1e-3
-    rt = ["--ros-args", "-p", "mode:=realtime", "-p", f"period:={period}"]
+    rt = [f"--rt-priority={args.rt_priority}", "--ros-args", "-p", "mode:=realtime"]
+    rt += ["-p", f"period:={period}"]
     procs = [
         start(env, "sftb-twin", *rt),
         start(env, "sftb-controller", *rt, "-p", "kp:=1e-7", "-p", "ki:=1e-6"),
@@ -219,8 +224,9 @@ def main() -> int:
         stop(procs)
     share = misses / max(samples, 1)
     verdict = "goal met" if share <= 1e-3 else "goal missed"
+    sched = f"SCHED_FIFO {args.rt_priority}" if args.rt_priority else "normal scheduling"
     print(
-        f"3) real time at 1 kHz for {args.duration:g} s: {samples} samples "
+        f"3) real time at 1 kHz for {args.duration:g} s ({sched}): {samples} samples "
         f"({samples / args.duration:.0f}/s), controller deadline misses {misses} "
         f"({share:.3%}), twin late steps {late} ({late / max(samples, 1):.3%}); period / "
         f"floor round trip = {period / rtt_median:.1f} -> goal <= 0.1 % misses: {verdict}"

@@ -70,7 +70,8 @@ def analyse(path: Path, period_s: float) -> dict[str, float]:
     Returns
     -------
     dict
-        ``samples``, ``lost`` (samples missing one of their three messages), ``misses``,
+        ``samples``, ``lost`` (samples missing one of their three messages), ``missing``
+        (per topic), ``lost_at_s`` (their times from the first sample [s]), ``misses``,
         ``late``, ``latency_p50/p99/p999/max_ms``, ``dds_lost``.
     """
     from mcap.reader import make_reader
@@ -101,6 +102,9 @@ def analyse(path: Path, period_s: float) -> dict[str, float]:
     inner = {k: set(v[(v >= lo) & (v <= hi)].tolist()) for k, v in sets.items()}
     every = set.union(*inner.values())
     lost = len(every) - len(set.intersection(*inner.values()))
+    missing = {k: len(every - v) for k, v in inner.items()}
+    start = sets["load_cell"][0]
+    lost_at_s = sorted((s - start) * 1e-9 for s in every - set.intersection(*inner.values()))
     gaps = np.diff(sets["load_cell"])
     latency_ms = np.array([received[s] - s for s in inner["command"]], dtype=float) * 1e-6
     first = deserialize_message(first_state, ControllerState)
@@ -109,6 +113,8 @@ def analyse(path: Path, period_s: float) -> dict[str, float]:
     return {
         "samples": len(sets["load_cell"]),
         "lost": lost,
+        "missing": missing,
+        "lost_at_s": lost_at_s,
         "dds_lost": sum(json.loads(dds_lost).values()),
         "misses": last.deadline_misses - first.deadline_misses,
         "state_samples": len(sets["controller_state"]),
@@ -125,6 +131,10 @@ def main() -> int:
     parser.add_argument("--duration", type=float, default=600.0, help="soak length [s]")
     parser.add_argument("--period", type=float, default=1e-3, help="loop period [s]")
     parser.add_argument("--out", type=Path, help="keep the recording here (default: temp dir)")
+    parser.add_argument(
+        "--rt-priority", type=int, default=0, metavar="N",
+        help="twin and controller under SCHED_FIFO priority N (0 = normal scheduling)",
+    )  # fmt: skip
     args = parser.parse_args()
     if not args.duration > 2 * EDGE_S + 1:
         parser.error(f"--duration {args.duration:g}: must exceed {2 * EDGE_S + 1:g} s")
@@ -136,7 +146,8 @@ def main() -> int:
     os.environ.update(ROS_DOMAIN_ID=env["ROS_DOMAIN_ID"])
     with tempfile.TemporaryDirectory() as tmp:
         out = args.out or Path(tmp) / "soak.mcap"
-        rt = ["--ros-args", "-p", "mode:=realtime", "-p", f"period:={args.period}"]
+        rt = [f"--rt-priority={args.rt_priority}", "--ros-args", "-p", "mode:=realtime"]
+        rt += ["-p", f"period:={args.period}"]
         gains = ["-p", "kp:=1e-7", "-p", "ki:=1e-6"] if args.period <= 2e-4 else [
             "-p", "kp:=3e-8", "-p", "ki:=3e-7"
         ]  # fmt: skip
@@ -148,7 +159,8 @@ def main() -> int:
         rss: dict[str, list[int]] = {name: [] for name in procs}
         print(
             f"soak: twin + controller + recorder at {1 / args.period:g} Hz for "
-            f"{args.duration:g} s (recording {out})",
+            f"{args.duration:g} s (recording {out})"
+            + (f", SCHED_FIFO priority {args.rt_priority}" if args.rt_priority else ""),
             flush=True,
         )
         try:
@@ -174,10 +186,14 @@ def main() -> int:
     share = result["misses"] / max(result["state_samples"], 1)
     print(
         f"samples {result['samples']} ({result['samples'] / args.duration:.0f}/s); "
-        f"lost {result['lost']} (DDS-reported {result['dds_lost']}); "
+        f"lost {result['lost']} (DDS-reported {result['dds_lost']}; missing per topic "
+        f"{', '.join(f'{k} {v}' for k, v in result['missing'].items())}); "
         f"deadline misses {result['misses']} ({share:.3%}); twin late steps {result['late']} "
         f"({result['late'] / max(result['samples'], 1):.3%})"
     )
+    if result["lost"]:
+        times = ", ".join(f"{t:.3f}" for t in result["lost_at_s"][:10])
+        print(f"lost samples at [s from the first]: {times}")
     print(
         "latency sample -> command seen by the recorder [ms]: "
         f"p50 {result['latency_p50_ms']:.3f}, p99 {result['latency_p99_ms']:.3f}, "

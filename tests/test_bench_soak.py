@@ -27,7 +27,7 @@ def test_short_soak_reports_every_figure_and_loses_nothing(ros_env, tmp_path):
     samples = int(re.search(r"samples (\d+) ", text).group(1))
     assert samples > 1000  # ~6 s at 1 kHz, less the recorder's start
     # Reliable streams deep enough for the run: nothing may go missing, even under load.
-    assert re.search(r"lost 0 \(DDS-reported 0\)", text), text
+    assert re.search(r"lost 0 \(DDS-reported 0;", text), text
     assert re.search(r"deadline misses \d+ \(\d+\.\d+%\)", text)
     assert re.search(r"p50 [\d.]+, p99 [\d.]+, p99\.9 [\d.]+, max [\d.]+", text)
     for name in ("twin", "controller", "recorder"):

@@ -141,6 +141,26 @@ def make_executor(context: Any) -> Any:
 SAMPLE_DEPTH = 10_000
 
 
+#: Longest time between two looks of a node's watchdog at its input [s].
+WATCHDOG_CHECK_S = 0.01
+
+
+def watchdog_check_period(watchdog_s: float) -> float:
+    """Period of a watchdog's check timer [s]: half the timeout, at most 10 ms.
+
+    A watchdog that trips once ``watchdog_s`` has passed without input then commands the
+    safe value at most ``watchdog_s + watchdog_check_period(watchdog_s)`` after the last
+    input (plus the time its callback waits for the CPU). Checking at 10 ms costs a
+    hundred cheap callbacks a second.
+
+    Parameters
+    ----------
+    watchdog_s
+        The watchdog's timeout [s], > 0.
+    """
+    return min(watchdog_s / 2.0, WATCHDOG_CHECK_S)
+
+
 def sample_qos() -> Any:
     """QoS of the loop's sample streams: reliable, volatile, depth :data:`SAMPLE_DEPTH`."""
     from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -175,6 +195,36 @@ def parameter_type_reason(exc: Exception) -> str:
     return f"{name}: must be of type {want} (got {got} {value!r})"
 
 
+def set_realtime_priority(priority: int) -> None:
+    """Put this process under SCHED_FIFO at ``priority`` (Linux real-time scheduling).
+
+    Call it before ``rclpy.init``: the DDS threads created afterwards inherit the policy, so
+    the whole sample path (receive thread, executor, publish) preempts ordinary processes.
+
+    Parameters
+    ----------
+    priority
+        SCHED_FIFO priority, 1 (lowest) to 99.
+
+    Raises
+    ------
+    ValueError
+        If ``priority`` is outside 1..99.
+    PermissionError
+        If the process may not use real-time scheduling (the message says how to allow it).
+    """
+    if not 1 <= priority <= 99:
+        raise ValueError(f"SCHED_FIFO priority must be in 1..99 (got {priority})")
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except PermissionError:
+        raise PermissionError(
+            "real-time scheduling not permitted: run as root, grant CAP_SYS_NICE "
+            "(setcap cap_sys_nice+ep on the Python binary) or set an rtprio limit in "
+            "/etc/security/limits.conf"
+        ) from None
+
+
 def run_node(prog: str, parser: Any, factory: Any, argv: list[str] | None = None) -> int:
     """Entry point body shared by the nodes: parse, init rclpy, build, spin, shut down.
 
@@ -203,7 +253,20 @@ def run_node(prog: str, parser: Any, factory: Any, argv: list[str] | None = None
     """
     import sys
 
+    parser.add_argument(
+        "--rt-priority",
+        type=int,
+        default=0,
+        metavar="N",
+        help="run under the real-time scheduler, SCHED_FIFO priority N (1-99; needs root or "
+        "CAP_SYS_NICE); 0 (default) = normal scheduling",
+    )
     args, ros_args = parser.parse_known_args(sys.argv[1:] if argv is None else argv)
+    if args.rt_priority:
+        try:
+            set_realtime_priority(args.rt_priority)
+        except (ValueError, PermissionError) as exc:
+            raise SystemExit(f"{prog}: --rt-priority {args.rt_priority}: {exc}") from None
     apply_network_defaults()
     import rclpy
     from rclpy.exceptions import InvalidParameterTypeException
