@@ -40,8 +40,8 @@ from pathlib import Path
 import numpy as np
 from bench_live import start, stop
 
-#: Samples at each end of the run left out of the loss count [s]: the recorder and the
-#: controller subscribe at slightly different moments, and SIGINT stops them in turn.
+#: Samples at each end of the run left out of the loss count [s], after the last of the
+#: recorder's subscriptions started and before the first ended (SIGINT stops them in turn).
 EDGE_S = 1.0
 
 
@@ -97,8 +97,9 @@ def analyse(path: Path, period_s: float) -> dict[str, float]:
                 last_state = message.data
                 first_state = first_state or message.data
     sets = {k: np.unique(np.asarray(v, dtype=np.int64)) for k, v in stamps.items()}
-    lo = sets["load_cell"][0] + int(EDGE_S * 1e9)
-    hi = sets["load_cell"][-1] - int(EDGE_S * 1e9)
+    # The recorder subscribes to each topic as it discovers it: count from the last start.
+    lo = max(v[0] for v in sets.values()) + int(EDGE_S * 1e9)
+    hi = min(v[-1] for v in sets.values()) - int(EDGE_S * 1e9)
     inner = {k: set(v[(v >= lo) & (v <= hi)].tolist()) for k, v in sets.items()}
     every = set.union(*inner.values())
     lost = len(every) - len(set.intersection(*inner.values()))
