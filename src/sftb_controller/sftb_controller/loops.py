@@ -217,7 +217,13 @@ def closed_loop_deployed(
     """
     kp, ki = check_gains(kp, ki)
     period_s, delay = check_timing(period_s, delay)
-    ps = plant_with_sensor(p)
+    return _deployed_loop(plant_with_sensor(p), kp, ki, period_s, delay)
+
+
+def _deployed_loop(
+    ps: StateSpace, kp: float, ki: float, period_s: float, delay: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`closed_loop_deployed` around a plant-and-sensor model ``ps`` (checked inputs)."""
     Ad, Bd = discretize_zoh(ps, period_s)
     n = ps.n_states
     integrator = has_integrator(ki)
@@ -581,7 +587,13 @@ def closed_loop_poles(
             period_s=None,
             delay=None,
         )
-    period_s, delay = check_timing(period_s, delay)
+    return _deployed_poles(real, kp, ki, *check_timing(period_s, delay), cancelled)
+
+
+def _deployed_poles(
+    real: _LoopRealisation, kp: float, ki: float, period_s: float, delay: int, cancelled: int
+) -> ClosedLoopPoles:
+    """Deployed-loop poles of the cancellation-free realisation (checked inputs)."""
     Phi = transition_matrix(real.A, period_s)
     # Remaining loop: L = z^{-d} (rows (zI - Phi)^{-1} B), rows from c(z) = (kp + ki Ts) z - kp.
     rows = (kp + ki * period_s) * real.C_F @ Phi - kp * real.C_F
@@ -598,9 +610,54 @@ def closed_loop_poles(
     poles = np.linalg.eigvals(M)
     radius = float(np.max(np.abs(poles)))
     return ClosedLoopPoles(
-        loop=loop,
+        loop="deployed",
         poles=poles,
         cancelled_modes=cancelled,
+        stable=radius < 1.0,
+        max_real_part_rad_s=None,
+        spectral_radius=radius,
+        period_s=period_s,
+        delay=delay,
+    )
+
+
+def chain_closed_loop_poles(
+    model, kp: float, ki: float, period_s: float = 1e-4, delay: int = 1
+) -> ClosedLoopPoles:
+    """Deployed closed-loop poles of one channel of a chain rig, and the stability verdict.
+
+    Parameters
+    ----------
+    model
+        The channel's :class:`sftb_sim.chain.ChainModel`.
+    kp, ki
+        PI gains [V/Pa], [V/(Pa*s)].
+    period_s, delay
+        Controller period [s] and command delay [samples].
+
+    Returns
+    -------
+    ClosedLoopPoles
+        Capacitive load cell: as :func:`closed_loop_poles` (the integrator mode, cancelled by
+        the sensor's zero at s = 0, excluded). Resistive load cell (no zero at s = 0, nothing
+        cancelled): every eigenvalue of the sampled loop of :func:`closed_loop_deployed`
+        (plant and sensor states, integrator, delay line).
+    """
+    kp, ki = _effective_gains(kp, ki)
+    period_s, delay = check_timing(period_s, delay)
+    ps = model.plant_with_sensor()
+    sensor = model.description.sensor
+    if sensor.kind == "capacitive":
+        C_F = np.zeros((1, ps.n_states))
+        C_F[0, -1] = model.value(sensor.gain) * model.sensor_state_space().state_scale[0]
+        real = _LoopRealisation(A=ps.A, B=ps.B, C_F=C_F)
+        return _deployed_poles(real, kp, ki, period_s, delay, 1 if ki > 0.0 else 0)
+    poles = np.linalg.eigvals(_deployed_loop(ps, kp, ki, period_s, delay)[0])
+    radius = float(np.max(np.abs(poles)))
+    return ClosedLoopPoles(
+        loop="deployed",
+        poles=poles,
+        cancelled_modes=0,
         stable=radius < 1.0,
         max_real_part_rad_s=None,
         spectral_radius=radius,
