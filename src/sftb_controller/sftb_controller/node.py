@@ -1,7 +1,8 @@
 """``sftb-controller``: the PI law as a ROS node (thin adapter over the pure cores).
 
 Subscribes ``load_cell`` (sensor_msgs/FluidPressure), ``reference`` (sftb_msgs/Setpoint)
-and ``plant_parameters`` (latched); publishes ``command`` (sftb_msgs/ActuatorCommand) and
+and the twin's model, ``plant_parameters`` (SFTB) or ``chain_parameters`` (one channel of a
+chain rig such as the RFTB; both latched); publishes ``command`` (sftb_msgs/ActuatorCommand) and
 ``controller_state``; serves ``~/set_profile`` (sftb_msgs/SetProfile: the chirp of the
 next lockstep trial, evaluated at each sample's stamp, so the loop never waits on a
 stream). Gains arrive as the parameters ``kp`` and ``ki`` (set both at once with
@@ -61,6 +62,7 @@ class ControllerNode:
 
         from sftb_msgs.msg import (
             ActuatorCommand,
+            ChainParameters,
             ControllerState,
             PlantParameters,
             Setpoint,
@@ -94,7 +96,8 @@ class ControllerNode:
         except (PIConfigError, GainRejectedError) as exc:
             raise SystemExit(f"sftb-controller: {exc}") from None
         self.check_stability = bool(p["check_stability"])
-        self.plant = None
+        self.plant = None  # the twin's model: PlantParameters or a chain channel's ChainModel
+        self._chain_text: str | None = None  # YAML text of the chain description parsed last
         self.sup = LoopSupervisor(config, lockstep=self.mode == "lockstep")
         self.deadline_misses = 0
         self.last_sample_wall = time.monotonic()
@@ -121,6 +124,7 @@ class ControllerNode:
         node.create_subscription(Setpoint, "reference", self._on_setpoint, reliable)
         node.create_service(SetProfile, "~/set_profile", self._on_set_profile)
         node.create_subscription(PlantParameters, "plant_parameters", self._on_plant, latched)
+        node.create_subscription(ChainParameters, "chain_parameters", self._on_chain, latched)
         node.add_on_set_parameters_callback(self._on_set_parameters)
         node.create_timer(self.watchdog_s / 2.0, self._watchdog)
         node.get_logger().info(
@@ -187,13 +191,18 @@ class ControllerNode:
 
     def _on_set_profile(self, request, response):
         from sftb_controller.chirp import ChirpProfile
-        from sftb_sim.plant import static_gain_pa_per_v
+        from sftb_sim.plant import PlantParameters, static_gain_pa_per_v
 
         try:
             profile = ChirpProfile.from_msg(request.profile) if request.profile.kind else None
             if profile is not None and self.plant is not None:  # a rig has no model to check
                 cfg = self.sup.pi.config
-                profile.check_reach(static_gain_pa_per_v(self.plant), cfg.u_min_v, cfg.u_max_v)
+                gain = (
+                    static_gain_pa_per_v(self.plant)
+                    if isinstance(self.plant, PlantParameters)
+                    else self.plant.static_gain_pa_per_v()
+                )
+                profile.check_reach(gain, cfg.u_min_v, cfg.u_max_v)
         except ValueError as exc:
             response.success, response.message = False, f"profile rejected: {exc}"
             self.node.get_logger().warning(response.message)
@@ -212,6 +221,17 @@ class ControllerNode:
             self.plant = PlantParameters.from_msg(msg)
         except ParameterError as exc:
             self.node.get_logger().warning(f"plant parameters rejected: {exc}")
+
+    def _on_chain(self, msg) -> None:
+        from sftb_sim.chain import ChainModel, DescriptionError, description_from_text
+
+        try:
+            if self._chain_text != msg.description:  # parse a description once
+                self._chain = description_from_text(msg.description, f"{msg.model} (twin)")
+                self._chain_text = msg.description
+            self.plant = ChainModel(self._chain, dict(zip(msg.names, msg.values, strict=True)))
+        except (DescriptionError, ValueError) as exc:
+            self.node.get_logger().warning(f"chain parameters rejected: {exc}")
 
     def _on_load_cell(self, msg) -> None:
         stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
