@@ -26,7 +26,7 @@ from sftb_controller.supervisor import (
     Outcome,
     check_gains,
 )
-from sftb_sim.rosutil import run_node, sample_qos
+from sftb_sim.rosutil import run_node, sample_qos, watchdog_check_period
 
 #: Parameters a user can change while the node runs (the rest are fixed at start).
 LIVE_PARAMETERS = ("kp", "ki", "u_min", "u_max", "anti_windup", "tracking_time")
@@ -126,7 +126,7 @@ class ControllerNode:
         node.create_subscription(PlantParameters, "plant_parameters", self._on_plant, latched)
         node.create_subscription(ChainParameters, "chain_parameters", self._on_chain, latched)
         node.add_on_set_parameters_callback(self._on_set_parameters)
-        node.create_timer(self.watchdog_s / 2.0, self._watchdog)
+        node.create_timer(watchdog_check_period(self.watchdog_s), self._watchdog)
         node.get_logger().info(
             f"controller up: mode {self.mode}, period {self.period_s:g} s, delay {self.delay}, "
             f"kp {config.kp:g}, ki {config.ki:g}, envelope {self.envelope.as_list()}, "

@@ -49,7 +49,7 @@ from sftb_sim.bridge.daq import (
     UdpAdapter,
     can_bus_factory,
 )
-from sftb_sim.rosutil import apply_network_defaults, sample_qos
+from sftb_sim.rosutil import apply_network_defaults, sample_qos, watchdog_check_period
 
 if TYPE_CHECKING:
     import can
@@ -338,7 +338,7 @@ class BridgeNode:
         self.adapter.open()
         with self._lock:
             self.core.arm(time.monotonic())
-        check_s = min(self.core.rig_watchdog_s, self.core.command_watchdog_s) / 2.0
+        check_s = watchdog_check_period(min(self.core.rig_watchdog_s, self.core.command_watchdog_s))
         self.node.create_timer(check_s, self._watchdog)
         if self.params["stats_period_s"] > 0.0:
             self.node.create_timer(self.params["stats_period_s"], self.log_stats)
