@@ -27,10 +27,65 @@ from sftb_sim.twin_core import last_sample_index, period_ns_from_s, time_from_st
 STATE_QUEUE_DEPTH = 20_000
 #: A trial whose controller states stop arriving for this long has stalled [s].
 STALL_S = 5.0
+#: A request still unanswered after this long is sent again [s]. A server that has just
+#: restarted can miss it: until DDS notices that its killed predecessor is gone (about
+#: 20 s), the service looks ready and a request can reach only the dead one. Every request
+#: of this module may arrive twice (parameters, profile, reset: the trial restarts).
+RESEND_S = 2.0
 
 
 class LiveLoopError(RuntimeError):
     """The live loop did not answer as expected (missing node, rejected request, timeout)."""
+
+
+def call_until_answered(spin_until, client, request, timeout_s: float):
+    """Call a service, sending ``request`` again every :data:`RESEND_S` until it is answered.
+
+    Only for requests that may arrive twice (see :data:`RESEND_S`).
+
+    Parameters
+    ----------
+    spin_until
+        ``spin_until(done, timeout_s, what)`` spins the client's node until ``done()``
+        holds and raises after ``timeout_s`` [s] (:meth:`LoopClient.spin_until`).
+    client
+        The rclpy service client.
+    request
+        The request.
+    timeout_s
+        Time to wait for the service and, again, for an answer [s].
+
+    Returns
+    -------
+    Any
+        The first answer.
+
+    Raises
+    ------
+    LiveLoopError
+        When no answer arrives within ``timeout_s``.
+    """
+    spin_until(client.service_is_ready, timeout_s, f"service {client.srv_name}")
+    deadline = time.monotonic() + timeout_s
+    futures = []
+    try:
+        while not any(f.done() for f in futures):
+            if time.monotonic() > deadline:
+                raise LiveLoopError(
+                    f"timed out after {timeout_s:g} s waiting for an answer from {client.srv_name}"
+                )
+            futures.append(client.call_async(request))
+            resend = min(deadline, time.monotonic() + RESEND_S)
+            spin_until(
+                lambda until=resend: any(f.done() for f in futures) or time.monotonic() > until,
+                RESEND_S + 1.0,
+                f"an answer from {client.srv_name}",
+            )
+        return next(f for f in futures if f.done()).result()
+    finally:
+        for future in futures:
+            if not future.done():
+                client.remove_pending_request(future)
 
 
 @dataclass(frozen=True)
@@ -122,10 +177,7 @@ class LoopClient:
             self._executor.spin_once(timeout_sec=0.05)
 
     def _call(self, client, request, timeout_s: float):
-        self.spin_until(client.service_is_ready, timeout_s, f"service {client.srv_name}")
-        future = client.call_async(request)
-        self.spin_until(future.done, timeout_s, f"an answer from {client.srv_name}")
-        return future.result()
+        return call_until_answered(self.spin_until, client, request, timeout_s)
 
     def drain(self, seconds: float) -> None:
         """Keep spinning for ``seconds`` [s] (lets in-flight messages arrive)."""

@@ -259,7 +259,11 @@ class OptimizerNode:
         from sftb_optimizer.mcap_io import read_messages
 
         topic = f"{self.namespace.rstrip('/')}/controller_state"
-        recorded = {m.log_time_ns: m.message.error_pa for m in read_messages(path, [topic])}
+        # The first state per stamp, as the trial took it: a later one with the same stamp is
+        # the watchdog's safe answer once the twin holds after the trial's last sample.
+        recorded: dict[int, float] = {}
+        for m in read_messages(path, [topic]):
+            recorded.setdefault(m.log_time_ns, m.message.error_pa)
         missing = [int(s) for s in trial.stamps_ns if int(s) not in recorded]
         differ = [int(s) for s, e in zip(trial.stamps_ns, trial.e, strict=True)
                   if int(s) in recorded and recorded[int(s)] != e]  # fmt: skip
