@@ -23,6 +23,7 @@ setup(
             "sftb-optimizer = sftb_optimizer.node:main",
             "sftb-demo = sftb_optimizer.demo:main",
             "sftb-calibrate = sftb_optimizer.calibrate:main",
+            "sftb-disturbance = sftb_optimizer.disturbance_cli:main",
         ]
     },
 )

@@ -43,7 +43,7 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
 import numpy as np
@@ -58,6 +58,8 @@ from sftb_sim.chain import (
     PeriodicDisturbance,
     StepDisturbance,
     channel_noise_seed,
+    fill_signal_msg,
+    signals_from_msgs,
 )
 from sftb_sim.twin_core import last_sample_index, period_ns_from_s, period_s_from_ns
 
@@ -180,6 +182,62 @@ class DisturbanceTrial:
         ``settle_window_s``."""
         rate = self.rotation_rad_s
         return self.settle_window_s if rate is None else 2.0 * math.pi / rate
+
+    @classmethod
+    def from_msg(cls, msg: Any, description: ChainDescription) -> DisturbanceTrial:
+        """A trial from an ``sftb_msgs/DisturbanceProfile``-like object.
+
+        Parameters
+        ----------
+        msg
+            Anything with ``reference_pa`` [Pa], ``duration_s`` [s] (0: the description's
+            nominal trial, only ``noise_seed`` then taken from ``msg``), ``noise_seed``,
+            ``band_fraction`` and ``settle_window_s`` [s] (0: the defaults) and ``signals``
+            (``sftb_msgs/DisturbanceSignal``-like, see :func:`sftb_sim.chain.signal_from_msg`).
+        description
+            The rig's description (for the nominal trial).
+
+        Returns
+        -------
+        DisturbanceTrial
+
+        Raises
+        ------
+        ValueError
+            If a value breaks its rule (:class:`sftb_sim.chain.DescriptionError` for signals).
+        """
+        if msg.duration_s == 0.0:
+            return cls.nominal(description, noise_seed=int(msg.noise_seed))
+        defaults = {f.name: f.default for f in fields(cls)}
+        return cls(
+            reference_pa=msg.reference_pa,
+            duration_s=msg.duration_s,
+            signals=signals_from_msgs(msg.signals),
+            noise_seed=int(msg.noise_seed),
+            band_fraction=msg.band_fraction or defaults["band_fraction"],
+            settle_window_s=msg.settle_window_s or defaults["settle_window_s"],
+        )
+
+    def fill_msg(self, msg: Any, signal_type: type) -> Any:
+        """Write the trial into an ``sftb_msgs/DisturbanceProfile``-like object.
+
+        Parameters
+        ----------
+        msg
+            Target with the attributes listed in :meth:`from_msg`.
+        signal_type
+            Class of the signal elements (``sftb_msgs.msg.DisturbanceSignal``).
+
+        Returns
+        -------
+        Any
+            ``msg``, filled.
+        """
+        msg.reference_pa, msg.duration_s = self.reference_pa, self.duration_s
+        msg.noise_seed = self.noise_seed
+        msg.band_fraction, msg.settle_window_s = self.band_fraction, self.settle_window_s
+        msg.signals = [fill_signal_msg(n, s, signal_type()) for n, s in self.signals.items()]
+        return msg
 
     def to_json(self) -> dict[str, Any]:
         """JSON-ready description of the trial (signals with their kind)."""

@@ -11,6 +11,14 @@ through the real twin and controller processes:
    stamp: lockstep retransmissions are answered twice with the same values). The trial is
    the episode that starts at stamp 0 after the reset request; states that arrive earlier
    (the previous episode, in order from the same writer) are dropped.
+
+A chain twin (``sftb-twin -p model:=rftb``) has one controller per channel ``<c>``, started
+in the namespace ``<namespace>/<c>`` (node ``<namespace>/<c>/controller``);
+:meth:`LoopClient.run_disturbance_trial` runs a disturbance-rejection trial
+(:class:`sftb_optimizer.disturbance.DisturbanceTrial`) on all of them at once: each
+controller holds the constant reference (a :class:`ChirpProfile` of zero amplitude whose
+offset is the reference, evaluated per stamp like any profile), the twin's reset carries the
+disturbance signals, and every channel's ``controller_state`` is collected.
 """
 
 from __future__ import annotations
@@ -21,6 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from sftb_controller.chirp import ChirpProfile
+from sftb_optimizer.disturbance import DisturbanceTrial
 from sftb_sim.twin_core import last_sample_index, period_ns_from_s, time_from_stamp_ns
 
 #: Queue depth of the controller_state subscription [messages] (a 2-s trial at 1e-4 s).
@@ -108,8 +117,60 @@ class LiveTrial:
     """Samples answered with a fault (safe command)."""
 
 
+class _StateCollector:
+    """The ``controller_state`` samples of one controller during a trial."""
+
+    def __init__(self, node, topic: str) -> None:
+        from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+        from sftb_msgs.msg import ControllerState
+
+        self.states: dict[int, object] = {}
+        self.until_ns: int | None = None  # collecting stamps up to this one; None: idle
+        self.last_wall = 0.0
+        self.sub = node.create_subscription(
+            ControllerState,
+            topic,
+            self._on_state,
+            # Deep enough for a whole trial: a reader that falls behind must not drop samples.
+            QoSProfile(depth=STATE_QUEUE_DEPTH, reliability=ReliabilityPolicy.RELIABLE),
+        )
+
+    def start(self, until_ns: int) -> None:
+        """Collect the stamps ``0 .. until_ns`` [ns] of the next episode."""
+        self.states = {}
+        self.until_ns = until_ns
+        self.last_wall = time.monotonic()
+
+    def _on_state(self, msg) -> None:
+        if self.until_ns is None:
+            return
+        stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+        if stamp == 0 and any(self.states):
+            # The trial's sample 0: everything before it belongs to the previous episode (the
+            # controller's states arrive in order from one writer).
+            self.states = {}
+        if stamp <= self.until_ns:
+            self.states.setdefault(stamp, msg)
+            self.last_wall = time.monotonic()
+
+    def trial(self, n: int, period_ns: int) -> LiveTrial:
+        """The samples ``0 .. n`` as a :class:`LiveTrial` (all must have arrived)."""
+        msgs = [self.states[k * period_ns] for k in range(n + 1)]
+        stamps = np.arange(n + 1, dtype=np.int64) * period_ns
+        return LiveTrial(
+            stamps_ns=stamps,
+            t=time_from_stamp_ns(stamps),
+            r=np.array([m.reference_pa for m in msgs]),
+            y=np.array([m.measurement_pa for m in msgs]),
+            e=np.array([m.error_pa for m in msgs]),
+            u=np.array([m.command_v for m in msgs]),
+            faults=sum(1 for m in msgs if m.fault_code),
+        )
+
+
 class LoopClient:
-    """Clients for the twin and controller of one namespace, on an existing rclpy node.
+    """Clients for the twin and controller(s) of one namespace, on an existing rclpy node.
 
     Parameters
     ----------
@@ -119,48 +180,29 @@ class LoopClient:
     namespace
         Namespace of the loop's nodes (default ``/sftb``).
     twin, controller
-        Node names inside the namespace.
+        Node names inside the namespace (a chain twin's channel ``<c>``: the controller
+        ``<namespace>/<c>/<controller>``).
     """
 
     def __init__(
         self, node, namespace: str = "/sftb", twin: str = "twin", controller: str = "controller"
     ) -> None:
-        from rclpy.qos import QoSProfile, ReliabilityPolicy
-
-        from sftb_msgs.msg import ControllerState
         from sftb_msgs.srv import ResetTwin, SetProfile
         from sftb_sim.rosutil import make_executor
 
         self.node = node
         self._executor = make_executor(node.context)
         self._executor.add_node(node)
-        ns = namespace.rstrip("/")
+        self._ns = ns = namespace.rstrip("/")
+        self._controller_name = controller
         self.twin_node = f"{ns}/{twin}"
         self.controller_node = f"{ns}/{controller}"
         self._reset = node.create_client(ResetTwin, f"{self.twin_node}/reset")
         self._profile = node.create_client(SetProfile, f"{self.controller_node}/set_profile")
         self._param_clients: dict[tuple[str, type], object] = {}
-        self._states: dict[int, object] = {}
-        self._collect_until: int | None = None
-        self.state_sub = node.create_subscription(
-            ControllerState,
-            f"{ns}/controller_state",
-            self._on_state,
-            # Deep enough for a whole trial: a reader that falls behind must not drop samples.
-            QoSProfile(depth=STATE_QUEUE_DEPTH, reliability=ReliabilityPolicy.RELIABLE),
-        )
-
-    def _on_state(self, msg) -> None:
-        if self._collect_until is None:
-            return
-        stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
-        if stamp == 0 and any(self._states):
-            # The trial's sample 0: everything before it belongs to the previous episode (the
-            # controller's states arrive in order from one writer).
-            self._states = {}
-        if stamp <= self._collect_until:
-            self._states.setdefault(stamp, msg)
-            self._last_state_wall = time.monotonic()
+        self._collector = _StateCollector(node, f"{ns}/controller_state")
+        self.state_sub = self._collector.sub
+        self._channels: dict[str, tuple[object, _StateCollector]] = {}
 
     def spin_until(self, done, timeout_s: float, what: str) -> None:
         """Spin the node until ``done()`` holds.
@@ -226,6 +268,37 @@ class LoopClient:
         values = {"kp": float(kp), "ki": float(ki)}
         return self.set_parameters(self.controller_node, values, timeout_s)
 
+    def channel_controller(self, channel: str) -> str:
+        """Absolute name of the controller node of a chain twin's ``channel``."""
+        return f"{self._ns}/{channel}/{self._controller_name}"
+
+    def _channel(self, channel: str) -> tuple[object, _StateCollector]:
+        """The set_profile client and state collector of ``channel`` (created on first use)."""
+        from sftb_msgs.srv import SetProfile
+
+        if channel not in self._channels:
+            self._channels[channel] = (
+                self.node.create_client(
+                    SetProfile, f"{self.channel_controller(channel)}/set_profile"
+                ),
+                _StateCollector(self.node, f"{self._ns}/{channel}/controller_state"),
+            )
+        return self._channels[channel]
+
+    def wait_channels(self, channels: list[str], timeout_s: float = 30.0) -> None:
+        """Wait until the twin, every channel's controller and its state topic are matched."""
+        self.spin_until(self._reset.service_is_ready, timeout_s, f"service {self._reset.srv_name}")
+        for channel in channels:
+            client, collector = self._channel(channel)
+            self.spin_until(
+                client.service_is_ready, timeout_s, f"the controller of channel {channel}"
+            )
+            self.spin_until(
+                lambda c=collector: c.sub.get_publisher_count() > 0,
+                timeout_s,
+                f"{channel}/controller_state",
+            )
+
     def run_trial(
         self, profile: ChirpProfile, period_s: float, timeout_s: float = 120.0
     ) -> LiveTrial:
@@ -245,45 +318,106 @@ class LoopClient:
         LiveLoopError
             If a node is missing, a request is refused, or the samples do not all arrive.
         """
+        loops = {"": (self._profile, self._collector, profile)}
+        trials = self._run(loops, profile.duration_s, profile.noise_seed, [], period_s, timeout_s)
+        return trials[""]
+
+    def run_disturbance_trial(
+        self,
+        trial: DisturbanceTrial,
+        channels: list[str],
+        period_s: float,
+        timeout_s: float = 120.0,
+    ) -> dict[str, LiveTrial]:
+        """Run a disturbance-rejection trial on every channel of a chain twin in lockstep.
+
+        Parameters
+        ----------
+        trial
+            Reference, signals and noise seed (channel ``i`` gets
+            ``channel_noise_seed(trial.noise_seed, i)`` from the twin).
+        channels
+            The twin's channels, in its order.
+        period_s
+            The loop's period [s] (twin and controllers must use it too).
+        timeout_s
+            Wall-time limit for the whole trial [s].
+
+        Returns
+        -------
+        dict
+            Channel name -> its samples.
+
+        Raises
+        ------
+        LiveLoopError
+            If a node is missing, a request is refused, or the samples do not all arrive.
+        """
+        from sftb_msgs.msg import DisturbanceSignal
+        from sftb_sim.chain import fill_signal_msg
+
+        hold = ChirpProfile(
+            kind="linear",
+            f0_hz=1.0,
+            f1_hz=2.0,
+            duration_s=trial.duration_s,
+            amplitude_pa=0.0,
+            offset_pa=trial.reference_pa,
+            noise_seed=trial.noise_seed,
+        )  # r(t) = offset + 0 * sin(...): exactly the reference at every stamp
+        loops = {c: (*self._channel(c), hold) for c in channels}
+        signals = [fill_signal_msg(n, s, DisturbanceSignal()) for n, s in trial.signals.items()]
+        return self._run(loops, trial.duration_s, trial.noise_seed, signals, period_s, timeout_s)
+
+    def _run(
+        self,
+        loops: dict[str, tuple[object, _StateCollector, ChirpProfile]],
+        duration_s: float,
+        noise_seed: int,
+        disturbances: list,
+        period_s: float,
+        timeout_s: float,
+    ) -> dict[str, LiveTrial]:
+        """Set each controller's profile, reset the twin, collect every loop's states."""
         from sftb_msgs.msg import ChirpProfile as ProfileMsg
         from sftb_msgs.srv import ResetTwin, SetProfile
 
-        req = SetProfile.Request(profile=profile.fill_msg(ProfileMsg()))
-        answer = self._call(self._profile, req, timeout_s)
-        if not answer.success:
-            raise LiveLoopError(f"controller refused the profile: {answer.message}")
+        for name, (client, _, profile) in loops.items():
+            req = SetProfile.Request(profile=profile.fill_msg(ProfileMsg()))
+            answer = self._call(client, req, timeout_s)
+            if not answer.success:
+                where = f" of channel {name}" if name else ""
+                raise LiveLoopError(f"controller{where} refused the profile: {answer.message}")
         period_ns = period_ns_from_s(period_s)
-        n = last_sample_index(profile.duration_s, period_ns)
-        self._states = {}
-        self._collect_until = n * period_ns
+        n = last_sample_index(duration_s, period_ns)
+        collectors = {name: loop[1] for name, loop in loops.items()}
+        for collector in collectors.values():
+            collector.start(n * period_ns)
         try:
-            reset = ResetTwin.Request(reseed=True, noise_seed=profile.noise_seed, run_steps=n + 1)
+            reset = ResetTwin.Request(
+                reseed=True, noise_seed=noise_seed, run_steps=n + 1, disturbances=disturbances
+            )
             answer = self._call(self._reset, reset, timeout_s)
             if not answer.success:
                 raise LiveLoopError(f"twin refused the reset: {answer.message}")
-            self._last_state_wall = time.monotonic()
+            for collector in collectors.values():
+                collector.last_wall = time.monotonic()
 
             def complete() -> bool:
-                if time.monotonic() - self._last_state_wall > STALL_S:
-                    have = set(self._states)
-                    gap = next(k for k in range(n + 1) if k * period_ns not in have)
-                    raise LiveLoopError(
-                        f"the loop stalled: {len(self._states)} of {n + 1} controller states "
-                        f"arrived (first missing: sample {gap}), none for {STALL_S:g} s"
-                    )
-                return len(self._states) == n + 1
+                for name, collector in collectors.items():
+                    if time.monotonic() - collector.last_wall > STALL_S:
+                        have = set(collector.states)
+                        gap = next(k for k in range(n + 1) if k * period_ns not in have)
+                        where = f" (channel {name})" if name else ""
+                        raise LiveLoopError(
+                            f"the loop stalled{where}: {len(have)} of {n + 1} controller "
+                            f"states arrived (first missing: sample {gap}), none for "
+                            f"{STALL_S:g} s"
+                        )
+                return all(len(c.states) == n + 1 for c in collectors.values())
 
-            self.spin_until(complete, timeout_s, f"{n + 1} controller states")
+            self.spin_until(complete, timeout_s, f"{n + 1} controller states per loop")
         finally:
-            self._collect_until = None
-        msgs = [self._states[k * period_ns] for k in range(n + 1)]
-        stamps = np.arange(n + 1, dtype=np.int64) * period_ns
-        return LiveTrial(
-            stamps_ns=stamps,
-            t=time_from_stamp_ns(stamps),
-            r=np.array([m.reference_pa for m in msgs]),
-            y=np.array([m.measurement_pa for m in msgs]),
-            e=np.array([m.error_pa for m in msgs]),
-            u=np.array([m.command_v for m in msgs]),
-            faults=sum(1 for m in msgs if m.fault_code),
-        )
+            for collector in collectors.values():
+                collector.until_ns = None
+        return {name: c.trial(n, period_ns) for name, c in collectors.items()}

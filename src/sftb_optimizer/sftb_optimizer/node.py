@@ -15,6 +15,14 @@ Serves, in its namespace (default ``/sftb``):
     controller's actual period and delay and the live trial matches the predicted index.
     Otherwise the controller (and the twin) get their previous settings back and the result
     says why. A second goal while one runs is rejected.
+``~/run_disturbance_trial`` (sftb_msgs/RunDisturbanceTrial)
+    Against a chain twin (``sftb-twin -p model:=rftb``, one ``sftb-controller`` per channel in
+    the namespace ``<namespace>/<channel>``): sets the channels' gains (when asked), records
+    the namespace to one MCAP file, runs the disturbance-rejection trial
+    (:mod:`sftb_optimizer.disturbance`) on every channel at once in lockstep, scores each
+    channel (steady-state error, peak deviation, recovery time, ...) from its recorded
+    ``controller_state``, plots each channel's pressure against the reference with the
+    disturbances marked, and publishes ``disturbance_result``.
 
 The recommended mechanical design goes on ``recommended_parameters``, not on
 ``plant_parameters``: the controller validates gains against ``plant_parameters`` (the
@@ -37,7 +45,7 @@ from sftb_controller.chirp import ChirpError, ChirpProfile, thesis_chirp
 from sftb_optimizer.live import LiveLoopError, LiveTrial, LoopClient
 from sftb_optimizer.metrics import error_metrics
 from sftb_sim.plant import ParameterError, PlantParameters
-from sftb_sim.rosutil import apply_network_defaults
+from sftb_sim.rosutil import apply_network_defaults, message_to_dict
 
 #: Relative difference allowed between a live lockstep trial and the prediction [1]. The
 #: lockstep loop runs the offline arithmetic, so anything above rounding is a fault.
@@ -79,8 +87,8 @@ class OptimizerNode:
         from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
         from sftb_msgs.action import Optimize
-        from sftb_msgs.msg import PIGains, PlantParameters, TrialResult
-        from sftb_msgs.srv import RunTrial
+        from sftb_msgs.msg import DisturbanceTrialResult, PIGains, PlantParameters, TrialResult
+        from sftb_msgs.srv import RunDisturbanceTrial, RunTrial
 
         self.node = node = rclpy.node.Node(name, namespace=namespace)
         fixed = ParameterDescriptor(read_only=True)
@@ -121,11 +129,21 @@ class OptimizerNode:
         self.pub_gains = node.create_publisher(PIGains, "gains", latched)
         self.pub_design = node.create_publisher(PlantParameters, "recommended_parameters", latched)
         self.pub_trial = node.create_publisher(TrialResult, "trial_result", 10)
+        self.pub_disturbance = node.create_publisher(
+            DisturbanceTrialResult, "disturbance_result", 10
+        )
+        self._chain_msgs: dict[str, Any] = {}  # channel -> the twin's latest ChainParameters
         self.loop_node.create_subscription(
             PlantParameters, "plant_parameters", self._on_plant, latched
         )
         group = ReentrantCallbackGroup()
         node.create_service(RunTrial, "~/run_trial", self._on_run_trial, callback_group=group)
+        node.create_service(
+            RunDisturbanceTrial,
+            "~/run_disturbance_trial",
+            self._on_run_disturbance_trial,
+            callback_group=group,
+        )
         self._action = ActionServer(
             node,
             Optimize,
@@ -253,12 +271,15 @@ class OptimizerNode:
         self.pub_trial.publish(result)
         return result, trial
 
-    def _check_recording(self, result, trial: LiveTrial, path: Path) -> None:
-        """Fail ``result`` unless the closed recording holds every sample the indices used."""
+    def _check_recording(
+        self, result, trial: LiveTrial, path: Path, topic: str = "controller_state"
+    ) -> None:
+        """Fail ``result`` unless the closed recording holds every sample the indices used
+        (``topic``: the controller's state topic, relative to the namespace)."""
         from sftb_msgs.msg import TrialResult
         from sftb_optimizer.mcap_io import read_messages
 
-        topic = f"{self.namespace.rstrip('/')}/controller_state"
+        topic = f"{self.namespace.rstrip('/')}/{topic}"
         # The first state per stamp, as the trial took it: a later one with the same stamp is
         # the watchdog's safe answer once the twin holds after the trial's last sample.
         recorded: dict[int, float] = {}
@@ -271,7 +292,7 @@ class OptimizerNode:
             result.status = TrialResult.STATUS_FAILED
             result.message = (
                 f"the recording lacks {len(missing)} and differs in {len(differ)} of "
-                f"{trial.stamps_ns.size} controller states"
+                f"{trial.stamps_ns.size} controller states on {topic}"
             )
 
     def _plot_trial(self, trial_id: str, trial: LiveTrial, result) -> None:
@@ -309,6 +330,232 @@ class OptimizerNode:
             response.result, _ = self.run_trial(profile, gains, trial_id)
         except (ChirpError, ValueError) as exc:
             response.result = TrialResult(status=TrialResult.STATUS_FAILED, message=str(exc))
+        finally:
+            self.busy.release()
+        return response
+
+    # --- disturbance-rejection trials (chain twins) -------------------------------------------
+
+    def _chain_twin(self) -> tuple[list[str], Any]:
+        """The chain twin's channels and description (from its latched ``chain_parameters``)."""
+        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+
+        from sftb_msgs.msg import ChainParameters
+        from sftb_sim.chain import DescriptionError, description_from_text
+
+        twin = self.client.twin_node
+        channels = self.client.get_parameters(twin, ["channels"])["channels"]
+        if not channels:
+            raise LiveLoopError(
+                f"{twin} is not a chain twin (no channels; start it with -p model:=rftb)"
+            )
+        latched = QoSProfile(
+            depth=1,
+            reliability=ReliabilityPolicy.RELIABLE,
+            durability=DurabilityPolicy.TRANSIENT_LOCAL,
+        )
+        for channel in channels:
+            if channel not in self._chain_msgs:
+                self._chain_msgs[channel] = None
+                self.loop_node.create_subscription(
+                    ChainParameters,
+                    f"{channel}/chain_parameters",
+                    lambda msg, c=channel: self._chain_msgs.__setitem__(c, msg),
+                    latched,
+                )
+        self.client.spin_until(
+            lambda: all(self._chain_msgs[c] is not None for c in channels),
+            10.0,
+            "the twin's chain parameters",
+        )
+        first = self._chain_msgs[channels[0]]
+        try:
+            return list(channels), description_from_text(first.description, f"{first.model} (twin)")
+        except DescriptionError as exc:
+            raise LiveLoopError(f"the twin's description is unusable: {exc}") from None
+
+    def run_disturbance_trial(self, profile_msg, gains: list | None, trial_id: str):
+        """Run, record and score one disturbance-rejection trial on every channel.
+
+        Parameters
+        ----------
+        profile_msg
+            The trial (``sftb_msgs/DisturbanceProfile``; ``duration_s`` 0: the nominal trial).
+        gains
+            ``[(kp, ki), ...]`` per channel to set first, or None to keep the controllers'.
+        trial_id
+            Name of the trial (and of its MCAP and PNG files).
+
+        Returns
+        -------
+        sftb_msgs.msg.DisturbanceTrialResult
+
+        Raises
+        ------
+        LiveLoopError
+            If the twin is not a chain twin or does not answer.
+        ValueError
+            If the profile or the gains are invalid (nothing is run).
+        """
+        from sftb_msgs.msg import DisturbanceSignal, DisturbanceTrialResult
+        from sftb_optimizer.disturbance import DisturbanceTrial
+        from sftb_optimizer.mcap_io import TrialRecording
+        from sftb_optimizer.recorder import Recorder
+
+        channels, description = self._chain_twin()
+        trial = DisturbanceTrial.from_msg(profile_msg, description)
+        if gains is not None and len(gains) != len(channels):
+            raise ValueError(
+                f"gains: one pair per channel ({', '.join(channels)}), got {len(gains)}"
+            )
+        result = DisturbanceTrialResult(trial_id=trial_id, model=description.name)
+        trial.fill_msg(result.profile, DisturbanceSignal)
+        result.period_s, result.delay_samples = self.period_s, self.delay
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        path = self.out_dir / f"{trial_id}.mcap"
+        result.mcap_path = str(path)
+        meta = {
+            "trial_id": trial_id,
+            "kind": "disturbance",
+            "model": description.name,
+            "channels": channels,
+            "source": self.source,
+            "period_s": self.period_s,
+            "delay": self.delay,
+            "trial": trial.to_json(),
+        }
+        live = None
+        with TrialRecording(path, {k: json.dumps(v) for k, v in meta.items()}) as rec:
+            recorder = Recorder(self.loop_node, rec, namespace=self.namespace)
+            try:
+                for channel, pair in zip(channels, gains or [], strict=False):
+                    ok, reason = self.client.set_parameters(
+                        self.client.channel_controller(channel),
+                        {"kp": float(pair[0]), "ki": float(pair[1])},
+                    )
+                    if not ok:
+                        raise LiveLoopError(f"controller of {channel} rejected the gains: {reason}")
+                self.client.wait_channels(channels)
+                used = {
+                    c: self.client.get_parameters(self.client.channel_controller(c), ["kp", "ki"])
+                    for c in channels
+                }
+                self.client.spin_until(recorder.matched, 10.0, "the recorder's subscriptions")
+                live = self.client.run_disturbance_trial(trial, channels, self.period_s)
+                self.client.drain(0.2)  # the last messages of the trial reach the recorder
+                result.status = DisturbanceTrialResult.STATUS_OK
+            except LiveLoopError as exc:
+                result.status = DisturbanceTrialResult.STATUS_ABORTED
+                result.message = str(exc)
+                self.node.get_logger().error(f"trial {trial_id} aborted: {exc}")
+            finally:
+                recorder.close()
+            if live is not None:
+                result.channels = [
+                    self._channel_result(c, live[c], trial, used[c]) for c in channels
+                ]
+            rec.add_metadata(
+                rec.metadata_name,
+                {
+                    "status": result.status,
+                    "message": result.message,
+                    "channels": json.dumps([message_to_dict(m) for m in result.channels]),
+                },
+            )
+        if live is not None:
+            for channel in channels:
+                self._check_recording(result, live[channel], path, f"{channel}/controller_state")
+            result.plot_path = str(self._plot_disturbance(trial_id, trial, live, result))
+        result.header.stamp = self.node.get_clock().now().to_msg()
+        self.pub_disturbance.publish(result)
+        return result
+
+    @staticmethod
+    def _channel_result(channel: str, samples: LiveTrial, trial, gains: dict):
+        """One channel's figures (:func:`sftb_optimizer.disturbance.disturbance_metrics`)."""
+        from sftb_msgs.msg import ChannelDisturbanceResult
+        from sftb_optimizer.disturbance import disturbance_metrics
+
+        figures = disturbance_metrics(
+            samples.t,
+            samples.e,
+            trial.reference_pa,
+            trial.event_time_s,
+            trial.window_s,
+            trial.band_fraction,
+            trial.rotation_rad_s,
+        )
+        errors = error_metrics(samples.t, samples.e)
+        msg = ChannelDisturbanceResult(
+            channel=channel,
+            kp=float(gains["kp"]),
+            ki=float(gains["ki"]),
+            iae=errors.iae,
+            ise=errors.ise,
+            samples=samples.t.size,
+            faults=samples.faults,
+        )
+        for name, value in dataclasses.asdict(figures).items():
+            setattr(msg, name, math.nan if value is None else float(value))
+        return msg
+
+    def _plot_disturbance(self, trial_id: str, trial, live: dict[str, LiveTrial], result) -> Path:
+        """Each channel's pressure against the reference, the disturbances marked."""
+        from sftb_optimizer import plots
+        from sftb_sim.chain import StepDisturbance
+
+        events = {
+            f"{name}: step of {s.height:g} at {s.time_s:g} s": s.time_s
+            for name, s in trial.signals.items()
+            if isinstance(s, StepDisturbance)
+        }
+        turning = [
+            f"{name}: {s.amplitude:g} at {s.rpm:g} rpm"
+            for name, s in trial.signals.items()
+            if not isinstance(s, StepDisturbance)
+        ]
+        panels = {
+            m.channel: (
+                live[m.channel].r,
+                live[m.channel].y,
+                f"kp={m.kp:g}, ki={m.ki:g}: steady-state error {m.steady_state_error_pa:.4g} Pa, "
+                f"peak deviation {m.peak_deviation_pa:.4g} Pa, recovery {m.recovery_time_s:.4g} s",
+            )
+            for m in result.channels
+        }
+        first = next(iter(live.values()))
+        return plots.disturbance_figure(
+            self.out_dir / f"{trial_id}.png",
+            first.t,
+            panels,
+            result.channels[0].band_pa,
+            events,
+            trial.window_s,
+            f"Disturbance rejection {trial_id} ({result.model}, {self.source})",
+            {
+                "loop": f"deployed lockstep, Ts = {self.period_s:g} s, delay {self.delay}",
+                "periodic": ", ".join(turning) or "none",
+            },
+        )
+
+    def _on_run_disturbance_trial(self, request, response):
+        from sftb_msgs.msg import DisturbanceTrialResult
+
+        if not self.busy.acquire(blocking=False):
+            response.result = DisturbanceTrialResult(
+                status=DisturbanceTrialResult.STATUS_FAILED,
+                message="optimizer busy with another run",
+            )
+            return response
+        try:
+            gains = [(g.kp, g.ki) for g in request.gains] if request.use_gains else None
+            trial_id = request.trial_id or self._next_id("disturbance")
+            response.result = self.run_disturbance_trial(request.profile, gains, trial_id)
+        except (LiveLoopError, ValueError) as exc:
+            response.result = DisturbanceTrialResult(
+                status=DisturbanceTrialResult.STATUS_FAILED, message=str(exc)
+            )
+            self.node.get_logger().error(f"disturbance trial refused: {exc}")
         finally:
             self.busy.release()
         return response

@@ -10,7 +10,9 @@ ragged or non-finite series raises :class:`PlotError` with the name of the offen
 - :func:`comparison_figure`: several trials (nominal / controller-only / integrated)
   overlaid panel by panel;
 - :func:`sensitivity_figure`: ``|S_p(jw)|`` per parameter, log-log, with the ceilings;
-- :func:`convergence_figure`: objective and constraint violation per evaluation.
+- :func:`convergence_figure`: objective and constraint violation per evaluation;
+- :func:`disturbance_figure`: a disturbance-rejection trial, each channel's pressure against
+  its reference with the recovery band, the disturbance events and the steady window.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ __all__ = [
     "comparison_figure",
     "convergence_figure",
     "cumulative_iae",
+    "disturbance_figure",
     "sensitivity_figure",
     "trial_figure",
 ]
@@ -387,5 +390,86 @@ def convergence_figure(
     bottom.set_ylabel("constraint violation [1]\n(0 = feasible)")
     bottom.set_xlabel("evaluation [count]")
     bottom.grid(True, alpha=0.3)
+    fig.suptitle(_subtitle(title, labels))
+    return _save(fig, path)
+
+
+def disturbance_figure(
+    path: str | os.PathLike[str],
+    t_s,
+    channels: Mapping[str, tuple],
+    band_pa: float,
+    events: Mapping[str, float],
+    window_s: float,
+    title: str,
+    labels: Mapping[str, str] | None = None,
+) -> Path:
+    """A disturbance-rejection trial: one panel per channel, pressure against reference.
+
+    One row per channel. Left: the reference and the sensed pressure [Pa] over the trial with
+    the recovery band ``r +- band_pa``; right: the error ``r - y`` [Pa] from the first event
+    on, against the band. Both mark each event (e.g. the sample entering the nip) with a
+    vertical line and shade the steady window (the trial's last ``window_s`` seconds).
+
+    Parameters
+    ----------
+    path
+        PNG file to write (its folder must exist).
+    t_s
+        Sample times [s], shared by the channels.
+    channels
+        Channel name -> ``(r_pa, y_pa, note)``: reference and sensed pressure [Pa], and a
+        line of text for the panel (e.g. the channel's metrics).
+    band_pa
+        Half-width of the recovery band [Pa].
+    events
+        Label -> time [s] of each event to mark.
+    window_s
+        Length of the steady window [s].
+    title
+        First title line.
+    labels
+        Second title line as ``key: value`` pairs (e.g. the loop and the disturbances).
+
+    Returns
+    -------
+    pathlib.Path
+        ``path``.
+
+    Raises
+    ------
+    PlotError
+        If there is no channel, or a series is empty, non-finite or of another length than
+        ``t_s``.
+    """
+    t = _time("t_s", t_s)
+    if not channels:
+        raise PlotError("channels: no channel to plot")
+    start = min(events.values(), default=0.0)
+    after = t >= start
+    fig = Figure(figsize=(12, 3.2 * len(channels) + 1.0), layout="constrained")
+    axes = np.atleast_2d(fig.subplots(len(channels), 2, sharex="col", width_ratios=(3, 2)))
+    for (ax, zoom), (name, (r_pa, y_pa, note)) in zip(axes, channels.items(), strict=True):
+        r = _series(f"{name}: r_pa", r_pa, t.size)
+        y = _series(f"{name}: y_pa", y_pa, t.size)
+        ax.fill_between(t, r - band_pa, r + band_pa, color="0.85", label=f"band +-{band_pa:g} Pa")
+        ax.plot(t, r, color="black", lw=1.0, ls="--", label="reference r")
+        ax.plot(t, y, color="tab:blue", lw=0.8, label="response y (load cell)")
+        zoom.axhspan(-band_pa, band_pa, color="0.92")
+        zoom.plot(t[after], (r - y)[after], color="tab:blue", lw=0.8)
+        for target in (ax, zoom):
+            for i, (label, time_s) in enumerate(events.items()):
+                target.axvline(time_s, color=f"C{3 + i}", lw=1.2, label=label)
+            target.axvspan(
+                t[-1] - window_s, t[-1], color="tab:green", alpha=0.08, label="steady window"
+            )
+            target.grid(True, alpha=0.3)
+        ax.set_ylabel(f"{name}: pressure [Pa]")
+        zoom.set_ylabel(f"{name}: error r - y [Pa]")
+        ax.set_title(note, fontsize="small", loc="left")
+        zoom.set_title(f"from t = {start:g} s", fontsize="small", loc="left")
+        ax.legend(loc="lower right", fontsize="small")
+    for ax in axes[-1]:
+        ax.set_xlabel("time [s]")
     fig.suptitle(_subtitle(title, labels))
     return _save(fig, path)
