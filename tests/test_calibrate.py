@@ -42,8 +42,10 @@ def record(path: Path, params: PlantParameters, seed: int, **options) -> None:
 
     ``options``: ``stamps`` (sample indices in the order received, default all; receive time
     = position * period), ``earlier`` (an episode of another trial written first: its seed
-    and its number of samples), ``topics`` (which of load_cell, command, controller_state to
-    write). The metadata give the period and the delay.
+    and its sample indices in the order received), ``topics`` (which of load_cell, command,
+    controller_state to write), ``lag`` (per topic, how many periods later the recorder takes
+    it, as a recorder that takes each topic in bursts). The metadata give the period and the
+    delay.
     """
     from rclpy.serialization import serialize_message
     from sensor_msgs.msg import FluidPressure
@@ -57,13 +59,14 @@ def record(path: Path, params: PlantParameters, seed: int, **options) -> None:
         return sim
 
     trial = simulate(seed)
-    earlier_seed, earlier_samples = options.get("earlier", (seed, 0))
-    episodes = [(simulate(earlier_seed), range(earlier_samples))] if earlier_samples else []
+    earlier_seed, earlier_stamps = options.get("earlier", (seed, ()))
+    episodes = [(simulate(earlier_seed), earlier_stamps)] if earlier_stamps else []
     episodes.append((trial, options.get("stamps", range(trial.t_s.size))))
     sample, command, state = FluidPressure(), ActuatorCommand(), ControllerState()
     sample.variance = params.noise_variance
     state.kp, state.ki, state.period_s = KP, KI, 1e-4
     topics = options.get("topics", tuple(TYPES))
+    lag = options.get("lag", {})
     position = 0
     with TrialRecording(path, {"period_s": "0.0001", "delay": "1"}) as rec:
         for sim, stamps in episodes:
@@ -80,7 +83,9 @@ def record(path: Path, params: PlantParameters, seed: int, **options) -> None:
                 messages = {"load_cell": sample, "command": command, "controller_state": state}
                 for topic in topics:  # received in this order, 1 us apart
                     cdr = serialize_message(messages[topic])
-                    receive_ns = position * 100_000 + 1000 * list(messages).index(topic)
+                    receive_ns = (position + lag.get(topic, 0)) * 100_000 + 1000 * list(
+                        messages
+                    ).index(topic)
                     rec.write(f"/sftb/{topic}", TYPES[topic], cdr, stamp, receive_ns)
                 position += 1
 
@@ -173,8 +178,28 @@ def test_episode_retransmissions_and_missing_command_topic(tmp_path):
     path = tmp_path / "episodes.mcap"
     # An earlier episode of another trial (300 samples), then this trial with one sample
     # retransmitted; the commands only in the controller states.
-    record(path, TRUE, 1, earlier=(9, 300), stamps=[*range(200), 199, *range(200, 5001)],
+    record(path, TRUE, 1, earlier=(9, range(300)), stamps=[*range(200), 199, *range(200, 5001)],
            topics=("load_cell", "controller_state"))  # fmt: skip
+    trial = read_trial(path)
+    assert trial.samples == 5001
+    residual = trial.load_cell_pa - predict_load_cell(TRUE, trial)
+    np.testing.assert_allclose(residual, math.sqrt(3.0) * unit_noise(1, 5001), atol=1e-9)
+
+
+@pytest.mark.parametrize(
+    ("earlier", "lag"),
+    [
+        (range(300), {"load_cell": 50}),  # the new episode's first commands come first
+        (range(300), {"command": 50, "controller_state": 50}),  # the old ones come last
+        ([0, 0, 0], {"load_cell": 5}),  # an earlier twin stuck at sample 0 (other noise)
+    ],
+)
+def test_each_topic_is_cut_at_its_own_reset(tmp_path, earlier, lag):
+    # A live recorder takes each topic in bursts: receive times of different topics do not
+    # order the episodes (the optimizer's recordings have the trial's controller states
+    # tens of milliseconds before its first load-cell samples).
+    path = tmp_path / "bursts.mcap"
+    record(path, TRUE, 1, earlier=(9, earlier), lag=lag)
     trial = read_trial(path)
     assert trial.samples == 5001
     residual = trial.load_cell_pa - predict_load_cell(TRUE, trial)

@@ -9,8 +9,11 @@ Data. Each MCAP file (as :mod:`sftb_optimizer.mcap_io` writes them) holds one tr
 lockstep loop: ``load_cell`` (``sensor_msgs/FluidPressure``, the sensed pressure [Pa] of the
 sample stamped in its header), ``command`` (``sftb_msgs/ActuatorCommand``, the command [V]
 answering the sample of its stamp) and ``controller_state`` (the reference [Pa]), under the
-namespace ``/sftb``. A recording may hold earlier episodes: the trial is the last one, from
-the last load-cell sample whose stamp went back (a twin reset; receive order). Repeated
+namespace ``/sftb``. A recording may hold earlier episodes: the trial is the last one. Each
+topic is cut on its own (receive times of different topics are not comparable: a recorder
+takes each topic in bursts): in receive order, its episode starts at the last message whose
+stamp went back (a twin reset), at the last of the repeats of that first stamp (an earlier
+episode that never passed sample 0, or retransmissions of the new sample 0). Repeated
 samples (lockstep retransmissions) count once. The samples must be evenly spaced (within
 10 % of the period); the period is the recording's ``sftb_trial`` metadata ``period_s`` (else
 the median spacing) and the command delay its ``delay`` (else ``--delay``, default 1).
@@ -148,20 +151,16 @@ def _stamp_ns(message: Any) -> int:
     return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
 
 
-def _episode_start_ns(samples: list) -> int:
-    """Receive time [ns] of the last sample whose stamp went back (a reset), else of the first."""
-    ordered = sorted(samples, key=lambda r: r.publish_time_ns)  # stable: file order on ties
+def _last_episode(records: list) -> dict[int, Any]:
+    """The messages of one topic's last episode by stamp (the first of a repeated stamp)."""
+    ordered = sorted(records, key=lambda r: r.publish_time_ns)  # stable: file order on ties
     stamps = [_stamp_ns(r.message) for r in ordered]
     first = max((i for i in range(1, len(stamps)) if stamps[i] < stamps[i - 1]), default=0)
-    return ordered[first].publish_time_ns
-
-
-def _by_stamp(records: list, since_ns: int) -> dict[int, Any]:
-    """Messages received at or after ``since_ns`` by stamp (the first of a repeated stamp)."""
+    while first + 1 < len(stamps) and stamps[first + 1] == stamps[first]:
+        first += 1
     out: dict[int, Any] = {}
-    for r in sorted(records, key=lambda r: r.publish_time_ns):
-        if r.publish_time_ns >= since_ns:
-            out.setdefault(_stamp_ns(r.message), r.message)
+    for r, stamp in zip(ordered[first:], stamps[first:], strict=True):
+        out.setdefault(stamp, r.message)
     return out
 
 
@@ -202,11 +201,10 @@ def read_trial(
         grouped[next(n for n, t in topics.items() if t == m.topic)].append(m)
     if not grouped["load_cell"]:
         raise CalibrationError(f"{path}: no {topics['load_cell']} messages")
-    start = _episode_start_ns(grouped["load_cell"])
-    samples = _by_stamp(grouped["load_cell"], start)
-    states = _by_stamp(grouped["controller_state"], start)
+    samples = _last_episode(grouped["load_cell"])
+    states = _last_episode(grouped["controller_state"])
     # The commands; a recording without the command topic has them in the controller states.
-    commands = _by_stamp(grouped["command"], start) or states
+    commands = _last_episode(grouped["command"]) or states
     if not commands:
         raise CalibrationError(
             f"{path}: no {topics['command']} (nor {topics['controller_state']}) messages"
