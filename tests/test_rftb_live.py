@@ -76,10 +76,10 @@ def test_disturbance_figure_needs_a_channel(tmp_path):
         disturbance_figure(tmp_path / "x.png", [0.0, 1.0], {}, 1.0, {}, 0.5, "empty")
 
 
-def start_twin(procs, *args: str):
+def start_twin(procs, run_steps: int = 1):
     return procs.start(
         "sftb-twin", "--ros-args", "-p", "model:=rftb", "-p", f"period:={PERIOD_S}",
-        "-p", f"seed:={SEED}", "-p", "run_steps:=1", *args,
+        "-p", f"seed:={SEED}", "-p", f"run_steps:={run_steps}",
     )  # fmt: skip
 
 
@@ -105,7 +105,7 @@ def test_disturbance_trial_through_ros_reproduces_the_offline_figures(procs, ros
     from sftb_msgs.msg import DisturbanceSignal
     from sftb_msgs.srv import RunDisturbanceTrial
 
-    start_twin(procs)
+    start_twin(procs, run_steps=0)  # running freely before the trial, as a user starts it
     start_controllers(procs)
     procs.start(
         "sftb-optimizer", "--ros-args", "-p", f"out_dir:={tmp_path}", "-p", f"period:={PERIOD_S}"
@@ -140,7 +140,8 @@ def test_disturbance_trial_through_ros_reproduces_the_offline_figures(procs, ros
 
     for channel in CHANNELS:
         states = read_messages(result.mcap_path, [f"/sftb/{channel}/controller_state"])
-        assert len({m.log_time_ns for m in states}) == 1001, channel
+        stamps = {m.log_time_ns for m in states}  # with the free-running episode before
+        assert {k * 1_000_000 for k in range(1001)} <= stamps, channel
     meta = read_metadata(result.mcap_path)["sftb_trial"]
     assert json.loads(meta["trial"])["signals"]["roller_runout"]["rpm"] == 80.0
     assert result.plot_path.endswith("rftb1.png")

@@ -280,10 +280,14 @@ class OptimizerNode:
         from sftb_optimizer.mcap_io import read_messages
 
         topic = f"{self.namespace.rstrip('/')}/{topic}"
-        # The first state per stamp, as the trial took it: a later one with the same stamp is
-        # the watchdog's safe answer once the twin holds after the trial's last sample.
+        # The trial's episode: the states received from its last sample 0 on (a free-running
+        # loop before the trial's reset recorded earlier episodes with the same stamps). In
+        # it, the first state per stamp, as the trial took it: a later one with the same
+        # stamp is the watchdog's safe answer once the twin holds after the last sample.
+        received = sorted(read_messages(path, [topic]), key=lambda m: m.publish_time_ns)
+        starts = [i for i, m in enumerate(received) if m.log_time_ns == 0]
         recorded: dict[int, float] = {}
-        for m in read_messages(path, [topic]):
+        for m in received[starts[-1] if starts else 0 :]:
             recorded.setdefault(m.log_time_ns, m.message.error_pa)
         missing = [int(s) for s in trial.stamps_ns if int(s) not in recorded]
         differ = [int(s) for s, e in zip(trial.stamps_ns, trial.e, strict=True)
