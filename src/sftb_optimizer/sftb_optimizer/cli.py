@@ -20,7 +20,7 @@ import time
 from pathlib import Path
 from typing import Any, NoReturn, TextIO
 
-from sftb_controller.chirp import THESIS_AMPLITUDE_PA, ChirpError, thesis_chirp
+from sftb_controller.chirp import THESIS_AMPLITUDE_PA, ChirpError, ChirpProfile, thesis_chirp
 from sftb_controller.validation import finite_float
 from sftb_sim.plant import PARAMETER_NAMES, ParameterError, PlantParameters, load_params_file
 
@@ -55,6 +55,35 @@ def _assignment(text: str) -> tuple[str, float]:
     return name, number
 
 
+def _add_start_options(parser: argparse.ArgumentParser, set_prefix: str, params_help: str) -> None:
+    """Add the start-design and loop options that ``evaluate`` and ``optimize`` share.
+
+    Parameters
+    ----------
+    parser : argparse.ArgumentParser
+        The subcommand's parser.
+    set_prefix : str
+        Put before the help text of ``--set``.
+    params_help : str
+        Help text of ``--params``.
+    """
+    parser.add_argument(
+        "--set", action="append", default=[], type=_assignment, metavar="NAME=VALUE",
+        help=f"{set_prefix}override a parameter or gain (repeatable): {', '.join(SETTABLE)}",
+    )  # fmt: skip
+    parser.add_argument("--params", metavar="FILE", help=params_help)
+    parser.add_argument("--loop", choices=("deployed", "continuous"), default="deployed")
+    parser.add_argument(
+        "--period", type=float, default=1e-4, metavar="S", help="controller period [s]"
+    )
+    parser.add_argument("--delay", type=int, default=1, metavar="N", help="command delay [samples]")
+    parser.add_argument(
+        "--amplitude", type=float, default=THESIS_AMPLITUDE_PA, metavar="PA",
+        help="chirp amplitude [Pa]",
+    )  # fmt: skip
+    parser.add_argument("--seed", type=int, default=0, metavar="N", help="noise seed")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """Command-line interface of ``sftb-codesign``."""
     parser = _Parser(
@@ -72,27 +101,15 @@ def build_parser() -> argparse.ArgumentParser:
         "deployed loop (Ts = 1e-4 s, one sample of delay). The thesis's own figures come "
         "from --loop continuous.",
     )
-    ev.add_argument(
-        "--set", action="append", default=[], type=_assignment, metavar="NAME=VALUE",
-        help=f"override a parameter or gain (repeatable): {', '.join(SETTABLE)}",
-    )  # fmt: skip
-    ev.add_argument("--params", metavar="FILE", help="ROS-style YAML params file (plant, kp, ki)")
-    ev.add_argument("--loop", choices=("deployed", "continuous"), default="deployed")
-    ev.add_argument("--period", type=float, default=1e-4, metavar="S", help="controller period [s]")
-    ev.add_argument("--delay", type=int, default=1, metavar="N", help="command delay [samples]")
-    ev.add_argument(
-        "--amplitude", type=float, default=THESIS_AMPLITUDE_PA, metavar="PA",
-        help="chirp amplitude [Pa]",
-    )  # fmt: skip
-    ev.add_argument("--seed", type=int, default=0, metavar="N", help="noise seed")
+    _add_start_options(ev, set_prefix="", params_help="ROS-style YAML params file (plant, kp, ki)")
     ev.add_argument("--json", action="store_true", help="print one JSON object")
     _add_optimize_parser(sub)
     return parser
 
 
 def _add_optimize_parser(sub: argparse._SubParsersAction) -> None:
-    """The ``optimize`` subcommand: the start-design and loop options of ``evaluate``, plus
-    the co-design's own."""
+    """The ``optimize`` subcommand: the start-design and loop options of ``evaluate``
+    (:func:`_add_start_options`), plus the co-design's own."""
     from sftb_optimizer.codesign import CEILING_SCHEMES, MODES, OBJECTIVES
 
     op = sub.add_parser(
@@ -105,19 +122,9 @@ def _add_optimize_parser(sub: argparse._SubParsersAction) -> None:
         "(least-violating design), failed or interrupted (best design so far); 2: bad input.",
     )
     op.add_argument("--mode", choices=MODES, default="integrated")
-    op.add_argument(
-        "--set", action="append", default=[], type=_assignment, metavar="NAME=VALUE",
-        help=f"start design: override a parameter or gain (repeatable): {', '.join(SETTABLE)}",
-    )  # fmt: skip
-    op.add_argument("--params", metavar="FILE", help="start design: ROS-style YAML params file")
-    op.add_argument("--loop", choices=("deployed", "continuous"), default="deployed")
-    op.add_argument("--period", type=float, default=1e-4, metavar="S", help="controller period [s]")
-    op.add_argument("--delay", type=int, default=1, metavar="N", help="command delay [samples]")
-    op.add_argument(
-        "--amplitude", type=float, default=THESIS_AMPLITUDE_PA, metavar="PA",
-        help="chirp amplitude [Pa]",
-    )  # fmt: skip
-    op.add_argument("--seed", type=int, default=0, metavar="N", help="noise seed")
+    _add_start_options(
+        op, set_prefix="start design: ", params_help="start design: ROS-style YAML params file"
+    )
     op.add_argument("--objective", choices=OBJECTIVES, default="iae", help="index to minimise")
     op.add_argument(
         "--ceilings", choices=CEILING_SCHEMES, default="relative",
@@ -143,7 +150,38 @@ def _add_optimize_parser(sub: argparse._SubParsersAction) -> None:
     op.add_argument("--json", metavar="PATH", help="write the full result as JSON ('-': stdout)")
 
 
-def _design(args: argparse.Namespace) -> tuple[PlantParameters, float, float]:
+@dataclasses.dataclass(frozen=True)
+class _Start:
+    """The start-design and loop options of a command line, read and checked."""
+
+    params: PlantParameters
+    kp: float
+    ki: float
+    profile: ChirpProfile
+    loop: str
+    period_s: float
+    delay: int
+
+
+def _read_start_options(args: argparse.Namespace) -> _Start:
+    """Read the options of :func:`_add_start_options`.
+
+    Parameters
+    ----------
+    args : argparse.Namespace
+        The parsed command line of ``evaluate`` or ``optimize``.
+
+    Returns
+    -------
+    _Start
+        Table 1 plant and the thesis's nominal gains, updated by ``--params`` then
+        ``--set``; the thesis chirp with ``--seed`` and ``--amplitude``; the loop.
+
+    Raises
+    ------
+    UsageError, ParameterError, ChirpError
+        On an unreadable params file or invalid values.
+    """
     params = PlantParameters()
     gains = dict(NOMINAL_GAINS)
     if args.params:
@@ -154,7 +192,9 @@ def _design(args: argparse.Namespace) -> tuple[PlantParameters, float, float]:
         gains.update({k: finite_float(k, v, ParameterError) for k, v in extra.items()})
     overrides = dict(args.set)
     gains.update({k: overrides.pop(k) for k in GAIN_NAMES if k in overrides})
-    return params.replace(**overrides), gains["kp"], gains["ki"]
+    params = params.replace(**overrides)
+    profile = dataclasses.replace(thesis_chirp(args.seed), amplitude_pa=args.amplitude)
+    return _Start(params, gains["kp"], gains["ki"], profile, args.loop, args.period, args.delay)
 
 
 def _fmt(value: Any) -> str:
@@ -211,17 +251,19 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         args = build_parser().parse_args(argv)
-        params, kp, ki = _design(args)
-        profile = dataclasses.replace(thesis_chirp(args.seed), amplitude_pa=args.amplitude)
+        start = _read_start_options(args)
         if args.command == "optimize":
-            config = _optimize_config(args)
+            config = _optimize_config(args, start)
         else:
-            result = evaluate_design(params, kp, ki, profile, args.loop, args.period, args.delay)
+            result = evaluate_design(
+                start.params, start.kp, start.ki, start.profile,
+                start.loop, start.period_s, start.delay,
+            )  # fmt: skip
     except (UsageError, ParameterError, ChirpError, ValueError) as exc:
         print(f"sftb-codesign: error: {exc}", file=sys.stderr)
         return 2
     if args.command == "optimize":
-        return _optimize(args, (params, kp, ki), profile, config)
+        return _optimize(args, start, config)
     print(json.dumps(_json_safe(result)) if args.json else _table(result))
     return 0
 
@@ -230,7 +272,7 @@ def main(argv: list[str] | None = None) -> int:
 # optimize
 
 
-def _optimize_config(args: argparse.Namespace) -> Any:
+def _optimize_config(args: argparse.Namespace, start: _Start) -> Any:
     """The :class:`~sftb_optimizer.codesign.CodesignConfig` of the command line."""
     from sftb_optimizer.codesign import CodesignConfig
 
@@ -241,9 +283,9 @@ def _optimize_config(args: argparse.Namespace) -> Any:
         objective=args.objective,
         ceilings=args.ceilings,
         band=args.band,
-        loop=args.loop,
-        period_s=args.period,
-        delay=args.delay,
+        loop=start.loop,
+        period_s=start.period_s,
+        delay=start.delay,
         min_gm_db=args.min_gm,
         min_pm_deg=args.min_pm,
         starts=args.starts,
@@ -314,12 +356,7 @@ class ProgressBar:
 _UNITS = {"iae": " Pa*s", "ise": " Pa^2*s", "itae": " Pa*s^2", "itse": " Pa^2*s^2"}
 
 
-def _optimize(
-    args: argparse.Namespace,
-    design: tuple[PlantParameters, float, float],
-    profile: Any,
-    config: Any,
-) -> int:
+def _optimize(args: argparse.Namespace, start: _Start, config: Any) -> int:
     """Run the co-design with a progress bar and Ctrl-C as a request to stop."""
     from sftb_optimizer.codesign import optimize_design
 
@@ -327,8 +364,8 @@ def _optimize(
     previous = signal.signal(signal.SIGINT, lambda *_: interrupted.append(True))
     bar = ProgressBar(unit=_UNITS[config.objective])
     try:
-        result = optimize_design(*design, profile, config, progress=bar,
-                                 should_stop=lambda: bool(interrupted))  # fmt: skip
+        result = optimize_design(start.params, start.kp, start.ki, start.profile, config,
+                                 progress=bar, should_stop=lambda: bool(interrupted))  # fmt: skip
     except ValueError as exc:
         bar.close()
         print(f"sftb-codesign: error: {exc}", file=sys.stderr)
