@@ -223,8 +223,52 @@ def test_errors(tmp_path, recordings, capsys):
     record(lonely, TRUE, 1, stamps=range(50), topics=("load_cell",))
     with pytest.raises(CalibrationError, match=r"no /sftb/command \(nor /sftb/controller_state\)"):
         read_trial(lonely)
+    # The user's likely mistakes: the wrong namespace, a recording of something else, a file
+    # that is not MCAP, a name that is not a parameter.
+    with pytest.raises(
+        CalibrationError,
+        match=r"no /rig/load_cell messages \(it has /sftb/load_cell: choose the namespace with "
+        r"--namespace\)",
+    ):
+        read_trial(lonely, "/rig")
+    states = tmp_path / "states.mcap"
+    record(states, TRUE, 1, stamps=range(50), topics=("controller_state",))
+    with pytest.raises(
+        CalibrationError, match=r"it records /sftb/controller_state: not a loop trial"
+    ):
+        read_trial(states)
+    text = tmp_path / "trial.csv"
+    text.write_text("t,load_cell\n0,1\n")
+    assert main([str(text), "--fit", "b1"]) == 1
+    assert f"sftb-calibrate: {text}: not an MCAP file" in capsys.readouterr().err
     assert main([str(recordings[0]), "--fit", "b9"]) == 1
     assert "sftb-calibrate: --fit: b9: cannot be fitted" in capsys.readouterr().err
+    assert main([str(recordings[0]), "--fit", "b1", "--max-evaluations", "0"]) == 1
+    assert "max_evaluations: must be >= 1 (got 0)" in capsys.readouterr().err
+
+
+def test_report_says_what_the_data_do_not_determine_and_a_fit_that_stopped(
+    trials, recordings, tmp_path, capsys
+):
+    # The ring damper barely moves the load cell: its interval is no interval.
+    loose = calibrate(trials[:1], ["bt"], TRUE)
+    (bt,) = loose.fitted
+    assert not bt.determined and math.isfinite(bt.value) and bt.ci_high / bt.ci_low > 1e6
+    assert "NOT DETERMINED" in loose.report()
+    assert "warning: the data do not determine bt (95% interval" in loose.report()
+    assert loose.to_json()["fitted"][0]["determined"] is False
+    far = calibrate(
+        trials[:1], ["bt"]
+    )  # from the nominal start: exp(log bt + 1.96 sigma) overflows
+    assert far.fitted[0].ci_high == math.inf and "do not determine bt" in far.report()
+    # A fit cut short is reported as such and writes no parameter file.
+    out = tmp_path / "stopped.yaml"
+    status = main([str(recordings[0]), "--fit", ",".join(FIT), "--max-evaluations", "2",
+                   "--out", str(out)])  # fmt: skip
+    printed = capsys.readouterr()
+    assert status == 1 and not out.exists()
+    assert "NOT converged" in printed.out and "warning: the fit did not converge" in printed.out
+    assert f"the fit did not converge: {out} not written" in printed.err
 
 
 @pytest.mark.ros

@@ -33,7 +33,11 @@ the residual RMS [Pa] before and after, the noise estimate ``s^2 = RSS/(N - p)``
 with an approximate 95 % confidence interval ``exp(log p +- 1.96 sigma)``, ``sigma^2`` the
 diagonal of ``s^2 (J^T J)^{-1}`` (``J`` the Jacobian in log-parameters at the solution), and
 the parameter correlations; strongly correlated pairs (``|rho| > 0.99``) are pointed out (the
-data then constrain a combination of the two better than each alone).
+data then constrain a combination of the two better than each alone). The report warns, rather
+than print an interval as if it meant something, when the data do not determine a parameter
+(``sigma > 1``: the interval spans a factor of more than 50; a singular Jacobian: unbounded),
+when one sits on its bound, and when the fit stopped before converging (``--max-evaluations``);
+a fit that did not converge writes no parameter file and exits with status 1.
 
 Output. A ROS 2 parameter file the twin loads (``sftb-twin --ros-args --params-file FILE``):
 every plant field under node ``/**`` (``--node`` to choose), plus the twin settings of the
@@ -56,7 +60,13 @@ import numpy as np
 import scipy.optimize
 from numba import njit
 
-from sftb_optimizer.mcap_io import TRIAL_METADATA, McapFormatError, read_messages, read_metadata
+from sftb_optimizer.mcap_io import (
+    TRIAL_METADATA,
+    McapFormatError,
+    read_messages,
+    read_metadata,
+    summarize,
+)
 from sftb_sim.plant import (
     PARAMETER_NAMES,
     ParameterError,
@@ -81,6 +91,7 @@ __all__ = [
     "FITTABLE",
     "SINGULAR_RATIO",
     "TWIN_SETTINGS",
+    "UNDETERMINED_STD",
     "CalibrationError",
     "CalibrationResult",
     "FittedParameter",
@@ -110,6 +121,10 @@ SINGULAR_RATIO = 1e-6
 
 CORRELATION_FLAG = 0.99
 """Pairs of fitted parameters correlated beyond this are pointed out in the report."""
+
+UNDETERMINED_STD = 1.0
+"""A log-parameter standard deviation beyond this (a 95 % interval wider than a factor of
+``exp(2 * 1.96)``, about 50) means the data do not determine the parameter."""
 
 _JITTER = 0.1  # accepted deviation of a sample spacing from the period [fraction of a period]
 
@@ -164,6 +179,18 @@ def _last_episode(records: list) -> dict[int, Any]:
     return out
 
 
+def _topics_hint(path: str | Path, name: str) -> str:
+    """What the recording holds instead: its ``.../name`` topics, else all its topics."""
+    try:
+        recorded = [t.topic for t in summarize(path).topics if t.count]
+    except McapFormatError:
+        return ""
+    matching = sorted(t for t in recorded if t.rsplit("/", 1)[-1] == name)
+    if matching:
+        return f" (it has {', '.join(matching)}: choose the namespace with --namespace)"
+    return f" (it records {', '.join(sorted(recorded)) or 'no messages'}: not a loop trial)"
+
+
 def read_trial(
     path: str | Path,
     namespace: str = "/sftb",
@@ -200,7 +227,9 @@ def read_trial(
     for m in messages:
         grouped[next(n for n, t in topics.items() if t == m.topic)].append(m)
     if not grouped["load_cell"]:
-        raise CalibrationError(f"{path}: no {topics['load_cell']} messages")
+        raise CalibrationError(
+            f"{path}: no {topics['load_cell']} messages{_topics_hint(path, 'load_cell')}"
+        )
     samples = _last_episode(grouped["load_cell"])
     states = _last_episode(grouped["controller_state"])
     # The commands; a recording without the command topic has them in the controller states.
@@ -310,6 +339,11 @@ class FittedParameter:
     at_bound: bool
     """The estimate sits on the bound ``start * BOUND_FACTOR**(+-1)``: not trustworthy."""
 
+    @property
+    def determined(self) -> bool:
+        """Whether the data determine the parameter (``relative_std <= UNDETERMINED_STD``)."""
+        return self.relative_std <= UNDETERMINED_STD
+
 
 @dataclass(frozen=True)
 class CalibrationResult:
@@ -356,7 +390,7 @@ class CalibrationResult:
             "start_rms_pa": self.start_rms_pa,
             "residual_rms_pa": self.residual_rms_pa,
             "noise_variance_pa2": self.noise_variance_pa2,
-            "fitted": [vars(f) for f in self.fitted],
+            "fitted": [vars(f) | {"determined": f.determined} for f in self.fitted],
             "correlation": self.correlation.tolist(),
             "correlated_pairs": self.correlated_pairs,
             "params": self.params.as_dict(),
@@ -375,16 +409,38 @@ class CalibrationResult:
             f"{'rel. std':>10}",
         ]
         for f in self.fitted:
-            flag = "  AT BOUND" if f.at_bound else ""
+            flag = ("  AT BOUND" if f.at_bound else "") + (
+                "  NOT DETERMINED" if not f.determined else ""
+            )
             lines.append(
                 f"{f.name:<14}{f.start:>14.6g}{f.value:>14.6g}{f.ci_low:>14.6g}{f.ci_high:>14.6g}"
                 f"{f.relative_std:>10.3g}{flag}"
+            )
+        if not self.success:
+            lines.append(
+                f"warning: the fit did not converge ({self.message}): the values and intervals "
+                "are not those of a best fit; allow more evaluations (--max-evaluations) or "
+                "start nearer the rig (--params)"
             )
         if not all(math.isfinite(f.relative_std) for f in self.fitted):
             lines.append(
                 "warning: the data do not determine these parameters together (singular "
                 "Jacobian): fit fewer of them"
             )
+        else:
+            for f in self.fitted:
+                if not f.determined:
+                    lines.append(
+                        f"warning: the data do not determine {f.name} (95% interval "
+                        f"{f.ci_low:.3g} .. {f.ci_high:.3g}): leave it out of --fit, or record "
+                        "trials that excite it"
+                    )
+        for f in self.fitted:
+            if f.at_bound:
+                lines.append(
+                    f"warning: {f.name} sits on its bound (a factor {BOUND_FACTOR:g} from the "
+                    "start): start nearer the rig (--params), or leave it out of --fit"
+                )
         for a, b, rho in self.correlated_pairs:
             lines.append(
                 f"note: {a} and {b} are strongly correlated (rho = {rho:+.4f}): the data constrain "
@@ -416,6 +472,7 @@ def calibrate(
     names: Sequence[str],
     start: PlantParameters | None = None,
     keep_noise: bool = False,
+    max_evaluations: int | None = None,
 ) -> CalibrationResult:
     """Fit parameters of the twin to recorded trials (see the module docstring).
 
@@ -429,6 +486,9 @@ def calibrate(
         Start values and the fixed parameters (default nominal, Table 1).
     keep_noise
         Keep the start's ``noise_variance`` instead of writing the residual variance.
+    max_evaluations
+        Most residual evaluations of the optimiser (None: scipy's default, 100 per parameter
+        and the Jacobian's); a fit stopped there is reported as not converged.
 
     Returns
     -------
@@ -437,10 +497,13 @@ def calibrate(
     Raises
     ------
     CalibrationError
-        On no trial, an unknown name, a start value <= 0, or fewer samples than parameters.
+        On no trial, an unknown name, a start value <= 0, fewer samples than parameters, or
+        ``max_evaluations < 1``.
     """
     start = PlantParameters() if start is None else start
     names = _check_names(names, start)
+    if max_evaluations is not None and max_evaluations < 1:
+        raise CalibrationError(f"max_evaluations: must be >= 1 (got {max_evaluations})")
     if not trials:
         raise CalibrationError("trials: give at least one recording")
     measured = np.concatenate([t.load_cell_pa for t in trials])
@@ -462,7 +525,12 @@ def calibrate(
 
     r0 = residual(x0)
     fit = scipy.optimize.least_squares(
-        residual, x0, jac="2-point", bounds=(x0 - span, x0 + span), method="trf"
+        residual,
+        x0,
+        jac="2-point",
+        bounds=(x0 - span, x0 + span),
+        method="trf",
+        max_nfev=max_evaluations,
     )
     dof = measured.size - len(names)
     variance = float(fit.fun @ fit.fun) / dof
@@ -476,13 +544,16 @@ def calibrate(
     else:  # the data do not determine every parameter: unbounded intervals
         sigma = np.full(len(names), math.inf)
         correlation = np.full((len(names), len(names)), math.nan)
+    with np.errstate(over="ignore"):  # an undetermined parameter's interval may overflow
+        ci_low = np.exp(fit.x - CONFIDENCE_Z * sigma)
+        ci_high = np.exp(fit.x + CONFIDENCE_Z * sigma)
     fitted = tuple(
         FittedParameter(
             name=n,
             start=float(math.exp(x0[i])),
             value=float(math.exp(fit.x[i])),
-            ci_low=float(math.exp(fit.x[i] - CONFIDENCE_Z * sigma[i])),
-            ci_high=float(math.exp(fit.x[i] + CONFIDENCE_Z * sigma[i])),
+            ci_low=float(ci_low[i]),
+            ci_high=float(ci_high[i]),
             relative_std=float(sigma[i]),
             at_bound=bool(fit.active_mask[i] != 0),
         )
@@ -601,12 +672,17 @@ def build_parser() -> argparse.ArgumentParser:
         "--keep-noise", action="store_true",
         help="keep the start's noise_variance (default: the residual variance)",
     )  # fmt: skip
+    parser.add_argument(
+        "--max-evaluations", type=int, metavar="N",
+        help="most residual evaluations of the fit (default: scipy's, 100 per parameter)",
+    )  # fmt: skip
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of ``sftb-calibrate``; returns the exit status (1 on a data or fit error)."""
+    """Entry point of ``sftb-calibrate``; returns the exit status (1 on a data or fit error,
+    or a fit that did not converge: then no parameter file is written)."""
     args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
     names = [n.strip() for item in args.fit for n in item.split(",") if n.strip()]
     try:
@@ -617,17 +693,24 @@ def main(argv: list[str] | None = None) -> int:
             )
         _check_names(names, start)  # before the (slow) reading
         trials = [read_trial(p, args.namespace, args.delay) for p in args.trials]
-        result = calibrate(trials, names, start, keep_noise=args.keep_noise)
-        if args.out is not None:
+        if args.plot is not None and not args.plot.parent.is_dir():
+            raise CalibrationError(f"--plot: folder {args.plot.parent} does not exist")
+        result = calibrate(
+            trials, names, start, keep_noise=args.keep_noise, max_evaluations=args.max_evaluations
+        )
+        if args.out is not None and result.success:
             write_params_file(args.out, result.params, node=args.node, extra=extra)
         if args.plot is not None:
-            if not args.plot.parent.is_dir():
-                raise CalibrationError(f"--plot: folder {args.plot.parent} does not exist")
             calibration_figure(args.plot, trials, result)
     except (CalibrationError, ParameterError, OSError) as exc:
         print(f"sftb-calibrate: {exc}", file=sys.stderr)
         return 1
     print(json.dumps(result.to_json()) if args.json else result.report())
+    if not result.success:
+        if args.out is not None:
+            print(f"sftb-calibrate: the fit did not converge: {args.out} not written",
+                  file=sys.stderr)  # fmt: skip
+        return 1
     if args.out is not None and not args.json:
         print(f"wrote {args.out} (load with: sftb-twin --ros-args --params-file {args.out})")
     return 0
