@@ -9,8 +9,9 @@ with the bridge's code.
 
 stdout: one JSON object per line, ``{"ready": port}`` once, then ``{"sample": seq,
 "raw": value}`` per valid sample, ``{"garbage": kind}`` per garbage datagram,
-``{"command": raw, "seq": n, "flags": f}`` per command datagram received (``"bad":
-true`` when its magic or length is wrong).  stdin: the lines ``silent`` (stop sending
+``{"command": raw, "seq": n, "flags": f, "t": s}`` per command datagram received, ``t``
+its arrival on the system-wide ``time.monotonic()`` clock [s] (``"bad": true`` when its
+magic or length is wrong).  stdin: the lines ``silent`` (stop sending
 samples) and ``resume``.
 """
 
@@ -84,9 +85,10 @@ def main() -> None:
             wait_s = max(0.0, next_s - time.monotonic())
             if select.select([sock], [], [], wait_s)[0]:
                 data, _ = sock.recvfrom(2048)
+                arrived_s = time.monotonic()
                 if len(data) == COMMAND.size and data[:4] == b"SFC1":
                     _, cseq, flags, raw = COMMAND.unpack(data)
-                    emit({"command": raw, "seq": cseq, "flags": flags})
+                    emit({"command": raw, "seq": cseq, "flags": flags, "t": arrived_s})
                     if math.isfinite(raw):
                         twin.apply(raw)
                 else:

@@ -305,6 +305,7 @@ class UdpLoop:
     """fake_daq.py + sftb-bridge (adapter udp) as processes."""
 
     def __init__(self, procs, ns: str, **params) -> None:
+        self.procs, self.ns = procs, ns
         bridge_port, daq_port = free_udp_port(), free_udp_port()
         self.daq = procs.python(
             FAKE_DAQ,
@@ -330,8 +331,14 @@ class UdpLoop:
             "stats_period_s": 0.5,
             **params,
         }
-        ros_args = [a for k, v in settings.items() for a in ("-p", f"{k}:={v}")]
-        self.bridge = procs.start(bridge_exe(), "--namespace", ns, "--ros-args", *ros_args)
+        self.ros_args = [a for k, v in settings.items() for a in ("-p", f"{k}:={v}")]
+        self.start_bridge()
+
+    def start_bridge(self) -> None:
+        """Start ``sftb-bridge`` against the DAQ (again, after a crash: same ports)."""
+        self.bridge = self.procs.start(
+            bridge_exe(), "--namespace", self.ns, "--ros-args", *self.ros_args
+        )
         self.bridge_err = Lines(self.bridge.stderr)
 
     def control(self, line: str) -> None:

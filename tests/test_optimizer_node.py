@@ -15,13 +15,25 @@ KP, KI = 1e-7, 1e-6
 SEED = 3
 
 
+TWIN_ARGS = ("sftb-twin", "--ros-args", "-p", "run_steps:=1")
+
+
+def controller_args(period: float = 1e-4) -> tuple[str, ...]:
+    return ("sftb-controller", "--ros-args", "-p", f"kp:={KP}", "-p", f"ki:={KI}",
+            "-p", f"period:={period}")  # fmt: skip
+
+
+def optimizer_args(tmp_path) -> tuple[str, ...]:
+    return ("sftb-optimizer", "--ros-args", "-p", f"out_dir:={tmp_path}")
+
+
 def start(procs, tmp_path, controller_period: float = 1e-4):
-    procs.start("sftb-twin", "--ros-args", "-p", "run_steps:=1")
-    procs.start(
-        "sftb-controller", "--ros-args", "-p", f"kp:={KP}", "-p", f"ki:={KI}",
-        "-p", f"period:={controller_period}",
-    )  # fmt: skip
-    procs.start("sftb-optimizer", "--ros-args", "-p", f"out_dir:={tmp_path}")
+    """Start twin, controller and optimizer (lockstep); return their processes."""
+    return (
+        procs.start(*TWIN_ARGS),
+        procs.start(*controller_args(controller_period)),
+        procs.start(*optimizer_args(tmp_path)),
+    )
 
 
 def call(node, client, request, timeout_s=120.0):
