@@ -1,0 +1,377 @@
+"""Faults with the real entry points in separate processes (issue 6, reliability and safety).
+
+- the twin dies mid-trial: the controller commands its safe value within its watchdog time,
+  the optimizer's trial ends ``aborted`` with the reason, its MCAP is complete and valid;
+- the bridge dies: the controller goes safe within its watchdog time; the controller dies:
+  the bridge's own watchdog puts the actuator (the fake DAQ) to 0 V within its time;
+- the optimizer is SIGKILLed while recording: ``sftb-mcap recover`` gives back everything
+  but the open chunk (at most 0.1 s of samples);
+- each node killed and restarted rejoins the loop while the others keep running.
+
+A second ``Optimize`` goal while one runs is rejected (never interleaved):
+``test_optimizer_node.py::test_optimize_pushes_verified_gains``; the same for a second
+``run_trial`` request is checked here.
+
+Safety timings are measured on the nodes' own clocks (the controller's log time or its
+safe command's stamp, the fake DAQ's arrival time), from the moment the test sends
+SIGKILL, so the delivery to the test process does not count.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+from conftest import spin_until
+from rosbags.highlevel import AnyReader
+from test_bridge_node import PERIOD_S, WATCHDOG_PERIODS, Lines, UdpLoop, namespace, wait_for
+from test_optimizer_node import (
+    KI,
+    KP,
+    SEED,
+    TWIN_ARGS,
+    call,
+    controller_args,
+    optimizer_args,
+    start,
+)
+
+from sftb_controller.chirp import ChirpProfile, thesis_chirp
+from sftb_controller.node import LOCKSTEP_WATCHDOG_FLOOR_S
+from sftb_optimizer.live import call_until_answered
+from sftb_optimizer.mcap_io import (
+    CHUNK_SPAN_NS,
+    McapFormatError,
+    read_messages,
+    read_metadata,
+    summarize,
+)
+from sftb_optimizer.simulate import simulate_trial
+from sftb_sim.plant import PlantParameters
+from sftb_sim.rosutil import sample_qos, watchdog_check_period
+
+pytestmark = pytest.mark.ros
+
+LOCKSTEP_PERIOD_NS = 100_000  # 1e-4 s, the default period
+LOOP_TOPICS = ("/clock", "/sftb/load_cell", "/sftb/command", "/sftb/controller_state")
+#: Time a loaded 2-core machine may take to run a timer callback once it is due [s]: two
+#: other test sessions share the cores, so a timer can wait behind a few 10-ms time slices.
+SCHEDULING_S = 0.05
+THESIS = thesis_chirp(noise_seed=SEED)
+#: The thesis chirp's first 0.3 s (1 -> 50 Hz over 0.3 s): a shorter lockstep trial.
+SHORT = dataclasses.replace(THESIS, duration_s=0.3)
+#: Stable gains at the real-time period 2e-3 s.
+RT_KP, RT_KI = 3e-8, 3e-7
+
+
+def safe_within(watchdog_s: float) -> float:
+    """Longest a node may take from the last sample to its safe command [s].
+
+    The watchdog trips once ``watchdog_s`` has passed without input; its timer looks every
+    :func:`~sftb_sim.rosutil.watchdog_check_period`, and the callback may run
+    :data:`SCHEDULING_S` late.
+    """
+    return watchdog_s + watchdog_check_period(watchdog_s) + SCHEDULING_S
+
+
+def kill(proc: subprocess.Popen, sig: int = signal.SIGKILL) -> tuple[float, float]:
+    """Send ``sig`` to ``proc``; return the (system, monotonic) times just before [s]."""
+    at = time.time(), time.monotonic()
+    os.kill(proc.pid, sig)
+    if sig == signal.SIGKILL:
+        proc.wait(timeout=10)
+    return at
+
+
+def trial_request(trial_id: str, profile: ChirpProfile = THESIS):
+    """A RunTrial request for ``profile`` with the controller's gains."""
+    from sftb_msgs.srv import RunTrial
+
+    req = RunTrial.Request(trial_id=trial_id)
+    profile.fill_msg(req.profile)
+    return req
+
+
+class CommandWatch:
+    """The ``command`` stream of a namespace as the test node sees it, with send times.
+
+    A safe command is kept with the time the controller sent it and the time it sent the
+    command before it (its answer to the last measurement it got), both from the DDS
+    source timestamps: the controller's own clock, whatever the delivery to the test.
+    """
+
+    def __init__(self, node, ns: str) -> None:
+        from sftb_msgs.msg import ActuatorCommand
+
+        self.node = node
+        self.answers = 0  # commands that are not safe
+        self.last_answer_ns = 0  # system time the last of them was sent [ns]
+        self.safe: list[tuple[object, int, int]] = []  # (message, sent [ns], last answer [ns])
+        node.create_subscription(ActuatorCommand, f"{ns}/command", self._on_command, sample_qos())
+
+    def _on_command(self, msg, info) -> None:
+        sent_ns = info["source_timestamp"]
+        if msg.safe:
+            self.safe.append((msg, sent_ns, self.last_answer_ns))
+        else:
+            self.answers += 1
+            self.last_answer_ns = sent_ns
+
+    def wait_running(self, what: str, count: int = 100) -> None:
+        """Spin until ``count`` more answers (commands that are not safe) have arrived."""
+        n = self.answers
+        spin_until(self.node, lambda: self.answers >= n + count, 30, what)
+
+    def next_safe(self, after: int, killed_at_s: float, watchdog_s: float, what: str):
+        """Wait for safe command number ``after``; check and print its timing; return it.
+
+        Asserted: the controller sent it at most :func:`safe_within` after its last answer
+        (the last measurement it got), and after the kill. Printed: the time from the kill.
+        """
+        spin_until(self.node, lambda: len(self.safe) > after, 10, f"the safe command ({what})")
+        msg, sent_ns, last_ns = self.safe[after]
+        quiet_s, latency_s = (sent_ns - last_ns) * 1e-9, sent_ns * 1e-9 - killed_at_s
+        print(f"{what}: controller safe {quiet_s * 1e3:.1f} ms after its last answer, "
+              f"{latency_s * 1e3:.1f} ms after the kill (watchdog {watchdog_s:g} s)")  # fmt: skip
+        assert latency_s > 0 and quiet_s <= safe_within(watchdog_s)
+        assert msg.command_v == 0.0 and msg.safe
+        return msg
+
+
+class LoopWatch:
+    """The test's view of the lockstep loop: the latest /clock, the commands, run_trial."""
+
+    def __init__(self, node) -> None:
+        from action_msgs.srv import CancelGoal
+        from rosgraph_msgs.msg import Clock
+
+        from sftb_msgs.srv import RunTrial
+
+        self.node = node
+        self.clock_ns = -1
+        node.create_subscription(Clock, "/clock", self._on_clock, sample_qos())
+        self.commands = CommandWatch(node, "/sftb")
+        self.run_trial = node.create_client(RunTrial, "/sftb/optimizer/run_trial")
+        # Created after run_trial, here and in the optimizer: see wait_for_optimizer.
+        self._cancel = node.create_client(
+            CancelGoal, "/sftb/optimizer/optimize/_action/cancel_goal"
+        )
+
+    def _on_clock(self, msg) -> None:
+        self.clock_ns = msg.clock.sec * 1_000_000_000 + msg.clock.nanosec
+
+    def wait_for_optimizer(self) -> None:
+        """Wait until a (restarted) optimizer process can take a ``run_trial`` request.
+
+        For about 20 s after a SIGKILL, DDS still lists the dead process, so the service
+        looks ready while a request may reach only the dead server: ``run_trial`` (not safe
+        to send twice) waits until the optimizer answers a harmless request sent until it
+        is answered. Endpoints are announced in the order they are created, so the answer
+        of the action's cancel service (created after ``~/run_trial``) means that our
+        ``run_trial`` client and the new server know each other.
+        """
+        from action_msgs.srv import CancelGoal
+
+        call_until_answered(
+            lambda done, timeout_s, what: spin_until(self.node, done, timeout_s, what),
+            self._cancel,
+            CancelGoal.Request(),
+            30.0,
+        )
+
+    def start_trial(self, trial_id: str, until_s: float):
+        """Request a trial; return its future once the loop has run ``until_s`` of it."""
+        spin_until(self.node, self.run_trial.service_is_ready, 30, "the run_trial service")
+        self.clock_ns = -1
+        future = self.run_trial.call_async(trial_request(trial_id))
+        spin_until(self.node, lambda: self.clock_ns >= until_s * 1e9, 60,
+                   f"the trial at {until_s:g} s")  # fmt: skip
+        return future
+
+
+def check_mcap(path: str) -> dict[str, int]:
+    """A complete recording: summary intact, same messages in mcap and rosbags; counts."""
+    summary = summarize(path)  # raises unless the footer, summary and indexes are intact
+    counts = {t.topic: t.count for t in summary.topics}
+    assert sum(counts.values()) == summary.message_count == len(read_messages(path))
+    with AnyReader([Path(path)]) as reader:
+        assert reader.message_count == summary.message_count
+    return counts
+
+
+@pytest.mark.slow
+def test_twin_killed_mid_trial_the_controller_goes_safe_and_the_trial_aborts(
+    procs, ros_node, tmp_path
+):
+    twin, controller, _ = start(procs, tmp_path)
+    controller_log = Lines(controller.stderr)
+    watch = LoopWatch(ros_node)
+    future = watch.start_trial("killed", until_s=0.3)
+
+    # A second trial request while one runs is refused, never interleaved.
+    busy = call(ros_node, watch.run_trial, trial_request("second"), timeout_s=30).result
+    assert busy.status == "failed" and "busy" in busy.message
+
+    trip = "no measurement for 0.5 s: actuator commanded to its safe value"
+    trips = controller_log.text().count(trip)  # the twin holding before the trial: one
+    n = len(watch.commands.safe)
+    killed_at, _ = kill(twin)
+    watch.commands.next_safe(n, killed_at, LOCKSTEP_WATCHDOG_FLOOR_S, "twin SIGKILLed")
+    wait_for(lambda: controller_log.text().count(trip) > trips, 5, "the controller's log")
+
+    spin_until(ros_node, future.done, 60, "the trial's end")
+    result = future.result().result
+    assert result.status == "aborted"
+    assert "the loop stalled" in result.message and "controller states arrived" in result.message
+    counts = check_mcap(result.mcap_path)
+    assert counts["/sftb/controller_state"] > 3000  # the 0.3 s run before the kill
+    meta = read_metadata(result.mcap_path)["sftb_trial"]
+    assert json.loads(meta["trial_id"]) == "killed" and meta["status"] == "aborted"
+    assert meta["message"] == result.message
+    commands = read_messages(result.mcap_path, ["/sftb/command"])
+    assert commands[-1].message.safe and commands[-1].message.command_v == 0.0
+    assert controller.poll() is None
+
+
+@pytest.mark.slow
+def test_optimizer_sigkilled_while_recording_loses_at_most_the_last_chunk(
+    procs, ros_node, tmp_path
+):
+    twin, _, optimizer = start(procs, tmp_path)
+    watch = LoopWatch(ros_node)
+    watch.start_trial("crash", until_s=0.4)
+    # Hold the loop, so that what the optimizer received is what the twin published: the
+    # loss measured below is then the writer's, not the recorder's lag behind the loop.
+    n = len(watch.commands.safe)
+    stopped_at, _ = kill(twin, signal.SIGSTOP)
+    try:
+        # The controller's watchdog answers after 0.5 s of silence; by then the recorder
+        # has long taken every sample (and takes the safe command too).
+        watch.commands.next_safe(n, stopped_at, LOCKSTEP_WATCHDOG_FLOOR_S, "twin SIGSTOPped")
+        last_ns = watch.clock_ns
+        kill(optimizer)
+    finally:
+        os.kill(twin.pid, signal.SIGCONT)
+    cut = tmp_path / "crash.mcap"
+    with pytest.raises(McapFormatError, match="use sftb-mcap recover"):
+        read_messages(cut)
+    fixed = tmp_path / "fixed.mcap"
+    done = subprocess.run(["sftb-mcap", "recover", str(cut), str(fixed)],
+                          capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    assert "cut short" in done.stdout
+
+    counts = check_mcap(str(fixed))
+    lost_s = {}
+    for topic in LOOP_TOPICS:
+        samples = sorted(
+            {m.log_time_ns // LOCKSTEP_PERIOD_NS for m in read_messages(fixed, [topic])}
+        )
+        assert samples == list(range(len(samples))), topic  # the trial from sample 0, no gap
+        lost_ns = last_ns - samples[-1] * LOCKSTEP_PERIOD_NS
+        assert 0 <= lost_ns <= CHUNK_SPAN_NS, (topic, lost_ns)
+        lost_s[topic] = lost_ns * 1e-9
+    print(f"optimizer SIGKILL at sample {last_ns // LOCKSTEP_PERIOD_NS}: lost {lost_s} s")
+    assert counts["/sftb/controller_state"] >= 3000
+    meta = read_metadata(fixed)
+    assert json.loads(meta["sftb_trial"]["trial_id"]) == "crash"
+    assert meta["sftb_recovery"]["complete"] == "false"
+
+
+def rt_controller(procs, ns: str) -> subprocess.Popen:
+    """``sftb-controller`` in real time at the bridge tests' period and watchdog."""
+    return procs.start(
+        "sftb-controller", "--namespace", ns, "--ros-args", "-p", "mode:=realtime",
+        "-p", f"period:={PERIOD_S}", "-p", f"kp:={RT_KP}", "-p", f"ki:={RT_KI}",
+        "-p", f"watchdog_periods:={WATCHDOG_PERIODS}",
+    )  # fmt: skip
+
+
+def test_bridge_killed_the_controller_goes_safe_and_a_new_bridge_rejoins(procs, ros_node):
+    ns = namespace()
+    loop = UdpLoop(procs, ns)
+    controller = rt_controller(procs, ns)
+    watch = CommandWatch(ros_node, ns)
+    watch.wait_running("the loop through the bridge")
+
+    n = len(watch.safe)
+    killed_at, _ = kill(loop.bridge)
+    watch.next_safe(n, killed_at, WATCHDOG_PERIODS * PERIOD_S, "bridge SIGKILLed")
+
+    loop.start_bridge()  # same ports, same parameters; the controller and DAQ keep running
+    watch.wait_running("commands through the new bridge")
+    n = len(loop.commands())
+    wait_for(lambda: sum(r["flags"] == 0 for r in loop.commands()[n:]) >= 50, 10,
+             "the controller's commands at the DAQ")  # fmt: skip
+    assert controller.poll() is None and loop.daq.poll() is None
+
+
+def test_controller_killed_the_bridge_puts_the_actuator_safe_and_a_new_one_rejoins(procs, ros_node):
+    ns = namespace()
+    loop = UdpLoop(procs, ns)
+    controller = rt_controller(procs, ns)
+    watch = CommandWatch(ros_node, ns)
+    watch.wait_running("the loop through the bridge")
+    wait_for(lambda: any(r["flags"] == 0 for r in loop.commands()), 10, "commands at the DAQ")
+
+    n = len(loop.commands())
+    _, killed_at = kill(controller)
+
+    def safe_at_daq() -> int | None:
+        """Index of the first safe command the DAQ got after the kill."""
+        records = loop.commands()
+        return next((i for i in range(n, len(records))
+                     if records[i]["flags"] and records[i]["t"] > killed_at), None)  # fmt: skip
+
+    wait_for(lambda: safe_at_daq() is not None, 10, "the bridge's safe command at the DAQ")
+    records = loop.commands()
+    safe = records[safe_at_daq()]
+    last = next(r for r in reversed(records[: safe_at_daq()]) if not r["flags"])
+    assert safe["command"] == 0.0
+    # On the DAQ's clock: from the controller's last command forwarded to the safe value.
+    watchdog_s = WATCHDOG_PERIODS * PERIOD_S
+    quiet_s, latency_s = safe["t"] - last["t"], safe["t"] - killed_at
+    print(f"controller SIGKILLed: DAQ safe {quiet_s * 1e3:.1f} ms after the last command, "
+          f"{latency_s * 1e3:.1f} ms after the kill (watchdog {watchdog_s:g} s)")  # fmt: skip
+    assert quiet_s <= safe_within(watchdog_s)
+    wait_for(lambda: "controller_silent: no command" in loop.bridge_err.text(), 5, "the log")
+
+    rt_controller(procs, ns)  # a new controller: the bridge and the DAQ keep running
+    watch.wait_running("commands of the new controller")
+    wait_for(lambda: "commands resumed" in loop.bridge_err.text(), 10, "the fault cleared")
+    n = len(loop.commands())
+    wait_for(lambda: sum(r["flags"] == 0 for r in loop.commands()[n:]) >= 50, 10,
+             "the new controller's commands at the DAQ")  # fmt: skip
+    assert loop.bridge.poll() is None and loop.daq.poll() is None
+
+
+@pytest.mark.slow
+def test_each_node_restarted_rejoins_the_lockstep_loop(procs, ros_node, tmp_path):
+    running = dict(zip(("twin", "controller", "optimizer"), start(procs, tmp_path), strict=True))
+    arguments = {
+        "twin": TWIN_ARGS,
+        "controller": controller_args(),
+        "optimizer": optimizer_args(tmp_path),
+    }
+    offline = simulate_trial(PlantParameters(), KP, KI, SHORT).metrics  # the deployed loop
+    watch = LoopWatch(ros_node)
+    for name in ("twin", "controller", "optimizer"):
+        others = {k: p.pid for k, p in running.items() if k != name}
+        began = time.monotonic()
+        kill(running[name])
+        running[name] = procs.start(*arguments[name])
+        if name == "optimizer":
+            watch.wait_for_optimizer()
+        result = call(ros_node, watch.run_trial, trial_request(f"after-{name}", SHORT)).result
+        assert result.status == "ok", (name, result.message)
+        assert result.iae == pytest.approx(offline.iae, rel=1e-6), name
+        assert result.samples == offline.samples == 3001
+        print(f"{name} SIGKILLed and restarted: trial ok after {time.monotonic() - began:.1f} s")
+        assert {k: p.pid for k, p in running.items() if k != name} == others
+        assert all(p.poll() is None for p in running.values()), name
