@@ -61,11 +61,10 @@ def test_calibrate_recovers_the_twin_from_trials_recorded_through_ros(procs, ros
     from sftb_msgs.srv import RunTrial
 
     # A twin standing in for the rig, the controller, and the optimizer that records every
-    # trial. The twin stops after its first sample (run_steps 1) until a trial resets it: the
-    # optimizer's own recording check keys the states by stamp alone, so a twin running freely
-    # before the trial (an earlier episode in the file) can fail it.
+    # trial. The twin runs freely, as a user starts it: the first trial's recording also holds
+    # the loop before the trial's reset (an earlier episode), which sftb-calibrate leaves out.
     perturbed = [a for name, value in TRUE.items() for a in ("-p", f"{name}:={value}")]
-    procs.start("sftb-twin", "--ros-args", "-p", "run_steps:=1", *perturbed)
+    procs.start("sftb-twin", "--ros-args", *perturbed)
     procs.start("sftb-controller", "--ros-args", "-p", f"kp:={KP}", "-p", f"ki:={KI}")
     procs.start("sftb-optimizer", "--ros-args", "-p", f"out_dir:={tmp_path}")
     rig = _latched_plant(ros_node, "/sftb/plant_parameters")
