@@ -1,14 +1,20 @@
 """``sftb-gains``: read or set the controller's PI gains (the stand-in for ``ros2 param``).
 
 ``set`` sends kp and ki in one atomic parameter request, so the controller applies both or
-neither, and prints the controller's verdict; it exits 1 when the change was rejected.
+neither, and prints the controller's verdict; it exits 1 when the change was rejected. The
+request also carries ``change_source`` (this tool, user, host and PID), which the
+controller's log line of the verdict quotes.
 """
 
 from __future__ import annotations
 
 import argparse
+import getpass
+import os
+import socket
 import sys
 
+from sftb_controller.node import SOURCE_PARAMETER
 from sftb_sim.rosutil import apply_network_defaults
 
 DEFAULT_NODE = "/sftb/controller"
@@ -68,6 +74,14 @@ def main(argv: list[str] | None = None) -> int:
                         ),
                     )
                 )
+            # Names this client in the controller's log line of the verdict.
+            source = f"sftb-gains ({getpass.getuser()}@{socket.gethostname()}, pid {os.getpid()})"
+            request.parameters.append(
+                Parameter(
+                    name=SOURCE_PARAMETER,
+                    value=ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=source),
+                )
+            )
             result = call(SetParametersAtomically, "set_parameters_atomically", request).result
             verdict = "applied" if result.successful else "rejected"
             print(f"{node_name}: kp={args.kp:g} ki={args.ki:g} {verdict}: {result.reason}")

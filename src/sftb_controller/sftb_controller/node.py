@@ -30,6 +30,10 @@ from sftb_sim.rosutil import run_node, sample_qos, watchdog_check_period
 
 #: Parameters a user can change while the node runs (the rest are fixed at start).
 LIVE_PARAMETERS = ("kp", "ki", "u_min", "u_max", "anti_windup", "tracking_time")
+#: A client names itself by setting this string parameter in the same atomic call as the
+#: change; the log line of the verdict quotes it (DDS has no authentication: it is the
+#: client's declaration, not a proof).
+SOURCE_PARAMETER = "change_source"
 MODES = ("lockstep", "realtime")
 #: Lockstep time is simulated: the watchdog then waits at least this long in wall time [s].
 LOCKSTEP_WATCHDOG_FLOOR_S = 0.5
@@ -75,10 +79,11 @@ class ControllerNode:
             "kp": 0.0, "ki": 0.0, "period": 1e-4, "delay": 1, "u_min": -10.0, "u_max": 10.0,
             "anti_windup": "none", "tracking_time": 0.0, "watchdog_periods": 20,
             "gain_envelope": GainEnvelope().as_list(), "mode": "lockstep", "check_stability": True,
+            SOURCE_PARAMETER: "",
         }  # fmt: skip
         p = {
             name: node.declare_parameter(
-                name, value, None if name in LIVE_PARAMETERS else fixed
+                name, value, None if name in (*LIVE_PARAMETERS, SOURCE_PARAMETER) else fixed
             ).value
             for name, value in defaults.items()
         }
@@ -154,9 +159,13 @@ class ControllerNode:
             "anti_windup": cfg.anti_windup, "tracking_time": cfg.tracking_time_s or 0.0,
         }  # fmt: skip
         changed = {}
+        source = next((str(p.value) for p in params if p.name == SOURCE_PARAMETER), "")
         for prm in params:
+            if prm.name == SOURCE_PARAMETER:
+                continue
             if prm.name not in LIVE_PARAMETERS:
-                return self._verdict(False, f"{prm.name}: cannot be changed while running", {})
+                reason = f"{prm.name}: cannot be changed while running"
+                return self._verdict(False, reason, {prm.name: prm.value}, source)
             changed[prm.name] = prm.value
         values.update(changed)
         try:
@@ -165,20 +174,21 @@ class ControllerNode:
                 plant = self.plant if self.check_stability else None
                 check_gains(config.kp, config.ki, self.envelope, plant, self.period_s, self.delay)
         except (PIConfigError, GainRejectedError, TypeError, ValueError) as exc:
-            return self._verdict(False, str(exc), changed)
+            return self._verdict(False, str(exc), changed, source)
         self.sup.reconfigure(config)
-        return self._verdict(True, "applied", changed)
+        return self._verdict(True, "applied", changed, source)
 
-    def _verdict(self, ok: bool, reason: str, changed: dict):
+    def _verdict(self, ok: bool, reason: str, changed: dict, source: str):
         from rcl_interfaces.msg import SetParametersResult
 
         text = ", ".join(f"{k}={v!r}" for k, v in changed.items()) or "(none)"
+        origin = f"from {source!r}" if source else "from an unnamed parameter client"
         log = self.node.get_logger()
         # rclpy's logger refuses two severities from one call site: one call per severity.
         if ok:
-            log.info(f"parameter change {text} via parameter service: applied")
+            log.info(f"parameter change {text} {origin}: applied")
         else:
-            log.warning(f"parameter change {text} via parameter service: rejected: {reason}")
+            log.warning(f"parameter change {text} {origin}: rejected: {reason}")
         return SetParametersResult(successful=ok, reason=reason)
 
     # --- inputs -----------------------------------------------------------------------------

@@ -263,9 +263,17 @@ class LoopClient:
             lambda: self.state_sub.get_publisher_count() > 0, timeout_s, "controller_state"
         )
 
-    def set_gains(self, kp: float, ki: float, timeout_s: float = 10.0) -> tuple[bool, str]:
-        """Set both gains on the controller atomically; returns its verdict and reason."""
-        values = {"kp": float(kp), "ki": float(ki)}
+    def set_gains(
+        self, kp: float, ki: float, timeout_s: float = 10.0, source: str = "sftb-optimizer"
+    ) -> tuple[bool, str]:
+        """Set both gains on the controller atomically; returns its verdict and reason.
+
+        ``source`` goes in the same call as the controller's ``change_source``, which its log
+        line of the verdict quotes.
+        """
+        from sftb_controller.node import SOURCE_PARAMETER
+
+        values = {"kp": float(kp), "ki": float(ki), SOURCE_PARAMETER: source}
         return self.set_parameters(self.controller_node, values, timeout_s)
 
     def channel_controller(self, channel: str) -> str:

@@ -231,7 +231,9 @@ class OptimizerNode:
             recorder = Recorder(self.loop_node, rec, namespace=self.namespace)
             try:
                 if gains is not None:
-                    ok, reason = self.client.set_gains(*gains)
+                    ok, reason = self.client.set_gains(
+                        *gains, source=f"sftb-optimizer: gains of trial {path.stem}"
+                    )
                     if not ok:
                         raise LiveLoopError(f"controller rejected the gains: {reason}")
                 kp, ki = self._controller_gains()
@@ -781,7 +783,9 @@ class OptimizerNode:
         try:
             if mode == "integrated":
                 self._set_twin_plant(plant)
-            ok, reason = self.client.set_gains(kp0, ki0)
+            ok, reason = self.client.set_gains(
+                kp0, ki0, source="sftb-optimizer: restoring the gains from before the run"
+            )
             if not ok:
                 messages.append(f"could not restore the previous gains: {reason}")
         except LiveLoopError as exc:
