@@ -84,8 +84,12 @@ def test_controller_refuses_bad_samples_gains_and_profiles(procs, ros_node):
         msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(k * TS_NS, 10**9)
         count = len(states)
         pub.publish(msg)
-        spin_until(ros_node, lambda: len(states) > count, what=f"the answer to sample {k}")
-        return states[-1]
+
+        def answers():  # the watchdog may publish its own state in between: skip those
+            return [s for s in states[count:] if s.header.stamp == msg.header.stamp]
+
+        spin_until(ros_node, answers, what=f"the answer to sample {k}")
+        return answers()[0]
 
     # --- samples: NaN/inf, stamps backwards, duplicates, missing lockstep steps
     first = [sample(k, 100.0) for k in range(5)]
@@ -202,13 +206,19 @@ def test_twin_refuses_bad_plant_updates_and_keeps_its_model(procs, ros_node):
 
 def test_run_trial_refuses_bad_profiles_without_recording(procs, ros_node, tmp_path):
     from sftb_msgs.msg import TrialResult
-    from sftb_msgs.srv import RunTrial
+    from sftb_msgs.srv import RunTrial, SetProfile
 
     procs.start("sftb-twin", "--ros-args", "-p", "run_steps:=1")
     procs.start("sftb-controller", "--ros-args", "-p", f"kp:={KP}", "-p", f"ki:={KI}")
     procs.start("sftb-optimizer", "--ros-args", "-p", f"out_dir:={tmp_path}")
     spin_until(ros_node, lambda: ros_node.count_subscribers("/sftb/plant_parameters") >= 2,
                what="controller and optimizer on the plant model")  # fmt: skip
+
+    def controller_knows_the_plant() -> bool:  # subscribed is not yet delivered: probe it
+        req = SetProfile.Request(profile=profile_msg(amplitude=5e8))
+        return not call(ros_node, SetProfile, "/sftb/controller/set_profile", req).success
+
+    spin_until(ros_node, controller_knows_the_plant, what="the latched model at the controller")
     cases = {
         "f1 <= f0": (profile_msg(f0=5.0, f1=1.0), TrialResult.STATUS_FAILED, "f1_hz: must be"),
         "duration": (profile_msg(duration=0.0), TrialResult.STATUS_FAILED, "duration_s: must"),
