@@ -145,3 +145,24 @@ def test_recorder_arguments_are_checked(ros_node, tmp_path):
             Recorder(ros_node, writer, namespace="sftb")
         with pytest.raises(ValueError, match="batch must be >= 1"):
             Recorder(ros_node, writer, namespace="/sftb", batch=0)
+
+
+def test_messages_delivered_after_close_are_dropped(ros_node, tmp_path):
+    """rclpy's EventsExecutor can run a subscription's callback for an event queued before
+    the subscription was destroyed; after close() that must not write to the closed file."""
+    from rclpy.serialization import serialize_message
+    from std_msgs.msg import String
+
+    pub = ros_node.create_publisher(String, "/late/text", 10)
+    with TrialRecording(tmp_path / "late.mcap") as writer:
+        recorder = Recorder(ros_node, writer, namespace="/late")
+        spin_until(ros_node, recorder.matched, what="the recorder's subscription")
+        (sub,) = recorder._subscriptions
+        data = serialize_message(String(data="before"))
+        sub.callback(data)
+        recorder.close()
+    sub.callback(data)  # the file is closed: dropped, not an error
+    assert recorder.counts == {"/late/text": 1}
+    assert recorder.discover() == []  # nor does a late discovery subscribe again
+    assert [m.message.data for m in read_messages(tmp_path / "late.mcap")] == ["before"]
+    ros_node.destroy_publisher(pub)

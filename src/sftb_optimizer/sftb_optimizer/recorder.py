@@ -167,6 +167,7 @@ class Recorder:
         self.stats: dict[str, TopicStats] = {}
         self._subscriptions: list = []
         self._skipped: set[str] = set()
+        self._closed = False
         self._group = MutuallyExclusiveCallbackGroup()
         self._timer = node.create_timer(
             discovery_period_s, self.discover, callback_group=self._group
@@ -197,6 +198,8 @@ class Recorder:
             Topics subscribed by this call.
         """
         new = []
+        if self._closed:
+            return new
         for topic, types in self.node.get_topic_names_and_types():
             if topic in self.stats or topic in self._skipped or not self._selected(topic):
                 continue
@@ -252,6 +255,9 @@ class Recorder:
             stats.received += 1
 
         def on_message(data: bytes) -> None:
+            # rclpy's EventsExecutor can still deliver events queued before close().
+            if self._closed:
+                return
             record(data)
             if self.batch == 1:
                 return
@@ -312,7 +318,12 @@ class Recorder:
         return sum(s.lost for s in self.stats.values())
 
     def close(self) -> None:
-        """Stop recording: destroy the subscriptions and the discovery timer."""
+        """Stop recording: destroy the subscriptions and the discovery timer.
+
+        Messages an executor delivers afterwards (events queued before) are dropped, so the
+        writer may be closed right after.
+        """
+        self._closed = True
         for sub in self._subscriptions:
             self.node.destroy_subscription(sub)
         self._subscriptions.clear()
