@@ -166,6 +166,8 @@ def test_bad_startup_parameters_exit_naming_the_field(procs):
         ("sftb-controller", "watchdog_periods:=0", "watchdog_periods: must be >= 1"),
         ("sftb-controller", "kp:=-1.0", "kp: must be >= 0"),
         ("sftb-controller", "gain_envelope:=[1.0, 0.0, 0.0, 1.0]", "min must be <= max"),
+        ("sftb-optimizer", "period:=abc", "period: must be of type DOUBLE (got STRING 'abc')"),
+        ("sftb-bridge", "period:=abc", "period: expected a value like 0.0001 (got 'abc')"),
     ]
     started = [(procs.start(exe, "--ros-args", "-p", arg), why) for exe, arg, why in cases]
     for proc, reason in started:

@@ -27,13 +27,13 @@ def test_missing_privilege_says_how_to_grant_it(monkeypatch) -> None:
         rosutil.set_realtime_priority(10)
 
 
-def test_bad_priority_stops_the_node_with_the_reason(ros_env) -> None:
+@pytest.mark.parametrize("node", ["sftb-twin", "sftb-controller", "sftb-bridge"])
+def test_bad_priority_stops_the_node_with_the_reason(ros_env, node: str) -> None:
     run = subprocess.run(
-        ["sftb-twin", "--rt-priority", "100"], env=ros_env, capture_output=True, text=True,
-        timeout=60,
-    )  # fmt: skip
+        [node, "--rt-priority", "100"], env=ros_env, capture_output=True, text=True, timeout=60
+    )
     assert run.returncode != 0
-    assert "sftb-twin: --rt-priority 100: SCHED_FIFO priority must be in 1..99" in run.stderr
+    assert f"{node}: --rt-priority 100: SCHED_FIFO priority must be in 1..99" in run.stderr
 
 
 @pytest.mark.ros

@@ -45,7 +45,7 @@ from sftb_controller.chirp import ChirpError, ChirpProfile, thesis_chirp
 from sftb_optimizer.live import LiveLoopError, LiveTrial, LoopClient
 from sftb_optimizer.metrics import error_metrics
 from sftb_sim.plant import ParameterError, PlantParameters
-from sftb_sim.rosutil import apply_network_defaults, message_to_dict
+from sftb_sim.rosutil import apply_network_defaults, message_to_dict, parameter_type_reason
 
 #: Relative difference allowed between a live lockstep trial and the prediction [1]. The
 #: lockstep loop runs the offline arithmetic, so anything above rounding is a fault.
@@ -849,6 +849,7 @@ def main(argv: list[str] | None = None) -> int:
     args, ros_args = build_parser().parse_known_args(argv)
     apply_network_defaults()
     import rclpy
+    from rclpy.exceptions import InvalidParameterTypeException
     from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 
     rclpy.init(args=["sftb-optimizer", *ros_args])
@@ -860,6 +861,9 @@ def main(argv: list[str] | None = None) -> int:
             executor.spin_once(timeout_sec=0.2)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except InvalidParameterTypeException as exc:
+        print(f"sftb-optimizer: {parameter_type_reason(exc)}", file=sys.stderr)
+        return 1
     finally:
         rclpy.try_shutdown()
     return 0

@@ -225,6 +225,33 @@ def set_realtime_priority(priority: int) -> None:
         ) from None
 
 
+def add_rt_priority_argument(parser: Any) -> None:
+    """Add ``--rt-priority N`` to a node's ``argparse`` parser (see :func:`apply_rt_priority`)."""
+    parser.add_argument(
+        "--rt-priority",
+        type=int,
+        default=0,
+        metavar="N",
+        help="run under the real-time scheduler, SCHED_FIFO priority N (1-99; needs root or "
+        "CAP_SYS_NICE); 0 (default) = normal scheduling",
+    )
+
+
+def apply_rt_priority(prog: str, priority: int) -> None:
+    """:func:`set_realtime_priority` for a node's ``--rt-priority`` (0: leave it alone).
+
+    Raises
+    ------
+    SystemExit
+        With ``prog``, the option and the reason, when the priority cannot be set.
+    """
+    if priority:
+        try:
+            set_realtime_priority(priority)
+        except (ValueError, PermissionError) as exc:
+            raise SystemExit(f"{prog}: --rt-priority {priority}: {exc}") from None
+
+
 def run_node(prog: str, parser: Any, factory: Any, argv: list[str] | None = None) -> int:
     """Entry point body shared by the nodes: parse, init rclpy, build, spin, shut down.
 
@@ -253,20 +280,9 @@ def run_node(prog: str, parser: Any, factory: Any, argv: list[str] | None = None
     """
     import sys
 
-    parser.add_argument(
-        "--rt-priority",
-        type=int,
-        default=0,
-        metavar="N",
-        help="run under the real-time scheduler, SCHED_FIFO priority N (1-99; needs root or "
-        "CAP_SYS_NICE); 0 (default) = normal scheduling",
-    )
+    add_rt_priority_argument(parser)
     args, ros_args = parser.parse_known_args(sys.argv[1:] if argv is None else argv)
-    if args.rt_priority:
-        try:
-            set_realtime_priority(args.rt_priority)
-        except (ValueError, PermissionError) as exc:
-            raise SystemExit(f"{prog}: --rt-priority {args.rt_priority}: {exc}") from None
+    apply_rt_priority(prog, args.rt_priority)
     apply_network_defaults()
     import rclpy
     from rclpy.exceptions import InvalidParameterTypeException

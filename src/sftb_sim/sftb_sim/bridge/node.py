@@ -49,7 +49,14 @@ from sftb_sim.bridge.daq import (
     UdpAdapter,
     can_bus_factory,
 )
-from sftb_sim.rosutil import apply_network_defaults, sample_qos, watchdog_check_period
+from sftb_sim.rosutil import (
+    add_rt_priority_argument,
+    apply_network_defaults,
+    apply_rt_priority,
+    parameter_type_reason,
+    sample_qos,
+    watchdog_check_period,
+)
 
 if TYPE_CHECKING:
     import can
@@ -470,9 +477,13 @@ def _interrupt(signum: int, frame) -> None:
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``sftb-bridge``."""
     argv = sys.argv[1:] if argv is None else argv
-    args, ros_args = build_parser().parse_known_args(argv)
+    parser = build_parser()
+    add_rt_priority_argument(parser)
+    args, ros_args = parser.parse_known_args(argv)
+    apply_rt_priority("sftb-bridge", args.rt_priority)
     apply_network_defaults()
     import rclpy
+    from rclpy.exceptions import InvalidParameterTypeException
     from rclpy.signals import SignalHandlerOptions
 
     # Our own SIGINT/SIGTERM handling: the context stays up until the bridge has sent the
@@ -491,6 +502,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except (BridgeConfigError, RigError) as exc:
         print(f"sftb-bridge: {exc}", file=sys.stderr)
+        return 1
+    except InvalidParameterTypeException as exc:
+        print(f"sftb-bridge: {parameter_type_reason(exc)}", file=sys.stderr)
         return 1
     finally:
         if bridge is not None:
