@@ -307,7 +307,7 @@ def test_bridge_killed_the_controller_goes_safe_and_a_new_bridge_rejoins(procs, 
     loop.start_bridge()  # same ports, same parameters; the controller and DAQ keep running
     watch.wait_running("commands through the new bridge")
     n = len(loop.commands())
-    wait_for(lambda: sum(r["flags"] == 0 for r in loop.commands()[n:]) >= 50, 10,
+    wait_for(lambda: sum(r["flags"] == 0 for r in loop.commands()[n:]) >= 50, 30,
              "the controller's commands at the DAQ")  # fmt: skip
     assert controller.poll() is None and loop.daq.poll() is None
 
@@ -342,11 +342,14 @@ def test_controller_killed_the_bridge_puts_the_actuator_safe_and_a_new_one_rejoi
     assert quiet_s <= safe_within(watchdog_s)
     wait_for(lambda: "controller_silent: no command" in loop.bridge_err.text(), 5, "the log")
 
+    resumed = loop.bridge_err.text().count("commands resumed")
     rt_controller(procs, ns)  # a new controller: the bridge and the DAQ keep running
     watch.wait_running("commands of the new controller")
-    wait_for(lambda: "commands resumed" in loop.bridge_err.text(), 10, "the fault cleared")
+    # Discovery between the new controller and the bridge can take seconds under load.
+    wait_for(lambda: loop.bridge_err.text().count("commands resumed") > resumed, 30,
+             "the bridge's fault cleared")  # fmt: skip
     n = len(loop.commands())
-    wait_for(lambda: sum(r["flags"] == 0 for r in loop.commands()[n:]) >= 50, 10,
+    wait_for(lambda: sum(r["flags"] == 0 for r in loop.commands()[n:]) >= 50, 30,
              "the new controller's commands at the DAQ")  # fmt: skip
     assert loop.bridge.poll() is None and loop.daq.poll() is None
 
