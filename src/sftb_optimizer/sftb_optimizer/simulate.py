@@ -241,6 +241,19 @@ def _deployed_core(plant, delay, cfg, pi_state, r, noise_unit, noise_std, limit,
     return r.shape[0], False, saturated_count
 
 
+@njit(cache=True, inline="always")
+def _store_trial(row, metrics, status, saturated):
+    """Write one trial of a batch: ``row = (iae, ise, itae, itse, max|e|, status, saturated)``
+    (the columns :func:`simulate_batch` reads)."""
+    row[0] = metrics[0]
+    row[1] = metrics[1]
+    row[2] = metrics[2]
+    row[3] = metrics[3]
+    row[4] = metrics[4]
+    row[5] = status
+    row[6] = saturated
+
+
 @njit(cache=True, parallel=True)
 def _deployed_batch(ad_t, bd, c, delay, cfg, pi_state, t, r, noise_unit, noise_std, limit, out):
     """Run :func:`_deployed_core` for each plant; trapezoid metrics into ``out``."""
@@ -257,18 +270,10 @@ def _deployed_batch(ad_t, bd, c, delay, cfg, pi_state, t, r, noise_unit, noise_s
             limit,
             records,
         )
-        out[i, 6] = saturated_count
         if diverged:
-            out[i, :5] = math.inf
-            out[i, 5] = _STATUS_DIVERGED
+            _store_trial(out[i], _INF_METRICS, _STATUS_DIVERGED, saturated_count)
         else:
-            iae, ise, itae, itse, max_abs = trapezoid_metrics(t, records[1])
-            out[i, 0] = iae
-            out[i, 1] = ise
-            out[i, 2] = itae
-            out[i, 3] = itse
-            out[i, 4] = max_abs
-            out[i, 5] = _STATUS_OK
+            _store_trial(out[i], trapezoid_metrics(t, records[1]), _STATUS_OK, saturated_count)
 
 
 @njit(cache=True)
@@ -534,13 +539,7 @@ def _continuous_batch(
             noise_unit,
             (rec, rec, rec),
         )
-        out[i, 0] = iae
-        out[i, 1] = ise
-        out[i, 2] = itae
-        out[i, 3] = itse
-        out[i, 4] = max_abs
-        out[i, 5] = status
-        out[i, 6] = sat
+        _store_trial(out[i], (iae, ise, itae, itse, max_abs), status, sat)
 
 
 # ==============================================================================================
