@@ -52,6 +52,9 @@ def main() -> None:
     parser.add_argument("--pressure-gain", type=float, default=1.0, help="bridge's Pa per raw")
     parser.add_argument("--pressure-offset", type=float, default=0.0, help="bridge's offset [Pa]")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--start-silent", action="store_true", help="send no samples until stdin says resume"
+    )
     args = parser.parse_args()
 
     from sftb_sim.plant import PlantParameters
@@ -66,6 +69,8 @@ def main() -> None:
     foreign.bind((args.foreign_host, 0))
     bridge = (args.host, args.bridge_port)
     silent = threading.Event()
+    if args.start_silent:
+        silent.set()
 
     def control() -> None:
         for line in sys.stdin:

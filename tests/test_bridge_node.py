@@ -84,7 +84,9 @@ class Peer:
         reliable = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
         self._command_type = ActuatorCommand
         self.pub = self.node.create_publisher(ActuatorCommand, "command", reliable)
-        self.node.create_subscription(FluidPressure, "load_cell", self._on_sample, reliable)
+        self.sub = self.node.create_subscription(
+            FluidPressure, "load_cell", self._on_sample, reliable
+        )
         self.node.create_subscription(ControllerState, "controller_state", self._on_state, reliable)
         self.lock = threading.Lock()
         self.samples: list = []  # FluidPressure messages
@@ -126,7 +128,7 @@ class Peer:
 
     def wait_matched(self, subscribers: bool = True) -> None:
         """Wait until a load_cell publisher (and command subscriber) has matched ours."""
-        wait_for(lambda: self.node.count_publishers("load_cell") >= 1, 10.0, "load_cell")
+        wait_for(lambda: self.sub.get_publisher_count() >= 1, 10.0, "load_cell")
         if subscribers:
             wait_for(lambda: self.pub.get_subscription_count() >= 1, 10.0, "command subscriber")
 
@@ -304,7 +306,7 @@ GAIN_PA, OFFSET_PA = 1.0e4, -50.0  # calibration of the UDP runs: Pa = raw * 1e4
 class UdpLoop:
     """fake_daq.py + sftb-bridge (adapter udp) as processes."""
 
-    def __init__(self, procs, ns: str, **params) -> None:
+    def __init__(self, procs, ns: str, start_silent: bool = False, **params) -> None:
         self.procs, self.ns = procs, ns
         bridge_port, daq_port = free_udp_port(), free_udp_port()
         self.daq = procs.python(
@@ -312,6 +314,7 @@ class UdpLoop:
             "--port", str(daq_port), "--bridge-port", str(bridge_port),
             "--period", str(PERIOD_S), "--garbage-every", "3",
             "--pressure-gain", str(GAIN_PA), "--pressure-offset", str(OFFSET_PA),
+            *(["--start-silent"] if start_silent else []),
             stdin=subprocess.PIPE,
         )  # fmt: skip
         self.daq_out = Lines(self.daq.stdout)
@@ -365,8 +368,10 @@ def is_subsequence(items: list, sequence: list) -> bool:
 
 
 def test_udp_end_to_end_with_garbage(procs, peer):
-    loop = UdpLoop(procs, peer.node.get_namespace())
+    # Samples flow only once the peer is matched, so the bridge's count is the peer's.
+    loop = UdpLoop(procs, peer.node.get_namespace(), start_silent=True)
     peer.wait_matched()
+    loop.control("resume")
     wait_for(lambda: peer.count() >= 200, 20.0, "200 samples")
     loop.control("silent")
     time.sleep(0.1)  # the last datagrams in flight
