@@ -10,13 +10,21 @@ plot (each channel's pressure against the reference, the disturbances marked). W
 from __future__ import annotations
 
 import argparse
-import json
-import math
 import sys
 
-from sftb_sim.rosutil import apply_network_defaults, message_to_dict
+from sftb_optimizer.optimizer_client import (
+    DEFAULT_NODE,
+    client_node,
+    node_path,
+    print_json,
+    wait_for_optimizer,
+)
 
-DEFAULT_NODE = "/sftb/optimizer"
+#: How to start what a disturbance trial needs.
+HINT = (
+    "start it with `sftb-optimizer` next to `sftb-twin --ros-args -p model:=rftb` and one "
+    "`sftb-controller` per channel, or name another one with --node"
+)
 #: Printed figures: field of sftb_msgs/ChannelDisturbanceResult -> column heading.
 COLUMNS = {
     "steady_state_error_pa": "steady-state error [Pa]",
@@ -100,23 +108,11 @@ def _table(result) -> str:
     return "\n".join(lines)
 
 
-def _json_ready(value):
-    """Non-finite floats as None (strict JSON)."""
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, dict):
-        return {k: _json_ready(v) for k, v in value.items()}
-    if isinstance(value, list):
-        return [_json_ready(v) for v in value]
-    return value
-
-
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``sftb-disturbance``; exit 0 when the trial ran, 1 when it failed, 2 when
     there is no optimizer."""
     args = build_parser().parse_args(argv)
-    node_name = args.node if args.node.startswith("/") else "/" + args.node
-    apply_network_defaults()
+    node_name = node_path(args.node)
     import rclpy
 
     from sftb_msgs.msg import DisturbanceSignal
@@ -127,12 +123,11 @@ def main(argv: list[str] | None = None) -> int:
     profile.reference_pa, profile.duration_s = args.reference_pa, args.duration
     profile.noise_seed, profile.band_fraction = args.seed, args.band_fraction
     profile.signals = [DisturbanceSignal(**fields) for fields in args.step + args.periodic]
-    rclpy.init(args=["sftb-disturbance"])
-    node = rclpy.create_node("sftb_disturbance_cli")
-    try:
+    with client_node("sftb-disturbance") as node:
         client = node.create_client(RunDisturbanceTrial, f"{node_name}/run_disturbance_trial")
-        if not client.wait_for_service(timeout_sec=10.0):
-            print(f"sftb-disturbance: no optimizer at {node_name} (waited 10 s)", file=sys.stderr)
+        if not wait_for_optimizer(
+            "sftb-disturbance", client.wait_for_service, node_name, args.timeout, HINT
+        ):
             return 2
         future = client.call_async(request)
         rclpy.spin_until_future_complete(node, future, timeout_sec=args.timeout)
@@ -141,13 +136,10 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         result = future.result().result
         if args.json:
-            print(json.dumps(_json_ready(message_to_dict(result))))
+            print_json(result)
         else:
             print(_table(result))
         return 0 if result.status == "ok" else 1
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
 
 
 if __name__ == "__main__":

@@ -1,0 +1,269 @@
+"""What the command-line clients of a running ``sftb-optimizer`` share (``sftb-trial``,
+``sftb-optimize``, ``sftb-disturbance``).
+
+A one-line-error argument parser, the node and chirp options, the client's rclpy node
+(loopback discovery unless configured otherwise, ``SIGINT`` left to the command), the wait
+for the optimizer with a message that names what is missing, and JSON output of a result
+message.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from typing import Any, NoReturn
+
+from sftb_controller.chirp import CHIRP_KINDS, ChirpError, ChirpProfile, thesis_chirp
+from sftb_sim.rosutil import apply_network_defaults, message_to_dict
+
+DEFAULT_NODE = "/sftb/optimizer"
+#: Longest wait for the optimizer's service or action to appear [s].
+DISCOVERY_S = 10.0
+#: How to start what is missing, for the SFTB's chirp trials and co-design.
+SFTB_HINT = (
+    "start it with `sftb-optimizer` next to `sftb-twin` and `sftb-controller` "
+    "(same ROS_DOMAIN_ID), or name another one with --node"
+)
+#: Field of :class:`~sftb_controller.chirp.ChirpProfile` -> the option that sets it.
+CHIRP_OPTIONS = {
+    "kind": "--kind",
+    "f0_hz": "--f0",
+    "f1_hz": "--f1",
+    "duration_s": "--duration",
+    "amplitude_pa": "--amplitude",
+    "offset_pa": "--offset",
+    "noise_seed": "--seed",
+    "custom_time_s": "--breakpoint",
+    "custom_frequency_hz": "--breakpoint",
+}
+
+
+class Parser(argparse.ArgumentParser):
+    """An argument parser whose errors are one line, ``PROG: error: REASON``, exit code 2."""
+
+    def error(self, message: str) -> NoReturn:
+        """Print ``message`` on one line and exit with code 2."""
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def number(minimum: float, *, strict: bool = False) -> Callable[[str], float]:
+    """An ``argparse`` type: a finite number ``>= minimum`` (``> minimum`` when ``strict``).
+
+    Parameters
+    ----------
+    minimum : float
+        The lower bound.
+    strict : bool
+        Whether ``minimum`` itself is refused.
+
+    Returns
+    -------
+    callable
+        ``str -> float``, raising :class:`argparse.ArgumentTypeError` with the rule.
+    """
+    rule = f"{'>' if strict else '>='} {minimum:g}"
+
+    def convert(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+        if not (math.isfinite(value) and (value > minimum if strict else value >= minimum)):
+            raise argparse.ArgumentTypeError(f"must be finite and {rule} (got {text!r})")
+        return value
+
+    return convert
+
+
+def add_client_options(parser: argparse.ArgumentParser, timeout_s: float) -> None:
+    """Add ``--node``, ``--timeout`` and ``--json``.
+
+    Parameters
+    ----------
+    parser : argparse.ArgumentParser
+        The command's parser.
+    timeout_s : float
+        Default of ``--timeout`` [s].
+    """
+    parser.add_argument(
+        "--node", default=DEFAULT_NODE, help=f"the sftb-optimizer node (default {DEFAULT_NODE})"
+    )
+    parser.add_argument(
+        "--timeout", type=number(0.0, strict=True), default=timeout_s, metavar="S",
+        help=f"seconds to wait for the result (default {timeout_s:g}); at most "
+        f"{DISCOVERY_S:g} s of it for the optimizer to appear",
+    )  # fmt: skip
+    parser.add_argument("--json", action="store_true", help="print the result as one JSON object")
+
+
+def _breakpoint(text: str) -> tuple[float, float]:
+    """``T_S:F_HZ`` -> ``(time [s], frequency [Hz])`` of a custom sweep's breakpoint."""
+    time_s, _, freq_hz = text.partition(":")
+    try:
+        return float(time_s), float(freq_hz)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected T_S:F_HZ, e.g. 0.5:20 (got {text!r})") from None
+
+
+def add_chirp_options(parser: argparse.ArgumentParser) -> None:
+    """Add the chirp profile's options; their defaults are the thesis chirp.
+
+    Parameters
+    ----------
+    parser : argparse.ArgumentParser
+        The command's parser; :func:`chirp_profile` reads the options back.
+    """
+    base = thesis_chirp()
+    group = parser.add_argument_group(
+        "chirp (r(t) = offset + amplitude*sin(phase(t)); default: the thesis chirp, "
+        f"{base.kind} {base.f0_hz:g} -> {base.f1_hz:g} Hz over {base.duration_s:g} s, amplitude "
+        f"{base.amplitude_pa:g} Pa)"
+    )
+    group.add_argument(
+        "--kind", choices=CHIRP_KINDS, default=base.kind,
+        help="sweep: linear or log in frequency, or custom (piecewise linear, --breakpoint)",
+    )  # fmt: skip
+    floats = (
+        ("--f0", "HZ", base.f0_hz, "start frequency [Hz]"),
+        ("--f1", "HZ", base.f1_hz, "end frequency [Hz], > --f0"),
+        ("--duration", "S", base.duration_s, "trial duration [s]"),
+        ("--amplitude", "PA", base.amplitude_pa, "sine amplitude [Pa]"),
+        ("--offset", "PA", base.offset_pa, "constant pressure offset [Pa]"),
+    )
+    for option, metavar, default, text in floats:
+        group.add_argument(
+            option,
+            type=float,
+            default=default,
+            metavar=metavar,
+            help=f"{text} (default {default:g})",
+        )
+    group.add_argument(
+        "--seed", type=int, default=base.noise_seed, metavar="N",
+        help=f"the twin's sensor-noise seed for the trial (default {base.noise_seed})",
+    )  # fmt: skip
+    group.add_argument(
+        "--breakpoint", action="append", default=[], type=_breakpoint, metavar="T_S:F_HZ",
+        help="--kind custom: instantaneous frequency F_HZ [Hz] at time T_S [s]; repeat, "
+        "times increasing from 0 to --duration",
+    )  # fmt: skip
+
+
+def chirp_profile(parser: argparse.ArgumentParser, args: argparse.Namespace) -> ChirpProfile:
+    """The validated profile of :func:`add_chirp_options`' options.
+
+    Parameters
+    ----------
+    parser : argparse.ArgumentParser
+        Reports an invalid value (exit code 2, naming the option and the field).
+    args : argparse.Namespace
+        The parsed command line.
+
+    Returns
+    -------
+    ChirpProfile
+        The profile.
+    """
+    try:
+        return ChirpProfile(
+            kind=args.kind,
+            f0_hz=args.f0,
+            f1_hz=args.f1,
+            duration_s=args.duration,
+            amplitude_pa=args.amplitude,
+            offset_pa=args.offset,
+            noise_seed=args.seed,
+            custom_time_s=tuple(t for t, _ in args.breakpoint),
+            custom_frequency_hz=tuple(f for _, f in args.breakpoint),
+        )
+    except ChirpError as exc:
+        field, _, rule = str(exc).partition(": ")
+        parser.error(f"{CHIRP_OPTIONS.get(field, field)}: {field} {rule}")
+
+
+def node_path(name: str) -> str:
+    """``name`` as an absolute node name (``sftb/optimizer`` -> ``/sftb/optimizer``)."""
+    return name if name.startswith("/") else "/" + name
+
+
+@contextmanager
+def client_node(prog: str) -> Iterator[Any]:
+    """An rclpy node for the command ``prog``, shut down on exit.
+
+    Discovery stays on the loopback unless configured otherwise
+    (:func:`~sftb_sim.rosutil.apply_network_defaults`). rclpy installs no ``SIGINT``
+    handler: Ctrl-C is Python's ``KeyboardInterrupt`` unless the command installs its own.
+
+    Parameters
+    ----------
+    prog : str
+        The command's name; the node is ``<prog>_cli`` with ``_`` for ``-``.
+
+    Yields
+    ------
+    rclpy.node.Node
+        The node.
+    """
+    apply_network_defaults()
+    import rclpy
+    from rclpy.signals import SignalHandlerOptions
+
+    rclpy.init(args=[prog], signal_handler_options=SignalHandlerOptions.NO)
+    node = rclpy.create_node(f"{prog.replace('-', '_')}_cli")
+    try:
+        yield node
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+
+
+def wait_for_optimizer(
+    prog: str, wait: Callable[..., bool], node_name: str, timeout_s: float, hint: str = SFTB_HINT
+) -> bool:
+    """Wait until the optimizer's service or action is there, or say what is missing.
+
+    Parameters
+    ----------
+    prog : str
+        The command's name, for the message.
+    wait : callable
+        ``wait_for_service`` of a service client or ``wait_for_server`` of an action client.
+    node_name : str
+        The optimizer node, for the message.
+    timeout_s : float
+        The command's timeout [s]; the wait is at most :data:`DISCOVERY_S` of it.
+    hint : str
+        How to start what is missing.
+
+    Returns
+    -------
+    bool
+        True when it is there; otherwise the message is on stderr.
+    """
+    waited = min(DISCOVERY_S, timeout_s)
+    if wait(timeout_sec=waited):
+        return True
+    print(
+        f"{prog}: no sftb-optimizer at {node_name} (waited {waited:g} s): {hint}", file=sys.stderr
+    )
+    return False
+
+
+def json_ready(value: Any) -> Any:
+    """Non-finite floats as None (strict JSON), in nested dicts and lists too."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: json_ready(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [json_ready(v) for v in value]
+    return value
+
+
+def print_json(msg: Any) -> None:
+    """Print a ROS message as one line of strict JSON."""
+    print(json.dumps(json_ready(message_to_dict(msg))))
