@@ -24,6 +24,8 @@ setup(
             "sftb-demo = sftb_optimizer.demo:main",
             "sftb-calibrate = sftb_optimizer.calibrate:main",
             "sftb-disturbance = sftb_optimizer.disturbance_cli:main",
+            "sftb-trial = sftb_optimizer.trial_cli:main",
+            "sftb-optimize = sftb_optimizer.optimize_cli:main",
         ]
     },
 )

@@ -1,0 +1,145 @@
+"""``sftb-trial``: run one chirp trial through a running ``sftb-optimizer``.
+
+Calls the optimizer's ``~/run_trial`` (sftb_msgs/RunTrial): the optimizer sets the gains on
+the controller when ``--kp``/``--ki`` are given, records the namespace to one MCAP file, runs
+the chirp through the live loop and scores it. Prints the status, IAE/ISE/ITAE/ITSE, the
+largest error, the samples and the recording (``--json``: the whole
+sftb_msgs/TrialResult). Exit 0 when the trial ran, 1 when it was aborted or failed, 2 on
+bad input, without an optimizer, or without a result in time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from typing import Any
+
+from sftb_optimizer.optimizer_client import (
+    Parser,
+    add_chirp_options,
+    add_client_options,
+    chirp_profile,
+    client_node,
+    node_path,
+    number,
+    print_json,
+    wait_for_optimizer,
+)
+
+PROG = "sftb-trial"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Command-line interface of ``sftb-trial``."""
+    parser = Parser(
+        prog=PROG,
+        description="Run one chirp trial through the live loop (sftb-twin or a rig, "
+        "sftb-controller) by way of a running sftb-optimizer's ~/run_trial, recorded to MCAP "
+        "in the optimizer's out_dir, and print its indices. Exit 0: the trial ran; 1: aborted "
+        "or failed; 2: bad input, no optimizer, or no result in time. Example: "
+        "sftb-trial --duration 0.2 --kp 1e-7 --ki 1e-6 --trial-id short",
+    )
+    add_chirp_options(parser)
+    gains = parser.add_argument_group("gains (both or neither; default: keep the controller's)")
+    gains.add_argument(
+        "--kp", type=number(0.0), metavar="V/PA", help="proportional gain to set first [V/Pa]"
+    )
+    gains.add_argument(
+        "--ki", type=number(0.0), metavar="V/(PA*S)", help="integral gain to set first [V/(Pa*s)]"
+    )
+    parser.add_argument(
+        "--trial-id", default="", help="name of the trial and its files (default: generated)"
+    )
+    add_client_options(parser, timeout_s=300.0)
+    return parser
+
+
+def summary(result: Any) -> str:
+    """The trial's outcome as text.
+
+    Parameters
+    ----------
+    result : sftb_msgs.msg.TrialResult
+        The optimizer's answer.
+
+    Returns
+    -------
+    str
+        Status and message; for a trial that ran, its chirp, loop, gains, indices and
+        recording.
+    """
+    lines = [
+        f"trial {result.trial_id or '-'} ({result.source or '-'}): {result.status}"
+        + (f": {result.message}" if result.message else "")
+    ]
+    if result.samples:
+        p, g = result.profile, result.gains
+        lines += [
+            f"  chirp: {p.kind} {p.f0:g} -> {p.f1:g} Hz over {p.duration:g} s, amplitude "
+            f"{p.amplitude:g} Pa, offset {p.offset:g} Pa, noise seed {p.noise_seed}",
+            f"  loop: Ts = {result.period_s:g} s, delay {result.delay_samples} sample(s); gains "
+            f"kp={g.kp:g} V/Pa, ki={g.ki:g} V/(Pa*s)",
+            f"  IAE {result.iae:.6g} Pa*s   ISE {result.ise:.6g} Pa^2*s   "
+            f"ITAE {result.itae:.6g} Pa*s^2   ITSE {result.itse:.6g} Pa^2*s^2",
+            f"  max |e| {result.max_abs_error_pa:.6g} Pa over {result.samples} samples",
+        ]
+    if result.mcap_path:
+        lines.append(f"  recording: {result.mcap_path}")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``sftb-trial``.
+
+    Parameters
+    ----------
+    argv : list of str, optional
+        The arguments (default: the command line).
+
+    Returns
+    -------
+    int
+        0 when the trial ran, 1 when it was aborted or failed, 2 on bad input, without an
+        optimizer, or without a result within ``--timeout``.
+    """
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    profile = chirp_profile(parser, args)
+    if (args.kp is None) != (args.ki is None):
+        parser.error(f"{'--ki' if args.ki is None else '--kp'}: give both gains or neither")
+    node_name = node_path(args.node)
+    import rclpy
+
+    from sftb_msgs.srv import RunTrial
+
+    request = RunTrial.Request(trial_id=args.trial_id, use_gains=args.kp is not None)
+    profile.fill_msg(request.profile)
+    if request.use_gains:
+        request.gains.kp, request.gains.ki = args.kp, args.ki
+    deadline = time.monotonic() + args.timeout
+    with client_node(PROG) as node:
+        client = node.create_client(RunTrial, f"{node_name}/run_trial")
+        if not wait_for_optimizer(PROG, client.wait_for_service, node_name, args.timeout):
+            return 2
+        future = client.call_async(request)
+        try:
+            rclpy.spin_until_future_complete(
+                node, future, timeout_sec=max(deadline - time.monotonic(), 0.0)
+            )
+        except KeyboardInterrupt:
+            print(f"{PROG}: interrupted; {node_name} finishes the trial", file=sys.stderr)
+            return 130
+        if not future.done():
+            print(f"{PROG}: no result from {node_name} within {args.timeout:g} s", file=sys.stderr)
+            return 2
+        result = future.result().result
+        if args.json:
+            print_json(result)
+        else:
+            print(summary(result))
+        return 0 if result.status == "ok" else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
