@@ -6,7 +6,8 @@
   the bridge's own watchdog puts the actuator (the fake DAQ) to 0 V within its time;
 - the optimizer is SIGKILLed while recording: ``sftb-mcap recover`` gives back everything
   but the open chunk (at most 0.1 s of samples);
-- each node killed and restarted rejoins the loop while the others keep running.
+- each node killed and restarted rejoins the loop while the others keep running; a
+  controller restarted mid-trial (without the trial's profile) aborts the trial.
 
 A second ``Optimize`` goal while one runs is rejected (never interleaved):
 ``test_optimizer_node.py::test_optimize_pushes_verified_gains``; the same for a second
@@ -378,3 +379,22 @@ def test_each_node_restarted_rejoins_the_lockstep_loop(procs, ros_node, tmp_path
         print(f"{name} SIGKILLed and restarted: trial ok after {time.monotonic() - began:.1f} s")
         assert {k: p.pid for k, p in running.items() if k != name} == others
         assert all(p.poll() is None for p in running.values()), name
+
+
+@pytest.mark.slow
+def test_controller_restarted_mid_trial_the_trial_is_aborted_not_misreported(
+    procs, ros_node, tmp_path
+):
+    """A controller restarted during a trial answers without the trial's profile (and with a
+    fresh integral): the samples would all arrive, but the trial must not pass as ``ok``."""
+    _, controller, _ = start(procs, tmp_path)
+    watch = LoopWatch(ros_node)
+    future = watch.start_trial("restarted", until_s=0.3)
+    kill(controller)
+    procs.start(*controller_args())
+    spin_until(ros_node, future.done, 120, "the trial's end")
+    result = future.result().result
+    assert result.status == "aborted", result.message
+    assert "reference differs from the trial's profile" in result.message, result.message
+    assert "restarted during the trial?" in result.message
+    check_mcap(result.mcap_path)  # still a complete recording of what happened

@@ -6,6 +6,7 @@ import json
 import math
 import subprocess
 
+import numpy as np
 import pytest
 from conftest import spin_until
 
@@ -87,7 +88,8 @@ def test_run_trial_reproduces_the_offline_figure_and_records_it(procs, ros_node,
         conns = [c for c in reader.connections if c.topic == "/sftb/controller_state"]
         for conn, _, raw in reader.messages(connections=conns):
             values_rosbags.append(reader.deserialize(raw, conn.msgtype).error_pa)
-    assert values_rosbags == values_mcap
+    # A watchdog's safe answer after the trial has error NaN (no measurement): NaN == NaN here.
+    np.testing.assert_array_equal(values_rosbags, values_mcap)
 
 
 def test_optimize_pushes_verified_gains(procs, ros_node, tmp_path):

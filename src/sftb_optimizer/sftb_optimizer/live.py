@@ -154,11 +154,19 @@ class _StateCollector:
             self.states.setdefault(stamp, msg)
             self.last_wall = time.monotonic()
 
-    def trial(self, n: int, period_ns: int) -> LiveTrial:
-        """The samples ``0 .. n`` as a :class:`LiveTrial` (all must have arrived)."""
+    def trial(self, n: int, period_ns: int, profile: ChirpProfile) -> LiveTrial:
+        """The samples ``0 .. n`` as a :class:`LiveTrial` (all must have arrived).
+
+        Raises
+        ------
+        LiveLoopError
+            If the controller's reference differs from ``profile`` at a sample it answered
+            without a fault: it was not running this trial's profile there (e.g. it was
+            restarted during the trial and came back without it).
+        """
         msgs = [self.states[k * period_ns] for k in range(n + 1)]
         stamps = np.arange(n + 1, dtype=np.int64) * period_ns
-        return LiveTrial(
+        live = LiveTrial(
             stamps_ns=stamps,
             t=time_from_stamp_ns(stamps),
             r=np.array([m.reference_pa for m in msgs]),
@@ -167,6 +175,16 @@ class _StateCollector:
             u=np.array([m.command_v for m in msgs]),
             faults=sum(1 for m in msgs if m.fault_code),
         )
+        # Per-sample and vectorised evaluation are bit-identical: compare exactly.
+        answered = np.array([m.fault_code == 0 for m in msgs])
+        wrong = np.flatnonzero(answered & (live.r != profile.evaluate(live.t)))
+        if wrong.size:
+            raise LiveLoopError(
+                f"the controller's reference differs from the trial's profile at {wrong.size} "
+                f"of {n + 1} samples (first: sample {wrong[0]}): it was not running this "
+                "trial's profile (restarted during the trial?)"
+            )
+        return live
 
 
 class LoopClient:
@@ -428,4 +446,4 @@ class LoopClient:
         finally:
             for collector in collectors.values():
                 collector.until_ns = None
-        return {name: c.trial(n, period_ns) for name, c in collectors.items()}
+        return {name: c.trial(n, period_ns, loops[name][2]) for name, c in collectors.items()}
