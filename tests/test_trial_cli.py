@@ -1,0 +1,142 @@
+"""sftb-trial and sftb-optimize against the real twin, controller and optimizer."""
+
+from __future__ import annotations
+
+import json
+import re
+import signal
+import subprocess
+import time
+
+import pytest
+from conftest import spin_until
+
+KP, KI = 1e-7, 1e-6
+SHORT = ("--duration", "0.2")  # a 0.2-s chirp: 2001 samples at the default 1e-4 s
+
+
+def start_loop(procs, tmp_path, ros_node) -> None:
+    """Twin, controller (kp=1e-7, ki=1e-6, period 1e-4 s) and optimizer, in lockstep; returns
+    once the optimizer's service and action are there."""
+    from rclpy.action import ActionClient
+
+    from sftb_msgs.action import Optimize
+    from sftb_msgs.srv import RunTrial
+
+    procs.start("sftb-twin", "--ros-args", "-p", "run_steps:=1")
+    procs.start("sftb-controller", "--ros-args", "-p", f"kp:={KP}", "-p", f"ki:={KI}")
+    procs.start("sftb-optimizer", "--ros-args", "-p", f"out_dir:={tmp_path}")
+    service = ros_node.create_client(RunTrial, "/sftb/optimizer/run_trial")
+    action = ActionClient(ros_node, Optimize, "/sftb/optimizer/optimize")
+    spin_until(ros_node, lambda: service.service_is_ready() and action.server_is_ready(),
+               60, what="the optimizer")  # fmt: skip
+
+
+def run(procs, *args: str, timeout: float = 120.0) -> subprocess.CompletedProcess:
+    return subprocess.run(list(args), capture_output=True, text=True, timeout=timeout,
+                          env=procs.env)  # fmt: skip
+
+
+def test_bad_input_exits_2_naming_the_field(ros_env):
+    cases = {
+        ("sftb-trial", "--f0", "5", "--f1", "5"): "--f1: f1_hz must be > f0_hz",
+        ("sftb-trial", "--duration", "0"): "--duration: duration_s must be > 0",
+        ("sftb-trial", "--kp", "1e-7"): "--ki: give both gains or neither",
+        ("sftb-trial", "--kp", "-1", "--ki", "0"): "argument --kp: must be finite and >= 0",
+        ("sftb-trial", "--kind", "custom"): "--kind: kind 'custom' needs exactly one of",
+        ("sftb-optimize", "--starts", "0"): "--starts: must be >= 1",
+        ("sftb-optimize", "--min-pm", "nan"): "argument --min-pm: must be finite and > 0",
+        ("sftb-optimize", "--f1", "0.5"): "--f1: f1_hz must be > f0_hz",
+    }
+    for argv, reason in cases.items():
+        out = subprocess.run(argv, capture_output=True, text=True, timeout=60, env=ros_env)
+        assert out.returncode == 2, (argv, out.stderr)
+        assert out.stderr.count("\n") == 1 and reason in out.stderr, (argv, out.stderr)
+        assert out.stdout == ""
+
+
+@pytest.mark.ros
+def test_without_an_optimizer_both_say_what_is_missing_quickly(procs):
+    for command in ("sftb-trial", "sftb-optimize"):
+        started = time.monotonic()
+        out = run(procs, command, "--timeout", "1", "--node", "/nowhere/optimizer")
+        assert out.returncode == 2, out.stderr
+        assert "no sftb-optimizer at /nowhere/optimizer (waited 1 s): start it with" in out.stderr
+        assert time.monotonic() - started < 20, command
+
+
+@pytest.mark.ros
+def test_trial_runs_through_the_live_loop_and_is_recorded(procs, ros_node, tmp_path):
+    from sftb_optimizer.mcap_io import read_messages, read_metadata
+
+    start_loop(procs, tmp_path, ros_node)
+    out = run(procs, "sftb-trial", *SHORT, "--kp", str(KP), "--ki", str(KI), "--seed", "3",
+              "--trial-id", "short")  # fmt: skip
+    assert out.returncode == 0, out.stdout + out.stderr
+    lines = out.stdout.splitlines()
+    assert lines[0] == "trial short (twin): ok"
+    assert "linear 1 -> 50 Hz over 0.2 s" in out.stdout and "noise seed 3" in out.stdout
+    assert f"kp={KP:g} V/Pa, ki={KI:g} V/(Pa*s)" in out.stdout
+    assert "over 2001 samples" in out.stdout
+    assert lines[-1] == f"  recording: {tmp_path / 'short.mcap'}"
+    meta = read_metadata(tmp_path / "short.mcap")["sftb_trial"]
+    assert json.loads(meta["samples"]) == 2001 and meta["status"] == "ok"
+    iae = float(meta["iae"])
+    assert f"IAE {iae:.6g} Pa*s" in out.stdout
+    assert len(read_messages(tmp_path / "short.mcap", ["/sftb/controller_state"])) >= 2001
+
+    # --json: the whole TrialResult; the same seed gives the same figures.
+    again = run(procs, "sftb-trial", *SHORT, "--seed", "3", "--trial-id", "again", "--json")
+    assert again.returncode == 0, again.stderr
+    result = json.loads(again.stdout)
+    assert result["status"] == "ok" and result["samples"] == 2001
+    assert result["iae"] == pytest.approx(iae, rel=1e-12)
+    assert result["mcap_path"] == str(tmp_path / "again.mcap")
+
+    # A profile the client cannot check (it reaches past the actuator) is the optimizer's
+    # and the controller's to refuse: the trial is not ok and the reason names the field.
+    far = run(procs, "sftb-trial", *SHORT, "--amplitude", "1e9", "--trial-id", "far")
+    assert far.returncode == 1, far.stdout + far.stderr
+    assert "amplitude" in far.stdout.splitlines()[0], far.stdout
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_optimize_progress_result_rejection_and_cancel(procs, ros_node, tmp_path):
+    start_loop(procs, tmp_path, ros_node)
+    # A small controller-only goal, pushed: one progress line per feedback, then the result.
+    out = run(procs, "sftb-optimize", "--mode", "controller", "--starts", "1", "--push",
+              timeout=300)  # fmt: skip
+    assert out.returncode == 0, out.stdout + out.stderr
+    progress = [ln for ln in out.stderr.splitlines() if " evaluations, best IAE " in ln]
+    assert progress and progress[0].startswith("sftb-optimize: searching: ")
+    assert progress[-1].startswith("sftb-optimize: verifying: ")
+    assert "converged" in out.stdout.splitlines()[0] and "  pushed: yes" in out.stdout
+    live, predicted = re.search(r"; live (\S+) vs predicted (\S+)", out.stdout).groups()
+    assert live == predicted and "parameters: unchanged" in out.stdout
+    kp = float(out.stdout.split("gains: kp ")[1].split(" -> ")[1].split()[0])
+    got = run(procs, "sftb-gains", "get")
+    assert f"kp={kp:g}" in got.stdout, got.stdout
+
+    # A long integrated goal: a second goal meanwhile is rejected; Ctrl-C cancels the first.
+    long = procs.start("sftb-optimize", "--mode", "integrated", "--json")
+    deadline = time.monotonic() + 60
+    first = long.stderr.readline()
+    while "searching" not in first:
+        assert first and time.monotonic() < deadline, "no progress from sftb-optimize"
+        first = long.stderr.readline()
+    second = run(procs, "sftb-optimize", "--mode", "controller", "--starts", "1")
+    assert second.returncode == 1 and "goal rejected by /sftb/optimizer: it is busy" in (
+        second.stderr
+    ), second.stderr
+    long.send_signal(signal.SIGINT)
+    stdout, stderr = long.communicate(timeout=60)
+    assert long.returncode == 1, stderr
+    assert "Ctrl-C: canceling the goal" in stderr and "goal canceled" in stderr, stderr
+    result = json.loads(stdout)
+    assert result["status"] == "canceled" and not result["pushed"]
+    assert "canceled" in result["message"]
+
+    # The optimizer is free again.
+    after = run(procs, "sftb-trial", *SHORT, "--trial-id", "after")
+    assert after.returncode == 0 and "trial after (twin): ok" in after.stdout, after.stdout
