@@ -157,7 +157,7 @@ def main() -> int:
     parser.add_argument("--trials", type=int, default=3, help="lockstep trials to time")
     parser.add_argument(
         "--rt-priority", type=int, default=0, metavar="N",
-        help="real-time stage: twin and controller under SCHED_FIFO priority N (0 = off)",
+        help="twin and controller under SCHED_FIFO priority N (0 = normal scheduling)",
     )  # fmt: skip
     parser.add_argument("--pong", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -188,9 +188,10 @@ def main() -> int:
         f"(round trip median {rtt_median * 1e3:.3f} ms, p99 {rtt_p99 * 1e3:.3f} ms)"
     )
 
+    rt_arg = f"--rt-priority={args.rt_priority}"
     procs = [
-        start(env, "sftb-twin"),
-        start(env, "sftb-controller", "--ros-args", "-p", "kp:=1e-7", "-p", "ki:=1e-6"),
+        start(env, "sftb-twin", rt_arg),
+        start(env, "sftb-controller", rt_arg, "--ros-args", "-p", "kp:=1e-7", "-p", "ki:=1e-6"),
     ]
     try:
         lockstep_node = rclpy.create_node("bench_lockstep")
@@ -202,14 +203,15 @@ def main() -> int:
     lockstep_node.destroy_node()
     best = max(rates)
     verdict = "goal met" if best >= 3000 else "goal missed"
+    sched = f"SCHED_FIFO {args.rt_priority}" if args.rt_priority else "normal scheduling"
     print(
-        f"2) lockstep, 1-s trial at Ts = 1e-4 s: {best:.0f} steps/s best of {len(rates)} "
+        f"2) lockstep, 1-s trial at Ts = 1e-4 s ({sched}): {best:.0f} steps/s best of {len(rates)} "
         f"({', '.join(f'{r:.0f}' for r in rates)}); ratio to the floor {best / rate_floor:.2f}; "
         f"1-s trial in {10001 / best:.2f} s wall -> goal 3000 steps/s: {verdict}"
     )
 
     period = 1e-3
-    rt = [f"--rt-priority={args.rt_priority}", "--ros-args", "-p", "mode:=realtime"]
+    rt = [rt_arg, "--ros-args", "-p", "mode:=realtime"]
     rt += ["-p", f"period:={period}"]
     procs = [
         start(env, "sftb-twin", *rt),
@@ -224,7 +226,6 @@ def main() -> int:
         stop(procs)
     share = misses / max(samples, 1)
     verdict = "goal met" if share <= 1e-3 else "goal missed"
-    sched = f"SCHED_FIFO {args.rt_priority}" if args.rt_priority else "normal scheduling"
     print(
         f"3) real time at 1 kHz for {args.duration:g} s ({sched}): {samples} samples "
         f"({samples / args.duration:.0f}/s), controller deadline misses {misses} "
