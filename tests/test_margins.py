@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cmath
 import json
 import math
 
@@ -15,6 +16,10 @@ from sftb_sim.plant import PlantParameters, plant_with_sensor
 NOMINAL = PlantParameters()
 TABLE7 = PlantParameters(m1=0.746, m2=0.746, m3=1.373, k12=53058.0, ks=296.0)
 KP, KI = 1.4e-6, 3.3e-5
+# Controller-only optimum for a 0.2-s thesis chirp (deployed, Ts = 1e-4 s, one sample of delay,
+# GM >= 6 dB, PM >= 45 deg): ki on its search limit, the PI nearly pure P. |L| crosses 1 twice:
+# at 0.03 Hz through the sensor's high-pass (arg L = +28 deg) and at 110 Hz (arg L = -135 deg).
+SHORT_CHIRP_GAINS = (8.378830222916637e-08, 1e-10)
 
 
 def test_nominal_deployed_without_delay_is_barely_stable():
@@ -38,7 +43,7 @@ def test_nominal_deployed_without_delay_is_barely_stable():
 def test_thesis_gains_with_one_sample_delay_are_unstable(p, kp, ki, period_s):
     m = loop_margins(p, kp, ki, "deployed", period_s, 1)
     assert not m.stable and m.spectral_radius > 1.0 and m.cancelled_modes == 1
-    assert m.gain_db < 0 and m.phase_deg < 0
+    assert m.gain_db < 0  # the PM is an angle to -1, never negative: the poles decide
 
 
 def test_gain_margin_is_the_gain_that_reaches_the_stability_boundary():
@@ -63,6 +68,9 @@ def test_crossings_are_refined():
             value = loop_frequency_response(NOMINAL, KP, KI, 2 * math.pi * f, loop, 1e-4, delay)
             assert abs(value.imag) < 1e-9 * abs(value) and value.real < 0
             assert gm == pytest.approx(-20 * math.log10(abs(value)), abs=1e-9)
+        for f, pm in zip(m.gain_crossings_hz, m.phase_margins_deg, strict=True):
+            value = loop_frequency_response(NOMINAL, KP, KI, 2 * math.pi * f, loop, 1e-4, delay)
+            assert pm == pytest.approx(180 - abs(math.degrees(cmath.phase(value))), abs=1e-9)
         assert m.gain_db == min(m.gain_margins_db)
         assert m.phase_deg == min(m.phase_margins_deg)
 
@@ -78,6 +86,41 @@ def test_matches_python_control_on_the_continuous_loop():
     assert m.phase_deg == pytest.approx(pm, rel=1e-6)
     assert m.phase_crossover_hz * 2 * math.pi == pytest.approx(wpc, rel=1e-6)
     assert m.gain_crossover_hz * 2 * math.pi == pytest.approx(wgc, rel=1e-6)
+
+
+def test_a_crossing_at_positive_phase_is_far_from_minus_one():
+    m = loop_margins(NOMINAL, *SHORT_CHIRP_GAINS, "deployed", 1e-4, 1)
+    assert m.stable and m.cancelled_modes == 1 and m.spectral_radius < 1.0
+    low, high = m.gain_crossings_hz
+    assert low == pytest.approx(0.0293, rel=1e-3) and high == pytest.approx(110.14, rel=1e-4)
+    value = loop_frequency_response(NOMINAL, *SHORT_CHIRP_GAINS, 2 * math.pi * low, "deployed")
+    assert math.degrees(cmath.phase(value)) == pytest.approx(28.15, abs=0.01)
+    # Not 180 + 28.15 - 360 = -151.85: that crossing is 151.85 deg from -1, the crossover's
+    # 45 deg is the margin (the co-design held PM >= 45 there and called it satisfied).
+    assert m.phase_margins_deg == pytest.approx((151.85, 45.0), abs=0.01)
+    assert m.phase_deg == min(m.phase_margins_deg) and m.gain_crossover_hz == high
+    assert m.phase_deg >= 45.0
+    assert m.to_json()["phase_deg"] == m.phase_deg
+
+
+def test_matches_python_control_on_the_deployed_loop_with_a_lead_crossing():
+    control = pytest.importorskip("control")
+    kp, ki = SHORT_CHIRP_GAINS
+    period_s = 1e-4
+    ps = plant_with_sensor(NOMINAL)
+    plant = control.c2d(control.ss(ps.A, ps.B, ps.C, ps.D), period_s, method="zoh")
+    z = control.tf([1, 0], [1], period_s)
+    L = control.series(control.ss(kp + ki * period_s * z / (z - 1)), control.ss(1 / z), plant)
+    w = np.geomspace(1e-3, 0.999 * math.pi / period_s, 4000)
+    gm, pm, _, _, wgc, _ = control.stability_margins(control.frd(L(np.exp(1j * w * period_s)), w))
+    m = loop_margins(NOMINAL, kp, ki, "deployed", period_s, 1)
+    assert m.phase_deg == pytest.approx(pm, abs=1e-5)
+    assert m.gain_crossover_hz * 2 * math.pi == pytest.approx(wgc, rel=1e-6)
+    assert m.gain_db == pytest.approx(20 * math.log10(gm), abs=1e-6)
+    # Closed loop: the pole at z = 1 the sensor's zero cancels, then all inside the unit circle.
+    radii = np.sort(np.abs(control.feedback(L, 1).poles()))[::-1]
+    assert m.stable and m.cancelled_modes == 1 and radii[0] == pytest.approx(1.0, abs=1e-9)
+    assert radii[1] == pytest.approx(m.spectral_radius, abs=1e-9) and radii[1] < 1.0
 
 
 def test_peak_sensitivity_bounds_the_margins():

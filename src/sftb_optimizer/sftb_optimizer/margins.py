@@ -9,14 +9,22 @@ refined with Brent's method:
   ``MODE_POINTS`` points clustered (tan spacing, +-50 half-bandwidths) around each open-loop mode
   as the loop sees it (aliased for the deployed loop), so that lightly damped modes (10.59 kHz,
   zeta 3.5e-4) are resolved;
-- gain crossings: ``|L| = 1``; phase margin ``PM = 180 deg + arg L`` in (-180, 180] deg;
+- gain crossings: ``|L| = 1``; phase margin ``PM = 180 deg - |arg L|`` in [0, 180] deg, the
+  angle between L and -1 on the unit circle, i.e. the phase change (lag or lead) that makes
+  the crossing touch -1. A crossing at positive phase is far from -1, not a negative margin:
+  with ``ki`` small the PI is nearly pure P and the sensor's high-pass lifts ``|L|`` through 1
+  at a fraction of a hertz with ``arg L`` near +30 deg (PM ~150 deg), where the wrapped
+  ``180 + arg L`` would read ~-150 deg and, taken as the worst case, hide the crossover's real
+  margin. This is the distance the co-design's margin surrogate keeps, and the crossing
+  python-control's ``stability_margins`` reports (smallest ``|PM|``);
 - phase crossings: ``Im L = 0`` with ``Re L < 0`` (and the Nyquist point z = -1, where L is
   real); gain margin ``GM = -20 log10 |L|`` [dB], negative when ``|L| > 1`` there.
 
 Conventions: the reported ``gain_db`` is the smallest (most negative) GM over all phase
 crossings and ``phase_deg`` the smallest PM over all gain crossings, i.e. the worst case; every
 crossing is also listed. Without any crossing the margin is ``math.inf`` (``None`` in
-``to_json``). Stability comes from the closed-loop poles
+``to_json``). No margin carries the stability verdict (a PM is never negative): stability
+comes from the closed-loop poles
 (:func:`sftb_controller.loops.closed_loop_poles`), never from the margins; the pole the sensor's
 zero cancels (exactly 0 or 1) is reported as ``cancelled_modes`` and not counted.
 The peak sensitivity ``Ms = max_w |1/(1 + L)|`` is refined around the grid maximum; it is only
@@ -25,6 +33,7 @@ meaningful for a stable loop. ``Ms <= 2`` guarantees ``GM >= 6 dB`` and ``PM >= 
 
 from __future__ import annotations
 
+import cmath
 import math
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -60,7 +69,8 @@ class Margins:
         Worst gain margin [dB] over all phase crossings; ``math.inf`` if L never crosses the
         negative real axis.
     phase_deg
-        Worst phase margin [deg] over all gain crossings; ``math.inf`` if ``|L|`` never crosses 1.
+        Worst phase margin [deg] over all gain crossings, the smallest angle in [0, 180] between
+        L and -1 there; ``math.inf`` if ``|L|`` never crosses 1.
     phase_crossover_hz
         Frequency [Hz] of the phase crossing that sets ``gain_db`` (None without one).
     gain_crossover_hz
@@ -197,8 +207,7 @@ def loop_margins(
     above = np.abs(L) > 1.0
     for i in np.flatnonzero(above[:-1] != above[1:]):
         w = _refine(log_gain, grid[i], grid[i + 1])
-        margin = math.degrees(np.angle(complex(response(w)))) + 180.0
-        gain_crossings.append((w, margin - 360.0 if margin > 180.0 else margin))
+        gain_crossings.append((w, 180.0 - abs(math.degrees(cmath.phase(complex(response(w)))))))
     # Phase crossings: Im L changes sign on the negative real axis. At the Nyquist frequency of
     # the deployed loop (z = -1) L is real: a crossing there if Re L < 0.
     scan = L[:-1] if loop == "deployed" else L
