@@ -109,17 +109,16 @@ def plain_slsqp(config: CodesignConfig, max_iterations: int) -> dict:
     )  # fmt: skip
     params, kp, ki = design(res.x)
     margins = loop_margins(params, kp, ki, "deployed", config.period_s, config.delay)
-    pm = min((abs(x) for x in margins.phase_margins_deg), default=math.inf)
     sens = max_sensitivities(params, band=config.band).values
     feasible = bool(
         margins.stable
         and margins.gain_db >= config.min_gm_db
-        and pm >= config.min_pm_deg
+        and margins.phase_deg >= config.min_pm_deg
         and all(sens[n] <= c for n, c in ceilings.items())
     )
     return {
         "gm_db": margins.gain_db,
-        "pm_deg": pm,
+        "pm_deg": margins.phase_deg,
         "wall_s": time.perf_counter() - began,
         "evaluations": count["evaluations"],
         "iae": simulate_trial(*design(res.x), PROFILE).metrics.iae,

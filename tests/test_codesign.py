@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -55,11 +56,6 @@ def results():
     return get
 
 
-def pm_distance(margins) -> float:
-    """Phase margin as the angular distance from -1 at every gain crossing [deg]."""
-    return min((abs(x) for x in margins.phase_margins_deg), default=math.inf)
-
-
 # ---------------------------------------------------------------------------------- figures
 
 
@@ -96,7 +92,7 @@ def test_final_design_meets_every_constraint_when_recomputed(results, ceilings, 
     margins = loop_margins(params, kp, ki, "deployed", 1e-4, 1)
     assert margins.stable
     assert margins.gain_db >= 6.0
-    assert pm_distance(margins) >= 45.0
+    assert margins.phase_deg >= 45.0
     assert closed_loop_poles(params, kp, ki, "deployed", 1e-4, 1).spectral_radius < 1.0
     sens = max_sensitivities(params, band=band).values
     for name, ceiling in sensitivity_ceilings(ceilings, band).items():
@@ -141,7 +137,7 @@ def test_table5_on_the_true_band_is_infeasible_with_the_least_violating_design()
     assert "ceiling b1 (hz)" in result.violated
     # The margin floor still holds on the least-violating design.
     margins = loop_margins(result.params, result.kp, result.ki)
-    assert margins.stable and margins.gain_db >= 6.0 and pm_distance(margins) >= 45.0
+    assert margins.stable and margins.gain_db >= 6.0 and margins.phase_deg >= 45.0
     assert "worst ceiling ratio" in result.message
 
 
@@ -160,7 +156,7 @@ def test_thesis_gains_are_scaled_down_until_the_floor_holds():
     kp, ki, halvings = stabilise_gains(NOMINAL, *THESIS_GAINS)
     assert halvings > 0 and kp == THESIS_GAINS[0] * 0.5**halvings
     margins = loop_margins(NOMINAL, kp, ki)
-    assert margins.stable and margins.gain_db >= 6.0 and pm_distance(margins) >= 45.0
+    assert margins.stable and margins.gain_db >= 6.0 and margins.phase_deg >= 45.0
 
 
 def test_initial_is_the_given_design_and_start_is_stabilised():
@@ -170,6 +166,29 @@ def test_initial_is_the_given_design_and_start_is_stabilised():
     assert result.improvement is None  # the given design diverges
     assert 0.0 < result.start["gain_scale"] < 1.0
     assert result.improvement_over_start > 0.2
+
+
+def test_short_chirp_controller_only_reports_the_phase_margin_it_held():
+    # A 0.2-s chirp drives ki to its search limit: the PI is nearly pure P and |L| crosses 1 a
+    # second time at 0.03 Hz, at positive phase. The report once gave that crossing's wrapped
+    # 180 + arg L = -151.9 deg as the PM (and the push check refused the design) while the
+    # verification, like the search, took the 45-deg crossover and called the floor held.
+    profile = dataclasses.replace(PROFILE, duration_s=0.2)
+    config = CodesignConfig(mode="controller", starts=1, report_samples=0)
+    result = optimize_design(NOMINAL, *THESIS_GAINS, profile, config)
+    assert result.ki == pytest.approx(config.search_box()["ki"][0], rel=1e-9)
+    assert "ki at search limit" in result.binding
+    assert result.status == "optimal" and result.constraints_satisfied
+    assert "phase margin" in result.binding
+    reported = result.final["margins"]
+    assert len(reported["gain_crossings_hz"]) == 2 and reported["gain_crossings_hz"][0] < 0.1
+    checks = {c["constraint"]: c for c in result.checks}
+    assert checks["phase margin"]["value"] == reported["phase_deg"]
+    assert reported["phase_deg"] == pytest.approx(45.0, abs=0.01)
+    assert reported["phase_deg"] >= config.min_pm_deg
+    # The optimizer node's push check recomputes the margins at the controller's period/delay.
+    pushed = loop_margins(result.params, result.kp, result.ki, "deployed", 1e-4, 1)
+    assert pushed.stable and pushed.gain_db >= 6.0 and pushed.phase_deg == reported["phase_deg"]
 
 
 # ---------------------------------------------------------------------------------- surrogate
@@ -198,7 +217,7 @@ def test_positive_clearance_implies_the_real_floor_on_a_gain_grid():
             if clearance > 1e-3:
                 margins = loop_margins(NOMINAL, kp, ki)
                 assert margins.stable
-                assert margins.gain_db >= 6.0 and pm_distance(margins) >= 45.0
+                assert margins.gain_db >= 6.0 and margins.phase_deg >= 45.0
                 checked += 1
     assert checked >= 5
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -39,10 +40,6 @@ FRAGILE_5E4 = (
     2.80522e-05,
 )  # fmt: skip
 MASSES_1PCT = UncertaintySet(masses=0.01, springs=0.0, dampers=1.0, sample=1.0)
-
-
-def pm_distance(margins) -> float:
-    return min((abs(x) for x in margins.phase_margins_deg), default=math.inf)
 
 
 def test_uncertainty_set_defaults_are_the_thesis_spreads():
@@ -114,10 +111,25 @@ def test_at_1e4_s_the_tolerances_cost_little_margin():
     assert report.indices["iae"]["worst"] == pytest.approx(2818.0, rel=0.05)
 
 
+def test_worst_phase_margin_is_the_crossover_s_not_a_lead_crossing_s():
+    # Controller-only optimum for a 0.2-s chirp: ki at its limit, |L| also crosses 1 at
+    # 0.03 Hz at arg L = +28 deg (151.9 deg from -1); the 110-Hz crossover's 45 deg is the PM.
+    design = (PlantParameters(), 8.378830222916637e-08, 1e-10)
+    profile = dataclasses.replace(PROFILE, duration_s=0.2)
+    report = robustness_report(*design, profile, uncertainty=TOLERANCES, samples=4)
+    assert report.unstable_fraction == 0.0
+    margins = [
+        loop_margins(apply_factors(design[0], f), *design[1:]) for f in TOLERANCES.draw(4, 0)
+    ]
+    assert all(len(m.gain_crossings_hz) == 2 for m in margins)
+    assert report.pm_worst_deg == min(m.phase_deg for m in margins)
+    assert report.pm_worst_deg == pytest.approx(45.0, abs=2.5)  # +-5 %: ~2 deg at 1e-4 s
+
+
 def test_a_fragile_design_at_5e4_s_loses_margin_under_one_percent_of_mass():
     params, kp, ki = FRAGILE_5E4
     nominal = loop_margins(params, kp, ki, period_s=5e-4)
-    assert nominal.stable and pm_distance(nominal) >= 44.9 and nominal.gain_db >= 5.99
+    assert nominal.stable and nominal.phase_deg >= 44.9 and nominal.gain_db >= 5.99
     report = robustness_report(params, kp, ki, PROFILE, period_s=5e-4, uncertainty=MASSES_1PCT,
                                samples=32)  # fmt: skip
     assert report.pm_worst_deg < 44.0
@@ -142,7 +154,7 @@ def test_robust_gains_hold_the_floor_over_the_set_where_nominal_ones_do_not():
     for factors in TOLERANCES.members(8, 0)[::5]:
         margins = loop_margins(apply_factors(robust.params, factors), robust.kp, robust.ki,
                                period_s=5e-4)  # fmt: skip
-        assert margins.stable and margins.gain_db >= 6.0 and pm_distance(margins) >= 45.0
+        assert margins.stable and margins.gain_db >= 6.0 and margins.phase_deg >= 45.0
     # Monte Carlo over the tolerances: the robust design keeps (almost all of) its margin.
     assert robust.tolerance_robustness["pm_worst_deg"] >= 44.0
     assert nominal.tolerance_robustness["pm_worst_deg"] < 40.0

@@ -1377,10 +1377,7 @@ def _checks(
         results = [loop_margins(apply_factors(params, f), kp, ki, *loop) for f in plants]
         stable = all(m.stable for m in results)
         gm = min(m.gain_db for m in results)
-        # Angular distance from -1 at every gain crossing: loop_margins wraps PM into
-        # (-180, 180], so a crossing at positive phase (L near +1, e.g. at low frequency
-        # through the sensor's high-pass) reads as a large negative PM.
-        pm = min((abs(x) for m in results for x in m.phase_margins_deg), default=math.inf)
+        pm = min(m.phase_deg for m in results)
         checks.append(_check(f"stable{suffix}", "margin", stable, stable))
         checks.append(_check(f"gain margin{suffix}", "margin", gm, gm >= config.min_gm_db,
                              lower=config.min_gm_db))  # fmt: skip

@@ -323,9 +323,7 @@ def robustness_report(
     margins = [loop_margins(p, kp, ki, loop, period_s, delay) for p in plants]
     stable = np.array([m.stable for m in margins])
     gm = np.array([m.gain_db for m in margins])
-    # Phase margin as the angular distance from -1 at every gain crossing: loop_margins
-    # wraps it into (-180, 180], so a crossing at positive phase reads as negative.
-    pm = np.array([min(map(abs, m.phase_margins_deg), default=math.inf) for m in margins])
+    pm = np.array([m.phase_deg for m in margins])
     held = stable & (gm >= min_gm_db) & (pm >= min_pm_deg)
     indices = {}
     for name in INDEX_NAMES:
