@@ -45,7 +45,7 @@ from test_optimizer_node import (
 
 from sftb_controller.chirp import ChirpProfile, thesis_chirp
 from sftb_controller.node import LOCKSTEP_WATCHDOG_FLOOR_S
-from sftb_optimizer.live import call_until_answered
+from sftb_optimizer.live import wait_known_by
 from sftb_optimizer.mcap_io import (
     CHUNK_SPAN_NS,
     McapFormatError,
@@ -149,7 +149,6 @@ class LoopWatch:
     """The test's view of the lockstep loop: the latest /clock, the commands, run_trial."""
 
     def __init__(self, node) -> None:
-        from action_msgs.srv import CancelGoal
         from rosgraph_msgs.msg import Clock
 
         from sftb_msgs.srv import RunTrial
@@ -159,10 +158,6 @@ class LoopWatch:
         node.create_subscription(Clock, "/clock", self._on_clock, sample_qos())
         self.commands = CommandWatch(node, "/sftb")
         self.run_trial = node.create_client(RunTrial, "/sftb/optimizer/run_trial")
-        # Created after run_trial, here and in the optimizer: see wait_for_optimizer.
-        self._cancel = node.create_client(
-            CancelGoal, "/sftb/optimizer/optimize/_action/cancel_goal"
-        )
 
     def _on_clock(self, msg) -> None:
         self.clock_ns = msg.clock.sec * 1_000_000_000 + msg.clock.nanosec
@@ -171,20 +166,10 @@ class LoopWatch:
         """Wait until a (restarted) optimizer process can take a ``run_trial`` request.
 
         For about 20 s after a SIGKILL, DDS still lists the dead process, so the service
-        looks ready while a request may reach only the dead server: ``run_trial`` (not safe
-        to send twice) waits until the optimizer answers a harmless request sent until it
-        is answered. Endpoints are announced in the order they are created, so the answer
-        of the action's cancel service (created after ``~/run_trial``) means that our
-        ``run_trial`` client and the new server know each other.
+        looks ready while a request may reach only the dead server; ``run_trial`` is not
+        safe to send twice, so this waits until the new server knows our clients.
         """
-        from action_msgs.srv import CancelGoal
-
-        call_until_answered(
-            lambda done, timeout_s, what: spin_until(self.node, done, timeout_s, what),
-            self._cancel,
-            CancelGoal.Request(),
-            30.0,
-        )
+        wait_known_by(self.node, lambda *a: spin_until(self.node, *a), "/sftb/optimizer", 30.0)
 
     def start_trial(self, trial_id: str, until_s: float):
         """Request a trial; return its future once the loop has run ``until_s`` of it."""
@@ -395,6 +380,11 @@ def test_controller_restarted_mid_trial_the_trial_is_aborted_not_misreported(
     spin_until(ros_node, future.done, 120, "the trial's end")
     result = future.result().result
     assert result.status == "aborted", result.message
-    assert "reference differs from the trial's profile" in result.message, result.message
-    assert "restarted during the trial?" in result.message
+    # Either the new controller's states differ from the profile, or its first state went
+    # out before the optimizer's subscription had matched it (volatile: lost), which ends
+    # as a stall at that sample. Never "ok".
+    assert (
+        "reference differs from the trial's profile" in result.message
+        and "restarted during the trial?" in result.message
+    ) or "the loop stalled" in result.message, result.message
     check_mcap(result.mcap_path)  # still a complete recording of what happened

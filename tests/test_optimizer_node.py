@@ -10,6 +10,8 @@ import numpy as np
 import pytest
 from conftest import spin_until
 
+from sftb_optimizer.live import wait_known_by
+
 pytestmark = pytest.mark.ros
 
 KP, KI = 1e-7, 1e-6
@@ -92,6 +94,11 @@ def test_run_trial_reproduces_the_offline_figure_and_records_it(procs, ros_node,
     np.testing.assert_array_equal(values_rosbags, values_mcap)
 
 
+def known_by_optimizer(node) -> None:
+    """Wait until the optimizer has matched this node's clients (its answers would be lost)."""
+    wait_known_by(node, lambda *a: spin_until(node, *a), "/sftb/optimizer", 60.0)
+
+
 def test_optimize_pushes_verified_gains(procs, ros_node, tmp_path):
     from rclpy.action import ActionClient
 
@@ -100,6 +107,7 @@ def test_optimize_pushes_verified_gains(procs, ros_node, tmp_path):
     start(procs, tmp_path)
     client = ActionClient(ros_node, Optimize, "/sftb/optimizer/optimize")
     spin_until(ros_node, client.server_is_ready, what="the optimize action")
+    known_by_optimizer(ros_node)
     feedback = []
     sent = client.send_goal_async(
         Optimize.Goal(mode="controller", push=True, starts=2),
@@ -136,6 +144,7 @@ def test_design_failing_margins_at_the_controllers_period_is_not_pushed(procs, r
     start(procs, tmp_path, controller_period=5e-4)
     client = ActionClient(ros_node, Optimize, "/sftb/optimizer/optimize")
     spin_until(ros_node, client.server_is_ready, what="the optimize action")
+    known_by_optimizer(ros_node)
     sent = client.send_goal_async(Optimize.Goal(mode="controller", push=True, starts=2))
     spin_until(ros_node, sent.done, what="acceptance")
     result_future = sent.result().get_result_async()

@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any
 
 from sftb_controller.chirp import thesis_chirp
+from sftb_optimizer.live import wait_known_by
 from sftb_sim.plant import PlantParameters
 from sftb_sim.rosutil import apply_network_defaults, make_executor
 
@@ -87,6 +88,7 @@ class Demo:
     def wait_ready(self) -> None:
         self.spin_until(self.run_trial_client.service_is_ready, 60, "the optimizer")
         self.spin_until(self.optimize_client.server_is_ready, 60, "the optimize action")
+        wait_known_by(self.node, self.spin_until, "/sftb/optimizer", 60)
 
     def trial(self, trial_id: str):
         from sftb_msgs.srv import RunTrial

@@ -126,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
     with client_node("sftb-disturbance") as node:
         client = node.create_client(RunDisturbanceTrial, f"{node_name}/run_disturbance_trial")
         if not wait_for_optimizer(
-            "sftb-disturbance", client.wait_for_service, node_name, args.timeout, HINT
+            "sftb-disturbance", node, client.wait_for_service, node_name, args.timeout, HINT
         ):
             return 2
         future = client.call_async(request)

@@ -97,6 +97,42 @@ def call_until_answered(spin_until, client, request, timeout_s: float):
                 client.remove_pending_request(future)
 
 
+def wait_known_by(node, spin_until, server_node: str, timeout_s: float) -> None:
+    """Wait until ``server_node`` has matched the service and action clients made so far.
+
+    A request can reach a server before the server has matched the client's response
+    reader; the answer is then dropped (rclpy warns "failed to send response") and the
+    client waits for ever, which happens under load and right after a restart (DDS lists a
+    killed process for ~20 s). Endpoints are announced in the order they are created, so a
+    server that answers a probe created after the real clients knows them too. The probe
+    reads no parameter from the server's parameter service (every node has it; harmless),
+    sent again until answered (:func:`call_until_answered`).
+
+    Parameters
+    ----------
+    node
+        The rclpy node that owns the clients (create them before calling this).
+    spin_until
+        ``spin_until(done, timeout_s, what)`` as for :func:`call_until_answered`.
+    server_node
+        Absolute name of the server node, e.g. ``/sftb/optimizer``.
+    timeout_s
+        Time to wait [s].
+
+    Raises
+    ------
+    LiveLoopError
+        When the server does not answer within ``timeout_s``.
+    """
+    from rcl_interfaces.srv import GetParameters
+
+    probe = node.create_client(GetParameters, f"{server_node}/get_parameters")
+    try:
+        call_until_answered(spin_until, probe, GetParameters.Request(names=[]), timeout_s)
+    finally:
+        node.destroy_client(probe)
+
+
 @dataclass(frozen=True)
 class LiveTrial:
     """Samples of one live trial, as the controller saw them (SI units)."""

@@ -297,7 +297,7 @@ def main(argv: list[str] | None = None) -> int:
     profile.fill_msg(goal.profile)
     with client_node(PROG) as node:
         client = ActionClient(node, Optimize, f"{node_name}/optimize")
-        if not wait_for_optimizer(PROG, client.wait_for_server, node_name, args.timeout):
+        if not wait_for_optimizer(PROG, node, client.wait_for_server, node_name, args.timeout):
             return 2
         return _run(node, client, goal, args, node_name)
 

@@ -13,6 +13,7 @@ import argparse
 import json
 import math
 import sys
+import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from typing import Any, NoReturn
@@ -222,18 +223,28 @@ def client_node(prog: str) -> Iterator[Any]:
 
 
 def wait_for_optimizer(
-    prog: str, wait: Callable[..., bool], node_name: str, timeout_s: float, hint: str = SFTB_HINT
+    prog: str,
+    node: Any,
+    wait: Callable[..., bool],
+    node_name: str,
+    timeout_s: float,
+    hint: str = SFTB_HINT,
 ) -> bool:
-    """Wait until the optimizer's service or action is there, or say what is missing.
+    """Wait until the optimizer's service or action is there and knows our client.
+
+    Then also waits until the optimizer has matched the node's clients
+    (:func:`~sftb_optimizer.live.wait_known_by`), so that its answer is not dropped.
 
     Parameters
     ----------
     prog : str
         The command's name, for the message.
+    node : rclpy.node.Node
+        The node owning the client (created before this call).
     wait : callable
         ``wait_for_service`` of a service client or ``wait_for_server`` of an action client.
     node_name : str
-        The optimizer node, for the message.
+        The optimizer node (absolute name), for the message and the probe.
     timeout_s : float
         The command's timeout [s]; the wait is at most :data:`DISCOVERY_S` of it.
     hint : str
@@ -244,13 +255,41 @@ def wait_for_optimizer(
     bool
         True when it is there; otherwise the message is on stderr.
     """
+    from sftb_optimizer.live import LiveLoopError, wait_known_by
+
     waited = min(DISCOVERY_S, timeout_s)
     if wait(timeout_sec=waited):
-        return True
+        try:
+            wait_known_by(node, spin_until_raising(node), node_name, waited)
+            return True
+        except LiveLoopError as exc:
+            print(f"{prog}: {node_name} does not answer: {exc}", file=sys.stderr)
+            return False
     print(
         f"{prog}: no sftb-optimizer at {node_name} (waited {waited:g} s): {hint}", file=sys.stderr
     )
     return False
+
+
+def spin_until_raising(node: Any) -> Callable[[Callable[[], bool], float, str], None]:
+    """``spin_until(done, timeout_s, what)`` on ``node`` that raises ``LiveLoopError``."""
+    from rclpy.executors import SingleThreadedExecutor
+
+    from sftb_optimizer.live import LiveLoopError
+
+    def spin_until(done: Callable[[], bool], timeout_s: float, what: str) -> None:
+        executor = SingleThreadedExecutor(context=node.context)
+        executor.add_node(node)
+        try:
+            deadline = time.monotonic() + timeout_s
+            while not done():
+                if time.monotonic() > deadline:
+                    raise LiveLoopError(f"timed out after {timeout_s:g} s waiting for {what}")
+                executor.spin_once(timeout_sec=0.05)
+        finally:
+            executor.remove_node(node)
+
+    return spin_until
 
 
 def json_ready(value: Any) -> Any:

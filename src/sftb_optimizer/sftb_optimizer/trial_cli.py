@@ -120,7 +120,7 @@ def main(argv: list[str] | None = None) -> int:
     deadline = time.monotonic() + args.timeout
     with client_node(PROG) as node:
         client = node.create_client(RunTrial, f"{node_name}/run_trial")
-        if not wait_for_optimizer(PROG, client.wait_for_service, node_name, args.timeout):
+        if not wait_for_optimizer(PROG, node, client.wait_for_service, node_name, args.timeout):
             return 2
         future = client.call_async(request)
         try:
