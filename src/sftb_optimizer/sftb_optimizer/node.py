@@ -82,7 +82,7 @@ class OptimizerNode:
     def __init__(self, name: str, namespace: str) -> None:
         import rclpy.node
         from rcl_interfaces.msg import ParameterDescriptor
-        from rclpy.action import ActionServer, CancelResponse, GoalResponse
+        from rclpy.action import ActionServer, CancelResponse
         from rclpy.callback_groups import ReentrantCallbackGroup
         from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
@@ -149,9 +149,7 @@ class OptimizerNode:
             Optimize,
             "~/optimize",
             execute_callback=self._execute,
-            goal_callback=lambda goal: (
-                GoalResponse.REJECT if self.busy.locked() else GoalResponse.ACCEPT
-            ),
+            goal_callback=self._on_goal,
             cancel_callback=lambda handle: CancelResponse.ACCEPT,
             callback_group=group,
         )
@@ -586,16 +584,21 @@ class OptimizerNode:
         # before gains are validated against it.
         self.client.drain(0.2)
 
+    def _on_goal(self, goal):
+        """Accept a goal only when idle, taking the busy lock for it at once.
+
+        Taken here, not when the goal starts executing: a second goal arriving in between
+        would otherwise be accepted too (and then only fail). ``_execute`` releases it.
+        """
+        from rclpy.action import GoalResponse
+
+        return GoalResponse.ACCEPT if self.busy.acquire(blocking=False) else GoalResponse.REJECT
+
     def _execute(self, handle):
         from sftb_msgs.action import Optimize
         from sftb_msgs.msg import OptimizationResult
 
-        if not self.busy.acquire(blocking=False):
-            handle.abort()
-            return Optimize.Result(
-                result=OptimizationResult(status="failed", message="optimizer busy")
-            )
-        try:
+        try:  # the busy lock was taken for this goal by _on_goal
             result = self._optimize(handle)
         finally:
             self.busy.release()
