@@ -367,6 +367,17 @@ def is_subsequence(items: list, sequence: list) -> bool:
     return all(any(x == y for y in it) for x in items)
 
 
+def quiet(peer, still_s: float = 0.5, timeout_s: float = 20.0) -> None:
+    """Wait until the peer has received no sample for ``still_s`` [s]."""
+    deadline = time.monotonic() + timeout_s
+    count, since = peer.count(), time.monotonic()
+    while time.monotonic() - since < still_s:
+        assert time.monotonic() < deadline, "samples keep arriving"
+        time.sleep(0.05)
+        if peer.count() != count:
+            count, since = peer.count(), time.monotonic()
+
+
 def test_udp_end_to_end_with_garbage(procs, peer):
     # Samples flow only once the peer is matched, so the bridge's count is the peer's.
     loop = UdpLoop(procs, peer.node.get_namespace(), start_silent=True)
@@ -374,7 +385,7 @@ def test_udp_end_to_end_with_garbage(procs, peer):
     loop.control("resume")
     wait_for(lambda: peer.count() >= 200, 20.0, "200 samples")
     loop.control("silent")
-    time.sleep(0.1)  # the last datagrams in flight
+    quiet(peer)  # the datagrams in flight (the bridge's socket buffer, under load) are in
     with peer.lock:
         got = [m.fluid_pressure for m in peer.samples]
         answers = list(peer.sent)
