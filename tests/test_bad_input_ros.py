@@ -168,12 +168,27 @@ def test_bad_startup_parameters_exit_naming_the_field(procs):
         ("sftb-controller", "gain_envelope:=[1.0, 0.0, 0.0, 1.0]", "min must be <= max"),
         ("sftb-optimizer", "period:=abc", "period: must be of type DOUBLE (got STRING 'abc')"),
         ("sftb-bridge", "period:=abc", "period: expected a value like 0.0001 (got 'abc')"),
+        ("sftb-twin", "mm1:=1.0", "mm1: no such parameter of /sftb/twin (did you mean 'm1'?)"),
+        ("sftb-controller", "kpp:=1e-7", "kpp: no such parameter of /sftb/controller"),
+        ("sftb-optimizer", "out_dri:=x", "out_dri: no such parameter of /sftb/optimizer"),
+        ("sftb-bridge", "periood:=1e-4", "periood: no such parameter of /sftb/bridge"),
     ]
     started = [(procs.start(exe, "--ros-args", "-p", arg), why) for exe, arg, why in cases]
     for proc, reason in started:
         _, err = proc.communicate(timeout=60)
         assert proc.returncode == 1, (proc.args, err)
         assert reason in err and "Traceback" not in err, (proc.args, err)
+
+
+def test_params_file_with_an_unknown_name_is_refused(procs, tmp_path):
+    """A typo in a params file exits naming it instead of leaving the default in force."""
+    path = tmp_path / "twin.yaml"
+    path.write_text("/**:\n  ros__parameters:\n    m1: 1.0\n    k122: 5.0\n")
+    proc = procs.start("sftb-twin", "--ros-args", "--params-file", str(path))
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 1, err
+    assert "k122: no such parameter of /sftb/twin (did you mean 'k12'?)" in err, err
+    assert "Traceback" not in err, err
 
 
 def test_twin_refuses_bad_plant_updates_and_keeps_its_model(procs, ros_node):

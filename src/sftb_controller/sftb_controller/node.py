@@ -26,7 +26,7 @@ from sftb_controller.supervisor import (
     Outcome,
     check_gains,
 )
-from sftb_sim.rosutil import run_node, sample_qos, watchdog_check_period
+from sftb_sim.rosutil import reject_unknown_parameters, run_node, sample_qos, watchdog_check_period
 
 #: Parameters a user can change while the node runs (the rest are fixed at start).
 LIVE_PARAMETERS = ("kp", "ki", "u_min", "u_max", "anti_windup", "tracking_time")
@@ -130,6 +130,7 @@ class ControllerNode:
         node.create_service(SetProfile, "~/set_profile", self._on_set_profile)
         node.create_subscription(PlantParameters, "plant_parameters", self._on_plant, latched)
         node.create_subscription(ChainParameters, "chain_parameters", self._on_chain, latched)
+        reject_unknown_parameters(node)
         node.add_on_set_parameters_callback(self._on_set_parameters)
         node.create_timer(watchdog_check_period(self.watchdog_s), self._watchdog)
         node.get_logger().info(

@@ -2,7 +2,7 @@
 uint8 FAULT_NONE = 0
 uint8 FAULT_MEASUREMENT_TIMEOUT = 1     # no measurement for watchdog_periods periods
 uint8 FAULT_NON_FINITE_MEASUREMENT = 2  # NaN or inf pressure received
-uint8 FAULT_STAMP_ORDER = 3             # measurement stamp went backwards or repeated
+uint8 FAULT_STAMP_ORDER = 3             # measurement stamp went backwards or repeated, or lockstep steps skipped
 uint8 FAULT_ACTUATOR = 4                # the bridge reported an actuator/rig fault
 
 std_msgs/Header header    # stamp: the measurement sample of this step

@@ -45,7 +45,13 @@ from sftb_controller.chirp import ChirpError, ChirpProfile, thesis_chirp
 from sftb_optimizer.live import LiveLoopError, LiveTrial, LoopClient
 from sftb_optimizer.metrics import error_metrics
 from sftb_sim.plant import ParameterError, PlantParameters
-from sftb_sim.rosutil import apply_network_defaults, message_to_dict, parameter_type_reason
+from sftb_sim.rosutil import (
+    UnknownParameterError,
+    apply_network_defaults,
+    message_to_dict,
+    parameter_type_reason,
+    reject_unknown_parameters,
+)
 
 #: Relative difference allowed between a live lockstep trial and the prediction [1]. The
 #: lockstep loop runs the offline arithmetic, so anything above rounding is a fault.
@@ -153,6 +159,7 @@ class OptimizerNode:
             cancel_callback=lambda handle: CancelResponse.ACCEPT,
             callback_group=group,
         )
+        reject_unknown_parameters(node)
         node.get_logger().info(
             f"optimizer up: source {self.source}, period {self.period_s:g} s, delay "
             f"{self.delay}, recordings in {self.out_dir}"
@@ -866,6 +873,9 @@ def main(argv: list[str] | None = None) -> int:
         pass
     except InvalidParameterTypeException as exc:
         print(f"sftb-optimizer: {parameter_type_reason(exc)}", file=sys.stderr)
+        return 1
+    except UnknownParameterError as exc:
+        print(f"sftb-optimizer: {exc}", file=sys.stderr)
         return 1
     finally:
         rclpy.try_shutdown()

@@ -195,6 +195,43 @@ def parameter_type_reason(exc: Exception) -> str:
     return f"{name}: must be of type {want} (got {got} {value!r})"
 
 
+class UnknownParameterError(ValueError):
+    """A node was given (by ``-p`` or a params file) a parameter it does not have."""
+
+
+def reject_unknown_parameters(node: Any) -> None:
+    """Refuse parameter overrides the node did not declare (rclpy ignores them silently).
+
+    Call it once the node has declared all its parameters: a typo such as ``-p kpp:=1e-6``
+    or a stray name in a params file would otherwise leave the default in force unnoticed.
+
+    Parameters
+    ----------
+    node
+        The rclpy node, after its parameter declarations.
+
+    Raises
+    ------
+    UnknownParameterError
+        Naming each unknown parameter, with the closest declared name when there is one.
+    """
+    import difflib
+
+    declared = set(node._parameters)  # rclpy has no public accessor for either mapping
+    unknown = sorted(set(node._parameter_overrides) - declared)
+    if not unknown:
+        return
+    reasons = []
+    for name in unknown:
+        close = difflib.get_close_matches(name, declared, n=1)
+        hint = f" (did you mean {close[0]!r}?)" if close else ""
+        reasons.append(f"{name}: no such parameter of {node.get_fully_qualified_name()}{hint}")
+    raise UnknownParameterError(
+        "; ".join(reasons) + ". --help lists the parameters; a params file shared by several "
+        "nodes must put each node's parameters under its own name, not /**"
+    )
+
+
 def set_realtime_priority(priority: int) -> None:
     """Put this process under SCHED_FIFO at ``priority`` (Linux real-time scheduling).
 
@@ -276,7 +313,7 @@ def run_node(prog: str, parser: Any, factory: Any, argv: list[str] | None = None
     ------
     SystemExit
         With the reason, when the node refuses its parameters (a parameter of the wrong
-        type, e.g. ``-p period:=1`` for a DOUBLE, included).
+        type, e.g. ``-p period:=1`` for a DOUBLE, or one it does not have, included).
     """
     import sys
 
@@ -295,6 +332,8 @@ def run_node(prog: str, parser: Any, factory: Any, argv: list[str] | None = None
         pass
     except InvalidParameterTypeException as exc:
         raise SystemExit(f"{prog}: {parameter_type_reason(exc)}") from None
+    except UnknownParameterError as exc:
+        raise SystemExit(f"{prog}: {exc}") from None
     finally:
         rclpy.try_shutdown()
     return 0

@@ -47,7 +47,7 @@ from sftb_sim.chain import (
     signals_from_msgs,
 )
 from sftb_sim.plant import PARAMETER_NAMES, ParameterError, PlantParameters
-from sftb_sim.rosutil import run_node, sample_qos
+from sftb_sim.rosutil import reject_unknown_parameters, run_node, sample_qos
 from sftb_sim.twin_core import DiscreteTwin
 
 MODES = ("lockstep", "realtime")
@@ -157,6 +157,7 @@ class TwinNode:
             else None
         )
         node.create_service(ResetTwin, "~/reset", self._on_reset)
+        reject_unknown_parameters(node)
         node.add_on_set_parameters_callback(self._on_set_parameters)
         for channel in self.channels:
             self._publish_params(channel)

@@ -50,10 +50,12 @@ from sftb_sim.bridge.daq import (
     can_bus_factory,
 )
 from sftb_sim.rosutil import (
+    UnknownParameterError,
     add_rt_priority_argument,
     apply_network_defaults,
     apply_rt_priority,
     parameter_type_reason,
+    reject_unknown_parameters,
     sample_qos,
     watchdog_check_period,
 )
@@ -493,6 +495,7 @@ def main(argv: list[str] | None = None) -> int:
     bridge = None
     try:
         bridge = BridgeNode(args.name, args.namespace)
+        reject_unknown_parameters(bridge.node)
         bridge.start()
         rclpy.spin(bridge.node)
     except KeyboardInterrupt:
@@ -500,7 +503,7 @@ def main(argv: list[str] | None = None) -> int:
     except MissingDriverError as exc:
         print(f"sftb-bridge: {exc}", file=sys.stderr)
         return 2
-    except (BridgeConfigError, RigError) as exc:
+    except (BridgeConfigError, RigError, UnknownParameterError) as exc:
         print(f"sftb-bridge: {exc}", file=sys.stderr)
         return 1
     except InvalidParameterTypeException as exc:
