@@ -276,6 +276,50 @@ def test_chunks_close_on_log_time_span_and_on_size(tmp_path):
     assert sizes[0] <= 4096 + record + schema + 600
 
 
+def test_chunk_indexes_point_at_their_chunks_and_cost_little_memory_while_writing(tmp_path):
+    """The summary's chunk indexes (kept packed until close) locate every chunk and its
+    message indexes; waiting for the summary they cost < 200 B a chunk (mcap's own objects
+    ~750 B: a 10-minute recording grew the recorder by 4 MiB)."""
+    import tracemalloc
+
+    from mcap.records import MessageIndex
+    from mcap.stream_reader import StreamReader
+
+    path = tmp_path / "long.mcap"
+    n = 3000  # chunks of 0.1 s, two topics, 10 samples each
+    with McapWriter(path) as w:
+        for k in range(n * 10):
+            if k == 1000:
+                tracemalloc.start()
+                before = tracemalloc.get_traced_memory()[0]
+            w.write("/sftb/load_cell", FLUID, fluid_cdr(k * 10_000_000, k), k * 10_000_000)
+            w.write("/clock", CLOCK, clock_cdr(k * 10_000_000), k * 10_000_000)
+        per_chunk = (tracemalloc.get_traced_memory()[0] - before) / (n - 100)
+        tracemalloc.stop()
+    assert per_chunk < 200, per_chunk
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert len(summary.chunk_indexes) == summary.statistics.chunk_count == n
+        for ci in summary.chunk_indexes:
+            f.seek(ci.chunk_start_offset)
+            chunk = next(StreamReader(f, skip_magic=True, emit_chunks=True).records)
+            assert (chunk.message_start_time, chunk.message_end_time) == (
+                ci.message_start_time, ci.message_end_time,
+            )  # fmt: skip
+            assert (len(chunk.data), chunk.uncompressed_size) == (
+                ci.compressed_size, ci.uncompressed_size,
+            )  # fmt: skip
+            assert len(ci.message_index_offsets) == 2
+            for channel_id, offset in ci.message_index_offsets.items():
+                f.seek(offset)
+                index = next(StreamReader(f, skip_magic=True).records)
+                assert isinstance(index, MessageIndex) and index.channel_id == channel_id
+                assert len(index.records) == 10
+        times = [m.log_time for _, _, m in reader.iter_messages(topics=["/clock"])]
+    assert times == [k * 10_000_000 for k in range(n * 10)]
+
+
 def test_a_stamp_from_another_clock_closes_the_chunk_instead_of_widening_it(tmp_path):
     path = tmp_path / "mixed.mcap"
     wall = 1_790_000_000_000_000_000

@@ -29,6 +29,7 @@ import json
 import os
 import re
 import struct
+from array import array
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -36,7 +37,7 @@ from typing import Any
 
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
-from mcap.records import Channel, Chunk, DataEnd, Header, Message, Metadata, Schema
+from mcap.records import Channel, Chunk, ChunkIndex, DataEnd, Header, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
@@ -324,6 +325,66 @@ class _ChannelState:
     count: int = 0
 
 
+class _PackedChunkIndexes:
+    """The summary's chunk indexes of a file being written, packed into integer arrays.
+
+    ``mcap``'s writer keeps one ``ChunkIndex`` object per chunk until the summary is written,
+    about 750 B of Python objects each: with a chunk every 0.1 s a long recording grew the
+    recorder by ~0.4 MiB a minute. Packed, a chunk costs 56 B plus 16 B per channel in it.
+    """
+
+    _INTS = 7  # start, end, chunk offset, chunk length, index length, compressed, uncompressed
+
+    def __init__(self) -> None:
+        self._ints = array("q")
+        self._offsets = array("q")  # per chunk: its channel count, then (channel, offset) pairs
+        self._compression: str | None = None
+
+    def take(self, indexes: list[ChunkIndex]) -> None:
+        """Pack and remove every entry of ``indexes`` (the writer's own list), in order."""
+        for ci in indexes:
+            if self._compression is None:
+                self._compression = ci.compression
+            if ci.compression != self._compression:  # one writer compresses one way
+                raise ValueError(
+                    f"chunk compression {ci.compression!r} after {self._compression!r}"
+                )
+            self._ints.extend((
+                ci.message_start_time, ci.message_end_time, ci.chunk_start_offset,
+                ci.chunk_length, ci.message_index_length, ci.compressed_size,
+                ci.uncompressed_size,
+            ))  # fmt: skip
+            self._offsets.append(len(ci.message_index_offsets))
+            for channel_id, offset in ci.message_index_offsets.items():
+                self._offsets.extend((channel_id, offset))
+        indexes.clear()
+
+    def unpack(self) -> list[ChunkIndex]:
+        """The packed entries as ``ChunkIndex`` records, in the order they were taken."""
+        out, pos = [], 0
+        for k in range(len(self._ints) // self._INTS):
+            start, end, offset, length, index_length, compressed, uncompressed = self._ints[
+                k * self._INTS : (k + 1) * self._INTS
+            ]
+            n = self._offsets[pos]
+            pairs = self._offsets[pos + 1 : pos + 1 + 2 * n]
+            pos += 1 + 2 * n
+            out.append(
+                ChunkIndex(
+                    message_start_time=start,
+                    message_end_time=end,
+                    chunk_start_offset=offset,
+                    chunk_length=length,
+                    message_index_offsets=dict(zip(pairs[::2], pairs[1::2], strict=True)),
+                    message_index_length=index_length,
+                    compression=self._compression or "",
+                    compressed_size=compressed,
+                    uncompressed_size=uncompressed,
+                )
+            )
+        return out
+
+
 class McapWriter:
     """Write an SFTB MCAP file: ``ros2`` profile, ``cdr`` messages, short zstd chunks.
 
@@ -342,7 +403,8 @@ class McapWriter:
     each closed chunk is flushed to the operating system, so a killed process loses only the
     chunk being filled. Log times need not be monotonic: a message whose log time falls
     outside the open chunk's span window (for example a wall-clock stamp among simulated
-    ones) closes that chunk.
+    ones) closes that chunk. The chunk indexes wait for the summary packed (a few dozen bytes
+    a chunk), so a long recording's memory stays flat.
     """
 
     def __init__(
@@ -363,6 +425,9 @@ class McapWriter:
         )
         self._writer.start(profile=PROFILE, library=LIBRARY)
         self._file.flush()
+        # mcap's writer has no public access to its pending chunk indexes (pinned mcap 1.x).
+        self._pending_indexes: list[ChunkIndex] = self._writer._Writer__chunk_indices
+        self._packed = _PackedChunkIndexes()
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, _ChannelState] = {}
         self._chunk_messages = 0
@@ -488,6 +553,7 @@ class McapWriter:
     def flush(self) -> None:
         """Close the open chunk and hand everything written so far to the operating system."""
         self._writer.flush()
+        self._packed.take(self._pending_indexes)
         self._chunk_messages = 0
         self._chunk_size = 0
 
@@ -501,6 +567,7 @@ class McapWriter:
         if self.closed:
             return
         self.closed = True
+        self._pending_indexes[:0] = self._packed.unpack()
         self._writer.finish()
         self._file.close()
 
