@@ -54,6 +54,10 @@ def pong() -> None:
         spin(node)
 
 
+#: Real-time loop run before the measured one [s].
+WARMUP_S = 2.0
+
+
 def start(env: dict[str, str], *args: str) -> subprocess.Popen:
     return subprocess.Popen(
         list(args), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
@@ -127,7 +131,9 @@ def realtime(node, executor, duration_s: float, period_s: float) -> tuple[int, i
     The bench listens to ``controller_state`` only (one message per sample, stamped with
     the sample's stamp) and reads the stamp straight from the CDR bytes of a raw
     subscription, so that the observer costs the two loop processes as little CPU as
-    possible on a two-core machine.
+    possible on a two-core machine. The run starts after :data:`WARMUP_S` of the loop (its
+    start-up: discovery, a watchdog trip before the first sample, lazy imports) and counts
+    only samples stamped after the last one seen by then.
     """
     from rclpy.serialization import deserialize_message
 
@@ -140,15 +146,20 @@ def realtime(node, executor, duration_s: float, period_s: float) -> tuple[int, i
         ControllerState, "/sftb/controller_state", raw.append, sample_qos(), raw=True
     )
     spin_until(executor, lambda: len(raw) > 100, 30, "the real-time loop")
+    warm_end = time.monotonic() + WARMUP_S
+    while time.monotonic() < warm_end:
+        executor.spin_once(timeout_sec=0.05)
     first = deserialize_message(raw[-1], ControllerState)
+    start_ns = leading_stamp_ns(raw[-1])
     raw.clear()
     end = time.monotonic() + duration_s
     while time.monotonic() < end:
         executor.spin_once(timeout_sec=0.05)
     last = deserialize_message(raw[-1], ControllerState)
     ns = np.array([leading_stamp_ns(m) for m in raw], dtype=np.int64)
+    ns = ns[ns > start_ns]
     late = int(np.count_nonzero(np.diff(ns) > 1.5 * period_s * 1e9))
-    return len(raw), last.deadline_misses - first.deadline_misses, late
+    return ns.size, last.deadline_misses - first.deadline_misses, late
 
 
 def main() -> int:

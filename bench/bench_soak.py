@@ -32,8 +32,11 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import queue
+import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -43,6 +46,37 @@ from bench_live import start, stop
 #: Samples at each end of the run left out of the loss count [s], after the last of the
 #: recorder's subscriptions started and before the first ended (SIGINT stops them in turn).
 EDGE_S = 1.0
+
+
+#: The loop's streams; the soak's clock starts once the recorder takes all of them.
+LOOP_TOPICS = ("/sftb/load_cell", "/sftb/command", "/sftb/controller_state")
+
+
+def wait_subscribed(recorder: subprocess.Popen, topics: tuple[str, ...], timeout_s: float) -> None:
+    """Read ``sftb-mcap record``'s output until it has subscribed to every one of ``topics``.
+
+    Discovery on the loopback can take a few seconds (a participant that misses the first
+    announcements waits for the next one); the soak measures the loop from then on. A
+    thread goes on draining the recorder's output afterwards.
+    """
+    lines: queue.Queue[str] = queue.Queue()
+
+    def drain() -> None:
+        for line in recorder.stdout:
+            lines.put(line)
+
+    threading.Thread(target=drain, daemon=True).start()
+    deadline = time.monotonic() + timeout_s
+    missing = set(topics)
+    while missing:
+        try:
+            line = lines.get(timeout=max(deadline - time.monotonic(), 0.0))
+        except queue.Empty:
+            raise SystemExit(
+                f"bench_soak: the recorder did not subscribe to {sorted(missing)} in "
+                f"{timeout_s:g} s" + ("" if recorder.poll() is None else " (it exited)")
+            ) from None
+        missing.discard(line.removeprefix("subscribed to ").split(" ")[0])
 
 
 def rss_kib(pid: int) -> int:
@@ -100,6 +134,8 @@ def analyse(path: Path, period_s: float) -> dict[str, float]:
     # The recorder subscribes to each topic as it discovers it: count from the last start.
     lo = max(v[0] for v in sets.values()) + int(EDGE_S * 1e9)
     hi = min(v[-1] for v in sets.values()) - int(EDGE_S * 1e9)
+    if hi <= lo:
+        raise SystemExit(f"bench_soak: {path} holds less than {2 * EDGE_S:g} s of the loop")
     inner = {k: set(v[(v >= lo) & (v <= hi)].tolist()) for k, v in sets.items()}
     every = set.union(*inner.values())
     lost = len(every) - len(set.intersection(*inner.values()))
@@ -113,6 +149,7 @@ def analyse(path: Path, period_s: float) -> dict[str, float]:
     dds_lost = read_metadata(path).get(RECORDING_METADATA, {}).get("lost", "{}")
     return {
         "samples": len(sets["load_cell"]),
+        "span_s": float(sets["load_cell"][-1] - sets["load_cell"][0]) * 1e-9,
         "lost": lost,
         "missing": missing,
         "lost_at_s": lost_at_s,
@@ -155,8 +192,11 @@ def main() -> int:
         procs = {
             "twin": start(env, "sftb-twin", *rt),
             "controller": start(env, "sftb-controller", *rt, *gains),
-            "recorder": start(env, "sftb-mcap", "record", "--out", str(out)),
-        }
+            "recorder": subprocess.Popen(
+                ["sftb-mcap", "record", "--out", str(out)], env=env, text=True,
+                stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, start_new_session=True,
+            ),
+        }  # fmt: skip
         rss: dict[str, list[int]] = {name: [] for name in procs}
         print(
             f"soak: twin + controller + recorder at {1 / args.period:g} Hz for "
@@ -165,6 +205,7 @@ def main() -> int:
             flush=True,
         )
         try:
+            wait_subscribed(procs["recorder"], LOOP_TOPICS, timeout_s=60.0)
             t0 = time.monotonic()
             next_report = t0 + 60.0
             while (now := time.monotonic()) < t0 + args.duration:
@@ -186,7 +227,7 @@ def main() -> int:
     growth = {name: (v[-1] - base[name]) / base[name] for name, v in rss.items()}
     share = result["misses"] / max(result["state_samples"], 1)
     print(
-        f"samples {result['samples']} ({result['samples'] / args.duration:.0f}/s); "
+        f"samples {result['samples']} ({result['samples'] / max(result['span_s'], 1e-9):.0f}/s); "
         f"lost {result['lost']} (DDS-reported {result['dds_lost']}; missing per topic "
         f"{', '.join(f'{k} {v}' for k, v in result['missing'].items())}); "
         f"deadline misses {result['misses']} ({share:.3%}); twin late steps {result['late']} "

@@ -26,7 +26,13 @@ from sftb_controller.supervisor import (
     Outcome,
     check_gains,
 )
-from sftb_sim.rosutil import reject_unknown_parameters, run_node, sample_qos, watchdog_check_period
+from sftb_sim.rosutil import (
+    REALTIME_WRITER_DEPTH,
+    reject_unknown_parameters,
+    run_node,
+    sample_qos,
+    watchdog_check_period,
+)
 
 #: Parameters a user can change while the node runs (the rest are fixed at start).
 LIVE_PARAMETERS = ("kp", "ki", "u_min", "u_max", "anti_windup", "tracking_time")
@@ -117,14 +123,15 @@ class ControllerNode:
         self._last_header = None
 
         reliable = sample_qos()
+        out = reliable if self.mode == "lockstep" else sample_qos(REALTIME_WRITER_DEPTH)
         latched = QoSProfile(
             depth=1,
             reliability=ReliabilityPolicy.RELIABLE,
             durability=DurabilityPolicy.TRANSIENT_LOCAL,
         )
         self._out_msgs = (ActuatorCommand(), ControllerState())
-        self.pub_command = node.create_publisher(ActuatorCommand, "command", reliable)
-        self.pub_state = node.create_publisher(ControllerState, "controller_state", reliable)
+        self.pub_command = node.create_publisher(ActuatorCommand, "command", out)
+        self.pub_state = node.create_publisher(ControllerState, "controller_state", out)
         node.create_subscription(FluidPressure, "load_cell", self._on_load_cell, reliable)
         node.create_subscription(Setpoint, "reference", self._on_setpoint, reliable)
         node.create_service(SetProfile, "~/set_profile", self._on_set_profile)

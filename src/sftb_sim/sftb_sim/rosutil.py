@@ -140,6 +140,13 @@ def make_executor(context: Any) -> Any:
 #: what lets a recorder fall behind the lockstep loop for a while and lose nothing.
 SAMPLE_DEPTH = 10_000
 
+#: Writer history of the sample streams in real time [messages]. A Fast DDS writer with a
+#: history of 1000 or more stalls its process for 2-4 ms every 3 s (at each of its
+#: heartbeats, measured here): 0.42 % deadline misses at 1 kHz with 10 000, 0.05 % with 300.
+#: Readers keep :data:`SAMPLE_DEPTH`, which is what buffers a reader that falls behind; on
+#: the loopback the writer's history only serves retransmissions.
+REALTIME_WRITER_DEPTH = 200
+
 
 #: Longest time between two looks of a node's watchdog at its input [s].
 WATCHDOG_CHECK_S = 0.01
@@ -161,11 +168,17 @@ def watchdog_check_period(watchdog_s: float) -> float:
     return min(watchdog_s / 2.0, WATCHDOG_CHECK_S)
 
 
-def sample_qos() -> Any:
-    """QoS of the loop's sample streams: reliable, volatile, depth :data:`SAMPLE_DEPTH`."""
+def sample_qos(depth: int = SAMPLE_DEPTH) -> Any:
+    """QoS of the loop's sample streams: reliable, volatile, depth :data:`SAMPLE_DEPTH`.
+
+    Parameters
+    ----------
+    depth
+        History depth [messages]; real-time writers take :data:`REALTIME_WRITER_DEPTH`.
+    """
     from rclpy.qos import QoSProfile, ReliabilityPolicy
 
-    return QoSProfile(depth=SAMPLE_DEPTH, reliability=ReliabilityPolicy.RELIABLE)
+    return QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE)
 
 
 def parameter_type_reason(exc: Exception) -> str:
@@ -289,6 +302,19 @@ def apply_rt_priority(prog: str, priority: int) -> None:
             raise SystemExit(f"{prog}: --rt-priority {priority}: {exc}") from None
 
 
+def freeze_startup_heap() -> None:
+    """Take every object that exists now out of the garbage collector's scans (``gc.freeze``).
+
+    Call it once a loop node is built: the modules, the model and the node's objects live as
+    long as the process, and a full collection walking them stalled the 1 kHz twin for
+    35-57 ms about once a minute (measured here); afterwards a collection sees only what the
+    loop allocated since.
+    """
+    import gc
+
+    gc.freeze()
+
+
 def run_node(prog: str, parser: Any, factory: Any, argv: list[str] | None = None) -> int:
     """Entry point body shared by the nodes: parse, init rclpy, build, spin, shut down.
 
@@ -327,7 +353,9 @@ def run_node(prog: str, parser: Any, factory: Any, argv: list[str] | None = None
 
     rclpy.init(args=[prog, *ros_args])
     try:
-        spin(factory(args.name, args.namespace).node)
+        node = factory(args.name, args.namespace).node
+        freeze_startup_heap()
+        spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except InvalidParameterTypeException as exc:

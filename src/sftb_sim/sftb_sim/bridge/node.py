@@ -50,10 +50,12 @@ from sftb_sim.bridge.daq import (
     can_bus_factory,
 )
 from sftb_sim.rosutil import (
+    REALTIME_WRITER_DEPTH,
     UnknownParameterError,
     add_rt_priority_argument,
     apply_network_defaults,
     apply_rt_priority,
+    freeze_startup_heap,
     parameter_type_reason,
     reject_unknown_parameters,
     sample_qos,
@@ -331,7 +333,9 @@ class BridgeNode:
         self._msg_type = FluidPressure
 
         reliable = sample_qos()
-        self.pub_sample = node.create_publisher(FluidPressure, "load_cell", reliable)
+        self.pub_sample = node.create_publisher(
+            FluidPressure, "load_cell", sample_qos(REALTIME_WRITER_DEPTH)
+        )
         node.create_subscription(ActuatorCommand, "command", self._on_command, reliable)
 
     # --- life cycle -------------------------------------------------------------------------
@@ -497,6 +501,7 @@ def main(argv: list[str] | None = None) -> int:
         bridge = BridgeNode(args.name, args.namespace)
         reject_unknown_parameters(bridge.node)
         bridge.start()
+        freeze_startup_heap()
         rclpy.spin(bridge.node)
     except KeyboardInterrupt:
         pass
