@@ -27,6 +27,8 @@ import pytest
 from conftest import ROOT, TESTS
 from fake_rig import FakeRig, bridge_parameters, pressure_of_count
 
+from sftb_sim.rosutil import REALTIME_WRITER_DEPTH
+
 pytestmark = pytest.mark.ros
 
 FAKE_DAQ = str(TESTS / "fake_daq.py")
@@ -400,7 +402,14 @@ def test_udp_end_to_end_with_garbage(procs, peer):
     # Every published value is one the DAQ sent, in its order; garbage never is.
     sent = [r["raw"] * GAIN_PA + OFFSET_PA for r in records if "sample" in r]
     assert is_subsequence(got, sent)
-    assert len(got) >= 200 and int(stats["samples"]) == len(got)
+    # The peer gets every sample the bridge published once its writer had matched the peer;
+    # samples published before that reach the peer from the writer's history, which in
+    # real time keeps the last REALTIME_WRITER_DEPTH (under load the writer's side of the
+    # match can lag the peer's by a few hundred samples).
+    published = int(stats["samples"])
+    assert len(got) >= 200 and 0 <= published - len(got) <= max(
+        0, published - REALTIME_WRITER_DEPTH
+    )
     kinds = {r["garbage"] for r in records if "garbage" in r}
     assert kinds == {
         "bad_magic",

@@ -65,7 +65,8 @@ def test_the_lockstep_loop_is_recorded_on_its_sample_stamps(procs, ros_node, tmp
     # What the controller saw is what the twin sent, sample by sample (lockstep: one value
     # per stamp; a retransmission repeats it).
     pressure = {m.log_time_ns: m.message.fluid_pressure for m in by_topic["/sftb/load_cell"]}
-    states = by_topic["/sftb/controller_state"]
+    # Each topic is recorded from its own match on (discovery can lag by seconds under load).
+    states = [s for s in by_topic["/sftb/controller_state"] if s.log_time_ns >= min(pressure)]
     common = [s for s in states if s.log_time_ns in pressure]
     assert len(common) > 0.9 * len(states) > 500
     assert all(s.message.measurement_pa == pressure[s.log_time_ns] for s in common)
