@@ -58,10 +58,11 @@ def pong() -> None:
 WARMUP_S = 2.0
 
 
-def start(env: dict[str, str], *args: str) -> subprocess.Popen:
+def start(env: dict[str, str], *args: str, stdout: int = subprocess.DEVNULL) -> subprocess.Popen:
+    """Start ``args`` in its own session (so :func:`stop` ends its whole group), text mode."""
     return subprocess.Popen(
-        list(args), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-        start_new_session=True,
+        list(args), env=env, stdout=stdout, stderr=subprocess.DEVNULL,
+        start_new_session=True, text=True,
     )  # fmt: skip
 
 

@@ -192,11 +192,10 @@ def main() -> int:
         procs = {
             "twin": start(env, "sftb-twin", *rt),
             "controller": start(env, "sftb-controller", *rt, *gains),
-            "recorder": subprocess.Popen(
-                ["sftb-mcap", "record", "--out", str(out)], env=env, text=True,
-                stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, start_new_session=True,
+            "recorder": start(
+                env, "sftb-mcap", "record", "--out", str(out), stdout=subprocess.PIPE
             ),
-        }  # fmt: skip
+        }
         rss: dict[str, list[int]] = {name: [] for name in procs}
         print(
             f"soak: twin + controller + recorder at {1 / args.period:g} Hz for "

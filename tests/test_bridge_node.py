@@ -481,7 +481,9 @@ def test_real_controller_cannot_tell_the_rig_from_the_twin(procs, peer):
         with peer.lock:
             return {stamp_ns(m): m.fluid_pressure for m in peer.samples}
 
-    wait_for(lambda: len(states(ControllerState.FAULT_NONE)) >= 100, 10.0, "100 states")
+    # The peer's own match to the bridge can lag the controller's (discovery under load).
+    wait_for(lambda: published() and len(states(ControllerState.FAULT_NONE)) >= 100, 10.0,
+             "100 states and the peer's first sample")  # fmt: skip
     ok = states(ControllerState.FAULT_NONE)
     seen = [s for s in ok if stamp_ns(s) >= min(published())]  # since the peer subscribed
     assert len(seen) >= 50

@@ -27,10 +27,10 @@ from sftb_controller.supervisor import (
     check_gains,
 )
 from sftb_sim.rosutil import (
-    REALTIME_WRITER_DEPTH,
     reject_unknown_parameters,
     run_node,
     sample_qos,
+    sample_writer_qos,
     watchdog_check_period,
 )
 
@@ -123,7 +123,7 @@ class ControllerNode:
         self._last_header = None
 
         reliable = sample_qos()
-        out = reliable if self.mode == "lockstep" else sample_qos(REALTIME_WRITER_DEPTH)
+        out = sample_writer_qos(self.mode == "realtime")
         latched = QoSProfile(
             depth=1,
             reliability=ReliabilityPolicy.RELIABLE,

@@ -174,11 +174,23 @@ def sample_qos(depth: int = SAMPLE_DEPTH) -> Any:
     Parameters
     ----------
     depth
-        History depth [messages]; real-time writers take :data:`REALTIME_WRITER_DEPTH`.
+        History depth [messages]; publishers take :func:`sample_writer_qos`.
     """
     from rclpy.qos import QoSProfile, ReliabilityPolicy
 
     return QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE)
+
+
+def sample_writer_qos(realtime: bool) -> Any:
+    """QoS of a node's sample-stream publishers: :func:`sample_qos`, with the writer history
+    :data:`REALTIME_WRITER_DEPTH` in real time and :data:`SAMPLE_DEPTH` in lockstep.
+
+    Parameters
+    ----------
+    realtime
+        True when the node runs in real time (a bridge always does).
+    """
+    return sample_qos(REALTIME_WRITER_DEPTH if realtime else SAMPLE_DEPTH)
 
 
 def parameter_type_reason(exc: Exception) -> str:

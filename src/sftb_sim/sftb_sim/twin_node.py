@@ -47,7 +47,7 @@ from sftb_sim.chain import (
     signals_from_msgs,
 )
 from sftb_sim.plant import PARAMETER_NAMES, ParameterError, PlantParameters
-from sftb_sim.rosutil import REALTIME_WRITER_DEPTH, reject_unknown_parameters, run_node, sample_qos
+from sftb_sim.rosutil import reject_unknown_parameters, run_node, sample_qos, sample_writer_qos
 from sftb_sim.twin_core import DiscreteTwin
 
 MODES = ("lockstep", "realtime")
@@ -132,7 +132,7 @@ class TwinNode:
         self._sent_wall = 0.0
         self._qos = {
             "sample": sample_qos(),
-            "out": sample_qos() if self.mode == "lockstep" else sample_qos(REALTIME_WRITER_DEPTH),
+            "writer": sample_writer_qos(self.mode == "realtime"),
             "latched": QoSProfile(
                 depth=1,
                 reliability=ReliabilityPolicy.RELIABLE,
@@ -190,7 +190,7 @@ class TwinNode:
             name,
             twin,
             sample,
-            node.create_publisher(FluidPressure, f"{prefix}load_cell", qos["out"]),
+            node.create_publisher(FluidPressure, f"{prefix}load_cell", qos["writer"]),
             node.create_publisher(params_type, f"{prefix}{params_topic}", qos["latched"]),
         )
         node.create_subscription(

@@ -50,7 +50,6 @@ from sftb_sim.bridge.daq import (
     can_bus_factory,
 )
 from sftb_sim.rosutil import (
-    REALTIME_WRITER_DEPTH,
     UnknownParameterError,
     add_rt_priority_argument,
     apply_network_defaults,
@@ -59,6 +58,7 @@ from sftb_sim.rosutil import (
     parameter_type_reason,
     reject_unknown_parameters,
     sample_qos,
+    sample_writer_qos,
     watchdog_check_period,
 )
 
@@ -333,9 +333,7 @@ class BridgeNode:
         self._msg_type = FluidPressure
 
         reliable = sample_qos()
-        self.pub_sample = node.create_publisher(
-            FluidPressure, "load_cell", sample_qos(REALTIME_WRITER_DEPTH)
-        )
+        self.pub_sample = node.create_publisher(FluidPressure, "load_cell", sample_writer_qos(True))
         node.create_subscription(ActuatorCommand, "command", self._on_command, reliable)
 
     # --- life cycle -------------------------------------------------------------------------
