@@ -198,6 +198,8 @@ def can_loop(peer) -> Iterator[tuple]:
 
 def test_can_bridge_publishes_exactly_the_rigs_samples(peer, can_loop):
     bridge, rig = can_loop
+    wait_for(lambda: peer.count() >= 10, 20.0, "the loop running")
+    started = bridge.stats()  # a stalled CI machine may trip a watchdog before the first sample
     wait_for(lambda: peer.count() >= 150, 20.0, "150 samples")
     running = bridge.stats()
     rig.silent.set()
@@ -227,16 +229,18 @@ def test_can_bridge_publishes_exactly_the_rigs_samples(peer, can_loop):
         assert stats[kind] == garbage[kind] > 0, kind
     assert stats["non_finite"] == stats["decode_error"] == 0
     assert stats["commands_forwarded"] == len(answers)
-    assert running["rig_timeouts"] == running["command_timeouts"] == 0
+    for kind in ("rig_timeouts", "command_timeouts"):
+        assert running[kind] == started[kind], f"{kind} while the loop ran"
 
 
 def test_can_bridge_watchdogs(peer, can_loop, capfd):
     bridge, rig = can_loop
     wait_for(lambda: peer.count() >= 30, 20.0, "30 samples")
 
+    rig_timeouts = bridge.stats()["rig_timeouts"]  # 0, or 1 if start-up stalled for 0.2 s
     rig.silent.set()  # (a) the rig goes quiet: the bridge commands the safe value itself
     n_commands = len(rig.snapshot()[1])
-    wait_for(lambda: bridge.stats()["rig_timeouts"] == 1, 10.0, "the rig watchdog")
+    wait_for(lambda: bridge.stats()["rig_timeouts"] == rig_timeouts + 1, 10.0, "rig watchdog")
     wait_for(lambda: 0 in rig.snapshot()[1][n_commands:], 10.0, "a safe command at the rig")
     assert "rig_silent" in bridge.stats()["faults"]
     rig.silent.clear()

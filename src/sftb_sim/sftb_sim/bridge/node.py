@@ -347,14 +347,14 @@ class BridgeNode:
             If the transport does not open.
         """
         self.adapter.open()
-        with self._lock:
-            self.core.arm(time.monotonic())
         check_s = watchdog_check_period(min(self.core.rig_watchdog_s, self.core.command_watchdog_s))
         self.node.create_timer(check_s, self._watchdog)
         if self.params["stats_period_s"] > 0.0:
             self.node.create_timer(self.params["stats_period_s"], self.log_stats)
         self._reader = threading.Thread(target=self._read_loop, name="sftb-bridge-rx", daemon=True)
         self._reader.start()
+        with self._lock:  # armed last: the setup above does not count against the rig
+            self.core.arm(time.monotonic())
         self._running = True
         core, p = self.core, self.params
         cal = core.calibration
