@@ -34,6 +34,7 @@ import time
 
 import numpy as np
 import scipy.optimize
+from timing import best_time
 
 from sftb_controller.chirp import thesis_chirp
 from sftb_controller.loops import LoopResponse
@@ -59,17 +60,6 @@ PROFILE = thesis_chirp()
 
 def verdict(seconds: float, goal_s: float) -> str:
     return "goal met" if seconds <= goal_s else "goal missed"
-
-
-def best_time(function, repeats: int = 7) -> float:
-    """Best wall time [s] of one call (after one warm-up call)."""
-    function()
-    best = math.inf
-    for _ in range(repeats):
-        start = time.perf_counter()
-        function()
-        best = min(best, time.perf_counter() - start)
-    return best
 
 
 def plain_slsqp(config: CodesignConfig, max_iterations: int) -> dict:
@@ -157,7 +147,7 @@ def main() -> None:
         f"{result.evaluations / THESIS_EVALUATIONS:.1f} (8 converged starts vs 8 stalled "
         "iterations of one)"
     )
-    one = best_time(lambda: simulate_trial(NOMINAL, 5e-8, 1.4e-5, PROFILE))
+    one = best_time(lambda: simulate_trial(NOMINAL, 5e-8, 1.4e-5, PROFILE), repeats=7)
     sequential = one * result.evaluations
     print(
         f"   anchor 2, one simulate_trial: {one * 1e3:.2f} ms x {result.evaluations} = "

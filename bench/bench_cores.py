@@ -24,11 +24,11 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
 
 import control
 import numpy as np
 from scipy.integrate import solve_ivp
+from timing import best_time
 
 from sftb_controller.chirp import thesis_chirp
 from sftb_optimizer.sensitivity import sensitivity_functions
@@ -46,18 +46,6 @@ NOMINAL = PlantParameters()
 KP, KI = 1.4e-6, 3.3e-5
 PROFILE = thesis_chirp()
 HOLD_S = 1e-4
-
-
-def best_time(function: Callable[[], object], repeats: int = 5, number: int = 1) -> float:
-    """Best wall time [s] of ``number`` calls, over ``repeats`` (after one warm-up call)."""
-    function()
-    best = math.inf
-    for _ in range(repeats):
-        start = time.perf_counter()
-        for _ in range(number):
-            function()
-        best = min(best, (time.perf_counter() - start) / number)
-    return best
 
 
 def verdict(seconds: float, goal_s: float) -> str:
