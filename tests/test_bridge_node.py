@@ -27,7 +27,7 @@ import pytest
 from conftest import ROOT, TESTS
 from fake_rig import FakeRig, bridge_parameters, pressure_of_count
 
-from sftb_sim.rosutil import REALTIME_WRITER_DEPTH
+from sftb_sim.rosutil import REALTIME_WRITER_DEPTH, sample_qos
 
 pytestmark = pytest.mark.ros
 
@@ -70,7 +70,6 @@ class Peer:
         import rclpy
         from rclpy.context import Context
         from rclpy.executors import SingleThreadedExecutor
-        from rclpy.qos import QoSProfile, ReliabilityPolicy
         from rclpy.signals import SignalHandlerOptions
         from sensor_msgs.msg import FluidPressure
 
@@ -83,7 +82,7 @@ class Peer:
             signal_handler_options=SignalHandlerOptions.NO,
         )
         self.node = rclpy.create_node("bridge_test_peer", namespace=ns, context=self.context)
-        reliable = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+        reliable = sample_qos()  # the loop's own reader depth: KEEP_LAST 100 drops under load
         self._command_type = ActuatorCommand
         self.pub = self.node.create_publisher(ActuatorCommand, "command", reliable)
         self.sub = self.node.create_subscription(
@@ -485,12 +484,19 @@ def test_real_controller_cannot_tell_the_rig_from_the_twin(procs, peer):
         with peer.lock:
             return {stamp_ns(m): m.fluid_pressure for m in peer.samples}
 
-    # The peer's own match to the bridge can lag the controller's (discovery under load).
-    wait_for(lambda: published() and len(states(ControllerState.FAULT_NONE)) >= 100, 10.0,
-             "100 states and the peer's first sample")  # fmt: skip
+    def seen_by_peer() -> list:
+        """Healthy states from the peer's first sample on: its own match to the bridge can lag
+        the controller's by seconds (discovery under load)."""
+        first = min(published(), default=None)
+        return [
+            s
+            for s in states(ControllerState.FAULT_NONE)
+            if first is not None and stamp_ns(s) >= first
+        ]
+
+    wait_for(lambda: len(seen_by_peer()) >= 50, 20.0, "50 states since the peer's first sample")
     ok = states(ControllerState.FAULT_NONE)
-    seen = [s for s in ok if stamp_ns(s) >= min(published())]  # since the peer subscribed
-    assert len(seen) >= 50
+    seen = seen_by_peer()
     wait_for(lambda: all(stamp_ns(s) in published() for s in seen), 10.0, "the samples")
     samples = published()
     assert all(s.measurement_pa == samples[stamp_ns(s)] for s in seen)  # same stamp, same value
@@ -545,9 +551,11 @@ def test_bad_configuration_exits_1_with_the_reason(procs, args, message):
 
 def test_example_parameters_with_the_sample_dbc(procs):
     example = "src/sftb_sim/sftb_sim/bridge/sftb_bridge.example.yaml"
+    # Started with SIGINT ignored, as a script's background job is: SIGINT still stops it.
     proc = procs.start(
         bridge_exe(), "--ros-args", "--params-file", example, "-p", "can_interface:=virtual",
         "-p", "can_channel:=example-test", cwd=str(ROOT),
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN),
     )  # fmt: skip
     err = Lines(proc.stderr)
     wait_for(lambda: "bridge up" in err.text() or proc.poll() is not None, 20.0, "start-up")

@@ -491,9 +491,12 @@ def main(argv: list[str] | None = None) -> int:
     from rclpy.signals import SignalHandlerOptions
 
     # Our own SIGINT/SIGTERM handling: the context stays up until the bridge has sent the
-    # safe value and logged its counters.
+    # safe value and logged its counters. SIGINT too: Python installs no KeyboardInterrupt
+    # handler when it starts with SIGINT ignored (a job a script put in the background), and
+    # the bridge then could not be stopped by it.
     rclpy.init(args=["sftb-bridge", *ros_args], signal_handler_options=SignalHandlerOptions.NO)
-    signal.signal(signal.SIGTERM, _interrupt)
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, _interrupt)
     bridge = None
     try:
         bridge = BridgeNode(args.name, args.namespace)
