@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 from conftest import spin_until
 
@@ -75,9 +76,13 @@ def test_realtime_mode_runs_on_the_wall_clock(procs, ros_node):
     got.clear()
     t0 = time.monotonic()
     spin_until(ros_node, lambda: time.monotonic() - t0 > 1.0, what="one second")
-    assert 350 <= len(got) <= 520  # 500 Hz on the wall clock, whatever the load
-    stamps = [m.header.stamp.sec + m.header.stamp.nanosec * 1e-9 for m in got]
-    assert abs(stamps[-1] - time.time()) < 1.0  # stamped with wall time, not sample index
+    assert len(got) <= 520  # 500 Hz on the wall clock, not as fast as it can
+    # Stamped with the wall time a period apart, whatever the load: a slow test process
+    # receives fewer in its window, so the rate is read from the stamps, not the count.
+    stamps = np.array([m.header.stamp.sec + m.header.stamp.nanosec * 1e-9 for m in got])
+    assert abs(stamps[-1] - time.time()) < 1.0  # wall time, not sample index
+    assert np.median(np.diff(stamps)) == pytest.approx(0.002, rel=0.05)
+    assert stamps[-1] - stamps[0] > 0.5 and len(got) >= 0.9 * (stamps[-1] - stamps[0]) / 0.002
 
 
 def test_bad_startup_parameters_exit_with_the_reason(procs):
