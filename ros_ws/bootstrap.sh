@@ -51,7 +51,8 @@ step "3/5 rewrite the wheels' cmake paths to this venv"
 if [ ! -f "$STAMPS/cmake-paths" ]; then
   py_inc="$("$PY" -c 'import sysconfig; print(sysconfig.get_paths()["include"])')"
   np_inc="$("$PY" -c 'import numpy; print(numpy.get_include())')"
-  grep -rlZ --include='*.cmake' '/opt/python/cp311-cp311' "$VENV" 2>/dev/null |
+  # (grep finds none when pip re-ran but reinstalled no ROS wheel: not an error)
+  { grep -rlZ --include='*.cmake' '/opt/python/cp311-cp311' "$VENV" 2>/dev/null || true; } |
     xargs -0 -r sed -i \
       -e "s#/opt/python/cp311-cp311/lib/python3.11/site-packages/numpy/_core/include#${np_inc}#g" \
       -e "s#/opt/python/cp311-cp311/include/python3.11#${py_inc}#g"
