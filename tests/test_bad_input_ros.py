@@ -100,7 +100,9 @@ def test_controller_refuses_bad_samples_gains_and_profiles(procs, ros_node):
         assert out.fault_code == ControllerState.FAULT_NON_FINITE_MEASUREMENT
         assert out.command_v == 0.0 and "not finite" in out.fault_text
         assert out.i_term_v == first[-1].i_term_v  # the law's state untouched
-    back = sample(2, 100.0)
+    again = sample(2, 100.0)  # a recent sample again (the twin's retransmission): same answer
+    assert (again.fault_code, again.command_v) == (0, first[2].command_v)
+    back = sample(2, 50.0)  # an earlier stamp with another value
     assert back.fault_code == ControllerState.FAULT_STAMP_ORDER and back.command_v == 0.0
     assert "went backwards (200000 ns after 500000 ns)" in back.fault_text
     gap = sample(9, 100.0)

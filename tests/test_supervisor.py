@@ -19,6 +19,7 @@ from sftb_controller.supervisor import (
     check_gains,
 )
 from sftb_sim.plant import PlantParameters
+from sftb_sim.twin_core import LOCKSTEP_MAX_IN_FLIGHT
 
 TS = 1e-4
 STABLE = (2e-7, 2e-6)  # stable on the nominal plant at Ts = 1e-4 s with one sample of delay
@@ -36,6 +37,36 @@ def test_same_stamp_is_answered_again_without_stepping_twice():
     integral = sup.pi.integral_v
     again = sup.on_sample(0, 10.0)
     assert again == first and sup.pi.integral_v == integral
+
+
+def test_recent_samples_again_are_answered_again_in_any_order():
+    """The pipelined twin retransmits every unanswered sample: up to LOCKSTEP_MAX_IN_FLIGHT."""
+    sup = supervisor()
+    sup.setpoint_pa = 1000.0
+    period_ns = 100_000
+    first = [sup.on_sample(k * period_ns, 3.0 * k) for k in range(LOCKSTEP_MAX_IN_FLIGHT + 2)]
+    integral = sup.pi.integral_v
+    recent = range(2, LOCKSTEP_MAX_IN_FLIGHT + 2)
+    for k in recent:  # the in-flight window again, oldest first
+        assert sup.on_sample(k * period_ns, 3.0 * k) == first[k]
+    assert sup.pi.integral_v == integral
+    older = sup.on_sample(1 * period_ns, 3.0)  # beyond the window: refused, not re-stepped
+    assert older.fault_code == FAULT_STAMP_ORDER and older.safe
+    newest = LOCKSTEP_MAX_IN_FLIGHT + 1
+    other = sup.on_sample(newest * period_ns, 99.0)  # the newest stamp with another value
+    assert other.fault_code == FAULT_STAMP_ORDER and "another value" in other.fault_text
+    assert sup.pi.integral_v == integral
+    sup.reconfigure(sup.pi.config)  # answers given under other gains do not hold
+    assert sup.on_sample(5 * period_ns, 15.0).fault_code == FAULT_STAMP_ORDER
+
+
+def test_stamp_zero_with_another_value_starts_a_new_episode():
+    sup, fresh = supervisor(), supervisor()
+    sup.setpoint_pa = fresh.setpoint_pa = 1000.0
+    sup.on_sample(0, 5.0)
+    again = sup.on_sample(0, 7.0)  # a reset twin with another seed: not a retransmission
+    assert again == fresh.on_sample(0, 7.0)  # from rest, not stepped on top of the first
+    assert sup.pi.integral_v == fresh.pi.integral_v
 
 
 def test_stamp_zero_after_later_ones_starts_a_new_episode():

@@ -14,6 +14,7 @@ from sftb_sim.plant import (
     plant_with_sensor,
 )
 from sftb_sim.twin_core import (
+    CommandQueue,
     DiscreteTwin,
     NoiseStream,
     discrete_matrices,
@@ -84,6 +85,60 @@ def test_delay_line(delay):
     first = next(k for k, y in enumerate(seen) if y != 0.0)
     assert first == delay + 1
     assert twin.delay == delay
+
+
+def _sftb_twin(delay: int) -> DiscreteTwin:
+    return DiscreteTwin(PlantParameters(noise_variance=4.0), 1e-4, delay, 3)
+
+
+def _rftb_twin(delay: int):
+    from sftb_sim.chain import ChainTwin, StepDisturbance, load_description
+
+    model = load_description("rftb").model({"noise_variance": 4.0})
+    signals = {"sample_entry": StepDisturbance(height=1e-5, time_s=1e-3)}
+    return ChainTwin(model, 1e-4, delay, 3, signals)
+
+
+@pytest.mark.parametrize("make", [_sftb_twin, _rftb_twin], ids=["sftb", "rftb"])
+@pytest.mark.parametrize("delay", [0, 1, 3])
+def test_pipelined_advance_gives_the_samples_of_apply(make, delay):
+    """advance() ahead of the answers (while ready) + enqueue() in order = apply() per sample,
+    bit for bit, whatever the order in which commands and advances interleave."""
+
+    def law(y: float) -> float:
+        return 1e-3 - 1e-7 * y
+
+    ref, piped = make(delay), make(delay)
+    expected = []
+    for _ in range(40):
+        expected.append(ref.measure())
+        ref.apply(law(expected[-1]))
+    got, unanswered = [piped.measure()], [piped.measure()]
+    while len(got) < 40:
+        if piped.ready:  # run ahead as far as the delay allows
+            piped.advance()
+            got.append(piped.measure())
+            unanswered.append(got[-1])
+        else:
+            piped.enqueue(law(unanswered.pop(0)))
+    assert got == expected
+    assert len(unanswered) <= delay + 1
+
+
+def test_command_queue_refuses_what_the_twin_cannot_use():
+    twin = DiscreteTwin(QUIET, 1e-4, 1)
+    twin.advance()  # u_{-1} = 0 is known
+    assert not twin.ready
+    with pytest.raises(RuntimeError, match="not arrived"):
+        twin.advance()
+    with pytest.raises(ValueError, match="finite"):
+        twin.enqueue(math.nan)
+    twin.enqueue(1e-3)  # u_0
+    twin.enqueue(2e-3)  # u_1
+    with pytest.raises(ValueError, match="answered already"):
+        twin.enqueue(3e-3)  # sample 2 is not taken yet
+    with pytest.raises(ValueError, match="delay"):
+        CommandQueue(-1)
 
 
 def test_zoh_matches_scipy_discretisation_of_the_physical_model():

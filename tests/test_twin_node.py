@@ -1,4 +1,4 @@
-"""sftb-twin as a process: plant changes validated, reset, real-time mode."""
+"""sftb-twin as a process: plant changes validated, the lockstep protocol, real-time mode."""
 
 from __future__ import annotations
 
@@ -58,6 +58,54 @@ def test_plant_changes_are_validated_and_published(procs, ros_node):
     pub.publish(msg)
     spin_until(ros_node, lambda: seen[-1].b1 == 250.0, what="the valid message applied")
     assert len(seen) == count + 1  # the NaN one was rejected: nothing published for it
+
+
+@pytest.mark.parametrize("delay", [0, 1, 3, 10])
+def test_lockstep_runs_ahead_by_the_delay_and_retransmits_the_unanswered(procs, ros_node, delay):
+    """Sample k + 1 needs only u_{k-d}: d + 1 samples (at most LOCKSTEP_MAX_IN_FLIGHT) go out
+    before the first answer, each answer releases one more, and a retransmission repeats
+    exactly the unanswered ones."""
+    import time
+
+    from sensor_msgs.msg import FluidPressure
+
+    from sftb_msgs.msg import ActuatorCommand
+    from sftb_sim.rosutil import sample_qos
+    from sftb_sim.twin_core import LOCKSTEP_MAX_IN_FLIGHT
+
+    period_ns = 100_000
+    procs.start("sftb-twin", "--ros-args", "-p", f"delay:={delay}", "-p", "retransmit_s:=0.2")
+    got: list = []
+    ros_node.create_subscription(FluidPressure, "/sftb/load_cell", got.append, sample_qos())
+    pub = ros_node.create_publisher(ActuatorCommand, "/sftb/command", sample_qos())
+    spin_until(ros_node, lambda: pub.get_subscription_count() > 0, what="the twin")
+
+    def stamps() -> list[int]:
+        return [m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec for m in got]
+
+    def settle(seconds: float) -> None:
+        end = time.monotonic() + seconds
+        spin_until(ros_node, lambda: time.monotonic() > end, what="the twin's next moves")
+
+    out = min(delay + 1, LOCKSTEP_MAX_IN_FLIGHT)
+    # Published before we matched: the retransmission brings them.
+    spin_until(ros_node, lambda: set(stamps()) >= {k * period_ns for k in range(out)})
+    settle(0.5)  # two retransmissions: the same samples, nothing further
+    assert set(stamps()) == {k * period_ns for k in range(out)}
+    first = {}
+    for m, stamp in zip(got, stamps(), strict=True):
+        assert first.setdefault(stamp, m.fluid_pressure) == m.fluid_pressure  # same values
+
+    for answered in range(2):
+        got.clear()
+        cmd = ActuatorCommand()
+        cmd.header.stamp.nanosec = answered * period_ns
+        cmd.command_v = 1e-3
+        pub.publish(cmd)
+        settle(0.5)  # the next sample at once, then retransmissions of the unanswered
+        unanswered = {k * period_ns for k in range(answered + 1, out + answered + 1)}
+        assert set(stamps()) == unanswered
+        assert stamps()[0] == (out + answered) * period_ns  # released by the answer
 
 
 def test_realtime_mode_runs_on_the_wall_clock(procs, ros_node):

@@ -38,6 +38,7 @@ from sftb_sim.plant import (
     load_params_file,
     static_gain_pa_per_v,
 )
+from sftb_sim.twin_core import LOCKSTEP_MAX_IN_FLIGHT
 
 TS = 1e-4
 TS_NS = 100_000
@@ -380,7 +381,7 @@ def test_samples_never_give_a_bad_command_and_bad_ones_change_nothing(events, lo
     sup = LoopSupervisor(PIConfig(1e-7, 1e-6, TS), lockstep=lockstep)
     sup.setpoint_pa = 1e4
     newest = None  # newest stamp answered in order
-    last_stepped = None
+    recent: dict[int, object] = {}  # the latest stepped answers, by stamp
     for move, pressure in events:
         k = 0 if newest is None else newest // TS_NS
         k = {"next": k + 1, "same": k, "skip": k + 3, "back": max(k - 2, 1), "zero": 0}[move]
@@ -388,8 +389,8 @@ def test_samples_never_give_a_bad_command_and_bad_ones_change_nothing(events, lo
         integral = sup.pi.integral_v
         out = sup.on_sample(stamp, pressure)
         assert math.isfinite(out.command_v) and out.stamp_ns == stamp
-        if last_stepped is not None and stamp == last_stepped.stamp_ns:
-            assert out == last_stepped  # retransmission: the same answer, the law not stepped
+        if stamp in recent and recent[stamp].measurement_pa == pressure:
+            assert out == recent[stamp]  # retransmission: the same answer, the law not stepped
             assert sup.pi.integral_v == integral
             continue
         if not math.isfinite(pressure):
@@ -397,10 +398,15 @@ def test_samples_never_give_a_bad_command_and_bad_ones_change_nothing(events, lo
             assert "not finite" in out.fault_text and sup.pi.integral_v == integral
             newest = stamp
             continue
-        if newest is not None and 0 < stamp < newest:
-            assert out.safe and out.fault_code == FAULT_STAMP_ORDER
-            assert "went backwards" in out.fault_text and sup.pi.integral_v == integral
+        if stamp > 0 and newest is not None and (stamp < newest or stamp in recent):
+            assert (
+                out.safe and out.fault_code == FAULT_STAMP_ORDER and sup.pi.integral_v == integral
+            )
+            what = "went backwards" if stamp < newest else "repeated with another value"
+            assert what in out.fault_text
             continue
+        if stamp == 0:
+            recent.clear()  # a new episode
         assert not out.safe
         skipped = newest is not None and stamp > newest + TS_NS
         if lockstep and skipped:
@@ -409,7 +415,9 @@ def test_samples_never_give_a_bad_command_and_bad_ones_change_nothing(events, lo
             assert f"measurement stamp skipped {gap} sample(s)" in out.fault_text
         else:
             assert out.fault_code == FAULT_NONE and out.fault_text == ""
-        newest, last_stepped = stamp, out
+        newest, recent[stamp] = stamp, out
+        if len(recent) > LOCKSTEP_MAX_IN_FLIGHT:
+            del recent[min(recent)]
 
 
 def test_a_gap_is_flagged_once_and_the_loop_goes_on():

@@ -3,9 +3,11 @@
 :class:`LoopSupervisor` wraps the PI law (:mod:`sftb_controller.pi`) with the rules the
 live loop needs: the reference (a trial's chirp profile evaluated at the sample stamp, or
 the latest streamed setpoint), episodes (a sample stamped 0 after later ones starts a new
-trial: the PI state returns to rest), lockstep retransmissions (the same stamp again gets
-the same answer, the law is not stepped twice), faults (non-finite measurement, stamp going
-backwards, watchdog) answered with the safe command, and gain-change validation. In
+trial: the PI state returns to rest), lockstep retransmissions (a recent sample again, same
+stamp and value, gets the same answer and the law is not stepped twice: the twin has up to
+:data:`~sftb_sim.twin_core.LOCKSTEP_MAX_IN_FLIGHT` samples out), faults (non-finite
+measurement, stamp going backwards, watchdog) answered with the safe command, and gain-change
+validation. In
 lockstep a sample that skips stamps (k + 2 after k: a lost step) is answered normally, as
 the loop must go on, but flagged with :data:`FAULT_STAMP_ORDER` and the count skipped.
 """
@@ -19,7 +21,7 @@ from sftb_controller.loops import chain_closed_loop_poles, closed_loop_poles
 from sftb_controller.pi import PIConfig, PIController
 from sftb_sim.chain import ChainModel
 from sftb_sim.plant import PlantParameters
-from sftb_sim.twin_core import period_ns_from_s
+from sftb_sim.twin_core import LOCKSTEP_MAX_IN_FLIGHT, period_ns_from_s
 
 FAULT_NONE = 0
 FAULT_MEASUREMENT_TIMEOUT = 1
@@ -159,7 +161,9 @@ class LoopSupervisor:
         self._newest_ns: int | None = None  # newest stamp answered in order (faults included)
         self.profile = None  # a ChirpProfile (sftb_controller.chirp) or None
         self.setpoint_pa = 0.0
-        self._last: Outcome | None = None
+        # The answers to the latest stamps (retransmissions; cleared when the law is reset or
+        # reconfigured).
+        self._recent: dict[int, Outcome] = {}
 
     @property
     def safe_command_v(self) -> float:
@@ -174,8 +178,13 @@ class LoopSupervisor:
         return self.setpoint_pa
 
     def reconfigure(self, config: PIConfig) -> None:
-        """Apply a validated configuration (gain changes bumpless)."""
+        """Apply a validated configuration (gain changes bumpless).
+
+        Answers given before no longer hold: a retransmission of an earlier sample is then
+        refused as a stamp going backwards.
+        """
         self.pi.reconfigure(config)
+        self._recent.clear()
 
     def fault(self, stamp_ns: int, code: int, text: str, measurement: float = math.nan) -> Outcome:
         """The safe answer with a fault; the PI state is left untouched.
@@ -210,9 +219,9 @@ class LoopSupervisor:
         Outcome
             The command and everything the controller state reports.
         """
-        last = self._last
-        if last is not None and stamp_ns == last.stamp_ns:
-            return last  # lockstep retransmission: answer again, don't step twice
+        answered = self._recent.get(stamp_ns)
+        if answered is not None and answered.measurement_pa == pressure_pa:
+            return answered  # lockstep retransmission: answer again, don't step twice
         gap = self._skipped(stamp_ns)
         if not math.isfinite(pressure_pa):
             self._newest_ns = stamp_ns
@@ -221,24 +230,27 @@ class LoopSupervisor:
                 f"measurement at {stamp_ns} ns is not finite ({pressure_pa})", pressure_pa,
             )  # fmt: skip
         newest = self._newest_ns
-        if newest is not None and stamp_ns < newest:
-            if stamp_ns != 0:
-                return self.fault(
-                    stamp_ns, FAULT_STAMP_ORDER,
-                    f"measurement stamp went backwards ({stamp_ns} ns after {newest} ns)",
-                    pressure_pa,
-                )  # fmt: skip
-            self.pi.reset()  # a sample stamped 0 starts a new episode (twin reset)
+        if stamp_ns == 0 and newest is not None:
+            self.reset()  # a sample stamped 0 (not a retransmission) starts a new episode
+        elif newest is not None and (stamp_ns < newest or answered is not None):
+            what = "went backwards" if stamp_ns < newest else "repeated with another value"
+            return self.fault(
+                stamp_ns, FAULT_STAMP_ORDER,
+                f"measurement stamp {what} ({stamp_ns} ns after {newest} ns)", pressure_pa,
+            )  # fmt: skip
         self._newest_ns = stamp_ns
         code, text = (FAULT_STAMP_ORDER, gap) if gap else (FAULT_NONE, "")
         ref = self.reference_at(stamp_ns)
         err = ref - pressure_pa
         s = self.pi.step(err)
-        self._last = Outcome(
+        out = Outcome(
             stamp_ns, ref, pressure_pa, err, s.p_term, s.i_term, s.unsaturated, s.command,
             s.saturated, False, code, text,
         )  # fmt: skip
-        return self._last
+        self._recent[stamp_ns] = out
+        if len(self._recent) > LOCKSTEP_MAX_IN_FLIGHT:
+            del self._recent[min(self._recent)]
+        return out
 
     def _skipped(self, stamp_ns: int) -> str:
         """Lockstep: the reason when ``stamp_ns`` skips samples after the newest one, else ""."""
@@ -255,9 +267,9 @@ class LoopSupervisor:
         )
 
     def reset(self) -> None:
-        """Return the law to rest and forget the last sample."""
+        """Return the law to rest and forget the answers given."""
         self.pi.reset()
-        self._last = None
+        self._recent.clear()
         self._newest_ns = None
 
 

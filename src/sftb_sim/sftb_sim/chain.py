@@ -89,6 +89,7 @@ from sftb_sim.plant import (
     series,
 )
 from sftb_sim.twin_core import (
+    CommandQueue,
     NoiseStream,
     period_ns_from_s,
     period_s_from_ns,
@@ -1321,7 +1322,8 @@ class ChainTwin:
     Notes
     -----
     Lockstep use as for the SFTB twin: ``y = twin.measure()``, the controller answers
-    ``u_k``, ``twin.apply(u_k)`` advances to sample ``k + 1``.
+    ``u_k``, ``twin.apply(u_k)`` advances to sample ``k + 1``; or pipelined, ``advance()``
+    while :attr:`ready` and ``enqueue(u_k)``.
     """
 
     def __init__(
@@ -1332,11 +1334,9 @@ class ChainTwin:
         noise_seed: int = 0,
         signals: Mapping[str, DisturbanceSignal] | None = None,
     ) -> None:
-        if isinstance(delay, bool) or int(delay) != delay or delay < 0:
-            raise ValueError(f"delay: must be an integer >= 0 samples (got {delay!r})")
+        self._commands = CommandQueue(delay)
         self._period_ns = period_ns_from_s(period_s)
         self._noise = NoiseStream(noise_seed)
-        self._delay_line = np.zeros(int(delay))
         self._signals = _signals_for(model.description, signals)
         self._set_model(model)
         self.reset()
@@ -1415,7 +1415,12 @@ class ChainTwin:
     @property
     def delay(self) -> int:
         """Command delay [samples]."""
-        return self._delay_line.size
+        return self._commands.delay
+
+    @property
+    def ready(self) -> bool:
+        """:meth:`advance` can go: the command acting over the next period is in."""
+        return self._commands.ready
 
     @property
     def noise_seed(self) -> int:
@@ -1457,19 +1462,34 @@ class ChainTwin:
         Raises
         ------
         ValueError
-            If the command is not finite (the twin is left unchanged).
+            If the command is not finite, or the current sample is answered already by
+            :meth:`enqueue` (the twin is left unchanged).
         """
-        command_v = float(command_v)
-        if not math.isfinite(command_v):
-            raise ValueError(f"command_v: must be finite (got {command_v!r})")
+        self.enqueue(command_v)
+        self.advance()
+
+    def enqueue(self, command_v: float) -> None:
+        """Take the command computed from the oldest sample not yet answered (pipelined use).
+
+        Raises
+        ------
+        ValueError
+            As :meth:`sftb_sim.twin_core.CommandQueue.push`.
+        """
+        self._commands.push(command_v)
+
+    def advance(self) -> None:
+        """Advance one period with ``u_{k-d}``, the command that acts next.
+
+        Raises
+        ------
+        RuntimeError
+            If that command has not arrived (not :attr:`ready`).
+        """
+        applied = self._commands.pop()
         for k, row in self._steps:
             if k == self._k:
                 self._x[row] = 1.0
-        applied = command_v
-        if self._delay_line.size:
-            applied = float(self._delay_line[self._head])
-            self._delay_line[self._head] = command_v
-            self._head = (self._head + 1) % self._delay_line.size
         self._x = self._ad @ self._x + self._bd * applied
         self._k += 1
 
@@ -1497,15 +1517,15 @@ class ChainTwin:
             self._signals = _signals_for(self._model.description, signals)
             self._set_model(self._model)
         self._x = self._x0.copy()
-        self._delay_line[:] = 0.0
-        self._head = 0
+        self._commands.reset()
         self._k = 0
         self._noise.reset(noise_seed)
 
     def set_model(self, model: ChainModel) -> None:
         """Change the parameters of the same description without a restart.
 
-        The physical state, the disturbance generators, the delay line, the sample index and
+        The physical state, the disturbance generators, the commands not yet acting, the
+        sample index and
         the noise sequence carry over; the new matrices act from the next :meth:`apply`.
         """
         if model.description != self._model.description:

@@ -28,6 +28,7 @@ sample equals the offline one.
 from __future__ import annotations
 
 import math
+from collections import deque
 
 import numpy as np
 from numba import njit
@@ -36,7 +37,9 @@ from numpy.random import PCG64, Generator
 from sftb_sim.plant import PlantParameters, discretize_zoh, plant_with_sensor
 
 __all__ = [
+    "LOCKSTEP_MAX_IN_FLIGHT",
     "N_STATES",
+    "CommandQueue",
     "DiscreteTwin",
     "NoiseStream",
     "advance_kernel",
@@ -55,6 +58,11 @@ __all__ = [
 #: kernels loop over this compile-time constant: fixed trip counts let LLVM unroll the
 #: products, which halves the cost of a sample against loops over a run-time size.
 N_STATES: int = 7
+
+#: Lockstep: at most this many samples out without their command (the twin node publishes
+#: sample k + 1 as soon as ``u_{k-d}`` is in, so up to ``min(d + 1, this)`` samples are in
+#: flight); the controller answers retransmissions of that many recent samples.
+LOCKSTEP_MAX_IN_FLIGHT: int = 8
 
 
 @njit(cache=True, inline="always")
@@ -327,6 +335,77 @@ class NoiseStream:
         return float(self._values[k - self._start])
 
 
+class CommandQueue:
+    """The commands of a sampled twin that have not acted yet, oldest first: its delay line.
+
+    A twin with a delay of ``d`` samples advances from sample k with ``u_{k-d}`` (0 for
+    k < d). The queue starts with the ``d`` zeros; every command ``u_k`` is pushed when it
+    arrives and popped when the twin advances with it, so commands may arrive ahead of
+    their use (``apply``) or the twin may advance ahead of them (``advance`` while
+    :attr:`ready`, the pipelined lockstep).
+
+    Parameters
+    ----------
+    delay : int
+        Command delay d [samples], >= 0.
+    """
+
+    def __init__(self, delay: int) -> None:
+        if isinstance(delay, bool) or int(delay) != delay or delay < 0:
+            raise ValueError(f"delay: must be an integer >= 0 samples (got {delay!r})")
+        self._delay = int(delay)
+        self._queue: deque[float] = deque()
+        self.reset()
+
+    @property
+    def delay(self) -> int:
+        """Command delay d [samples]."""
+        return self._delay
+
+    @property
+    def ready(self) -> bool:
+        """The command the next advance needs is in."""
+        return bool(self._queue)
+
+    def reset(self) -> None:
+        """Back to the start of a trial: the ``d`` zeros only."""
+        self._queue.clear()
+        self._queue.extend([0.0] * self._delay)
+
+    def push(self, command_v: float) -> None:
+        """Add the command computed from the oldest sample not yet answered.
+
+        Parameters
+        ----------
+        command_v : float
+            Command [V], finite.
+
+        Raises
+        ------
+        ValueError
+            If it is not finite, or every published sample is answered already (the
+            queue would hold a command for a sample not yet taken); nothing is added.
+        """
+        command_v = float(command_v)
+        if not math.isfinite(command_v):
+            raise ValueError(f"command_v: must be finite (got {command_v!r})")
+        if len(self._queue) > self._delay:
+            raise ValueError("command_v: every sample taken so far is answered already")
+        self._queue.append(command_v)
+
+    def pop(self) -> float:
+        """The command acting over the next period [V], removed.
+
+        Raises
+        ------
+        RuntimeError
+            If it has not arrived (not :attr:`ready`).
+        """
+        if not self._queue:
+            raise RuntimeError("advance: the command acting next has not arrived")
+        return self._queue.popleft()
+
+
 class DiscreteTwin:
     """The sampled plant + load cell + noise, advanced one controller period at a time.
 
@@ -345,7 +424,9 @@ class DiscreteTwin:
     Notes
     -----
     Lockstep use: ``y = twin.measure()`` (sample k at :attr:`stamp_ns`), the controller
-    answers ``u_k``, ``twin.apply(u_k)`` advances to sample ``k + 1``.
+    answers ``u_k``, ``twin.apply(u_k)`` advances to sample ``k + 1``. Pipelined: ``advance()``
+    while :attr:`ready` (it needs only ``u_{k-d}``) and ``enqueue(u_k)`` when ``u_k`` comes;
+    the same arithmetic, so both give the same samples.
     """
 
     def __init__(
@@ -355,11 +436,10 @@ class DiscreteTwin:
         delay: int = 1,
         noise_seed: int = 0,
     ) -> None:
-        if isinstance(delay, bool) or int(delay) != delay or delay < 0:
-            raise ValueError(f"delay: must be an integer >= 0 samples (got {delay!r})")
+        self._commands = CommandQueue(delay)
         self._period_ns = period_ns_from_s(period_s)
         self._noise = NoiseStream(noise_seed)
-        self._delay_line = np.zeros(int(delay))
+        self._no_delay = np.zeros(0)  # advance_kernel's delay line: the queue is the delay
         self._set_model(params)
         self._x = np.zeros(self._c.size)
         self._work = np.zeros(self._c.size)
@@ -389,7 +469,12 @@ class DiscreteTwin:
     @property
     def delay(self) -> int:
         """Command delay [samples]."""
-        return self._delay_line.size
+        return self._commands.delay
+
+    @property
+    def ready(self) -> bool:
+        """:meth:`advance` can go: the command acting over the next period is in."""
+        return self._commands.ready
 
     @property
     def noise_seed(self) -> int:
@@ -438,13 +523,32 @@ class DiscreteTwin:
         Raises
         ------
         ValueError
-            If the command is not finite (the twin is left unchanged).
+            If the command is not finite, or the current sample is answered already by
+            :meth:`enqueue` (the twin is left unchanged).
         """
-        command_v = float(command_v)
-        if not math.isfinite(command_v):
-            raise ValueError(f"command_v: must be finite (got {command_v!r})")
-        self._head = advance_kernel(
-            self._ad_t, self._bd, self._x, self._work, self._delay_line, self._head, command_v
+        self.enqueue(command_v)
+        self.advance()
+
+    def enqueue(self, command_v: float) -> None:
+        """Take the command computed from the oldest sample not yet answered (pipelined use).
+
+        Raises
+        ------
+        ValueError
+            As :meth:`CommandQueue.push`.
+        """
+        self._commands.push(command_v)
+
+    def advance(self) -> None:
+        """Advance one period with ``u_{k-d}``, the command that acts next.
+
+        Raises
+        ------
+        RuntimeError
+            If that command has not arrived (not :attr:`ready`).
+        """
+        advance_kernel(
+            self._ad_t, self._bd, self._x, self._work, self._no_delay, 0, self._commands.pop()
         )
         self._k += 1
 
@@ -458,18 +562,17 @@ class DiscreteTwin:
             trial starts identically.
         """
         self._x[:] = 0.0
-        self._delay_line[:] = 0.0
-        self._head = 0
+        self._commands.reset()
         self._k = 0
         self._noise.reset(noise_seed)
 
     def set_parameters(self, params: PlantParameters) -> None:
         """Change the plant parameters without a restart.
 
-        The physical state (displacements, velocities, sensor state), the delay line, the
-        sample index and the noise sequence carry over; the state is re-expressed in the new
-        scaling and the new matrices and noise variance act from the next :meth:`apply` /
-        :meth:`measure`.  Call :meth:`reset` for a fresh trial.
+        The physical state (displacements, velocities, sensor state), the commands not yet
+        acting, the sample index and the noise sequence carry over; the state is re-expressed
+        in the new scaling and the new matrices and noise variance act from the next
+        :meth:`advance` / :meth:`measure`.  Call :meth:`reset` for a fresh trial.
 
         Parameters
         ----------

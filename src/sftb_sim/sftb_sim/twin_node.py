@@ -21,10 +21,15 @@ a description: a shipped name (``rftb``) or the path of a YAML file
 Both serve ``reset`` (sftb_msgs/ResetTwin) and, in lockstep, publish ``/clock``.
 
 Lockstep (default, deterministic): the twin publishes sample k stamped ``k * period`` on every
-channel and waits for the command stamped k of every channel, then advances every channel one
-period (ZOH, command delay d samples) and publishes sample k + 1. A sample that gets no answer
-within ``retransmit_s`` of wall time is published again on the channels still waiting (same
-stamp, same value), so a lost message or a late-starting controller never stalls the loop.
+channel; it advances every channel one period (ZOH, command delay d samples) and publishes
+sample k + 1 as soon as every channel has the command that acts over that period, ``u_{k-d}``
+(the command stamped k - d). With d >= 1 it does not wait for the answer to sample k: up to
+``min(d + 1, LOCKSTEP_MAX_IN_FLIGHT)`` samples are out at once, so the loop runs at the
+message rate rather than one round trip per step, with the same samples (the arithmetic does
+not depend on when a command arrives). Commands are taken in stamp order. Samples that get no
+answer within ``retransmit_s`` of wall time are published again on the channels still waiting
+(same stamps, same values), so a lost message or a late-starting controller never stalls the
+loop.
 Real time: a wall-clock timer at the period; the twin advances over the real elapsed time
 (whole periods, each channel's latest command held) and counts late steps.
 """
@@ -35,6 +40,7 @@ import argparse
 import math
 import sys
 import time
+from collections import deque
 from pathlib import Path
 from typing import Any
 
@@ -48,7 +54,7 @@ from sftb_sim.chain import (
 )
 from sftb_sim.plant import PARAMETER_NAMES, ParameterError, PlantParameters
 from sftb_sim.rosutil import reject_unknown_parameters, run_node, sample_qos, sample_writer_qos
-from sftb_sim.twin_core import DiscreteTwin
+from sftb_sim.twin_core import LOCKSTEP_MAX_IN_FLIGHT, DiscreteTwin
 
 MODES = ("lockstep", "realtime")
 #: Plant-model parameters of the SFTB twin (the PlantParameters fields other than the model name).
@@ -86,9 +92,11 @@ class _Channel:
         self.msg = sample_msg
         self.pub_sample = pub_sample
         self.pub_params = pub_params
-        self.command_v: float | None = None
-        """Lockstep: the command [V] answering the current sample (None: awaited). Real time:
-        the latest command [V], held."""
+        self.command_v = 0.0
+        """Real time: the latest command [V], held."""
+        self.unanswered: deque[tuple[int, float]] = deque()
+        """Lockstep: (stamp [ns], pressure [Pa]) of the samples published and not answered,
+        oldest first (what a retransmission sends again)."""
 
     @property
     def noise_variance(self) -> float:
@@ -149,8 +157,6 @@ class TwinNode:
                 self.channels = self._chain_channels(model, *timing)
         except _INVALID as exc:
             raise SystemExit(f"sftb-twin: {exc}") from None
-        for channel in self.channels:
-            channel.command_v = self._rest_command()
         self._clock = Clock()
         self.pub_clock = (
             node.create_publisher(Clock, "/clock", self._qos["sample"])
@@ -165,7 +171,7 @@ class TwinNode:
         twin = self.channels[0].twin
         if self.mode == "lockstep":
             node.create_timer(self.retransmit_s, self._retransmit)
-            self._publish_sample()
+            self._start_lockstep()
         else:
             self._last_step_wall = time.monotonic()
             node.create_timer(twin.period_s, self._realtime_tick)
@@ -244,9 +250,6 @@ class TwinNode:
             )
             channels.append(self._channel(name, twin, ChainParameters, "chain_parameters"))
         return channels
-
-    def _rest_command(self) -> float | None:
-        return None if self.mode == "lockstep" else 0.0
 
     # --- model --------------------------------------------------------------------------------
 
@@ -329,7 +332,8 @@ class TwinNode:
             return response
         self.remaining = int(request.run_steps) or -1
         for channel in self.channels:
-            channel.command_v = self._rest_command()
+            channel.command_v = 0.0
+            channel.unanswered.clear()
         response.success = True
         response.message = f"twin at rest, seed {self.channels[0].twin.noise_seed}, " + (
             f"running {request.run_steps} samples" if request.run_steps else "running freely"
@@ -338,29 +342,49 @@ class TwinNode:
             response.message += f", disturbances: {', '.join(signals) or 'none'}"
         self.node.get_logger().info(response.message)
         if self.mode == "lockstep":
-            self._publish_sample()
+            self._start_lockstep()
         return response
 
     # --- samples ------------------------------------------------------------------------------
 
-    def _publish_sample(self, channels: list[_Channel] | None = None) -> None:
-        if self.remaining == 0:
-            return
+    def _publish_sample(self) -> None:
+        """Publish the current sample of every channel (lockstep: /clock first)."""
         clock = self._clock  # the messages are refilled each sample (publish serialises at once)
-        if self.mode == "lockstep":
-            sec, nanosec = divmod(self.channels[0].twin.stamp_ns, 1_000_000_000)
+        lockstep = self.mode == "lockstep"
+        if lockstep:
+            stamp_ns = self.channels[0].twin.stamp_ns
+            sec, nanosec = divmod(stamp_ns, 1_000_000_000)
             clock.clock.sec, clock.clock.nanosec = sec, nanosec
             self.pub_clock.publish(clock)
         else:
             now = self.node.get_clock().now().to_msg()
             sec, nanosec = now.sec, now.nanosec
-        for channel in self.channels if channels is None else channels:
+        for channel in self.channels:
             msg = channel.msg
             msg.header.stamp.sec, msg.header.stamp.nanosec = sec, nanosec
             msg.fluid_pressure = channel.twin.measure()
             msg.variance = channel.noise_variance
             channel.pub_sample.publish(msg)
+            if lockstep:
+                channel.unanswered.append((stamp_ns, msg.fluid_pressure))
         self._sent_wall = time.monotonic()
+
+    def _start_lockstep(self) -> None:
+        """Publish sample 0 (and the ones that need no answer yet)."""
+        if self.remaining != 0:
+            self._publish_sample()
+            self.remaining -= self.remaining > 0
+            self._run_ahead()
+
+    def _run_ahead(self) -> None:
+        """Advance and publish while every channel has the command acting next."""
+        while self.remaining != 0 and all(
+            c.twin.ready and len(c.unanswered) < LOCKSTEP_MAX_IN_FLIGHT for c in self.channels
+        ):
+            for c in self.channels:
+                c.twin.advance()
+            self._publish_sample()
+            self.remaining -= self.remaining > 0
 
     def _on_command(self, channel: _Channel, msg) -> None:
         u = msg.command_v
@@ -372,26 +396,25 @@ class TwinNode:
             channel.command_v = u
             return
         stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
-        if (
-            stamp_ns != channel.twin.stamp_ns
-            or self.remaining == 0
-            or channel.command_v is not None
-        ):
-            return  # an answer to an older sample (retransmission), a repeat, or while holding
-        channel.command_v = u
-        if any(c.command_v is None for c in self.channels):
-            return  # another channel's answer is still due
-        for c in self.channels:
-            c.twin.apply(c.command_v)
-            c.command_v = None
-        if self.remaining > 0:
-            self.remaining -= 1
-        self._publish_sample()
+        if not channel.unanswered or stamp_ns != channel.unanswered[0][0]:
+            return  # an answer to an older sample (retransmission), a repeat, or out of turn
+        channel.unanswered.popleft()
+        channel.twin.enqueue(u)
+        self._run_ahead()
 
     def _retransmit(self) -> None:
-        # The same sample again, where it is unanswered: measure() repeats its value.
-        if self.remaining != 0 and time.monotonic() - self._sent_wall > self.retransmit_s:
-            self._publish_sample([c for c in self.channels if c.command_v is None])
+        # The unanswered samples again, on the channels that wait for them (same stamps and
+        # values; /clock is not repeated).
+        if time.monotonic() - self._sent_wall <= self.retransmit_s:
+            return
+        for channel in self.channels:
+            for stamp_ns, pressure_pa in channel.unanswered:
+                msg = channel.msg
+                msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
+                msg.fluid_pressure = pressure_pa
+                msg.variance = channel.noise_variance
+                channel.pub_sample.publish(msg)
+        self._sent_wall = time.monotonic()
 
     def _realtime_tick(self) -> None:
         now = time.monotonic()
