@@ -6,10 +6,14 @@ Run from the repository root after ``ros_ws/bootstrap.sh``::
 
 1. The floor: a ping-pong between two processes (one FluidPressure out, one
    ActuatorCommand back, the lockstep pattern with nothing else), exchanges per second
-   and round-trip percentiles.
+   and round-trip percentiles, and the CPU time one reliable delivery costs (sender and
+   receiver together, from both processes' CPU time over the run).
 2. Lockstep: real ``sftb-twin`` + ``sftb-controller`` processes, 1-s chirp trials at
-   Ts = 1e-4 s driven as the optimizer drives them; steps per second and the ratio to the
-   floor. Goal >= 3000 steps/s (a 1-s trial in <= 3.5 s wall).
+   Ts = 1e-4 s driven as the optimizer drives them; steps per second, the ratio to the
+   floor, the CPU time per step of each process, and the machine's bound for it: a step
+   is at least three deliveries (load_cell, command, controller_state), so it cannot run
+   faster than ``cores / (3 * delivery CPU)``. Goal >= 3000 steps/s (a 1-s trial in
+   <= 3.5 s wall).
 3. Real time: ``sftb-twin`` and ``sftb-controller`` at 1 kHz for ``--duration`` seconds;
    the controller's deadline misses (command later than one period after the sample) and
    the twin's late steps seen as gaps in the sample stamps. Goal <= 0.1 % misses.
@@ -26,6 +30,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -86,8 +91,20 @@ def spin_until(executor, done, timeout_s: float, what: str) -> None:
         executor.spin_once(timeout_sec=0.05)
 
 
-def floor(node, executor, exchanges: int) -> tuple[float, float, float]:
-    """Ping-pong exchanges per second, median and p99 round trip [s]."""
+def cpu_s(pid: int) -> float:
+    """CPU time (user + system) a process has used so far [s] (Linux /proc)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+#: Deliveries of one lockstep step: load_cell to the controller, command to the twin,
+#: controller_state to the trial's client.
+DELIVERIES_PER_STEP = 3
+
+
+def floor(node, executor, exchanges: int, pong_pid: int) -> tuple[float, float, float, float]:
+    """Ping-pong exchanges per second, median and p99 round trip [s], and the CPU time of one
+    delivery [s] (both processes' CPU over the timed exchanges / two deliveries each)."""
     from sensor_msgs.msg import FluidPressure
 
     from sftb_msgs.msg import ActuatorCommand
@@ -100,6 +117,8 @@ def floor(node, executor, exchanges: int) -> tuple[float, float, float]:
     rtt = np.empty(exchanges)
     # Warm up, then time each exchange.
     for i in range(-200, exchanges):
+        if i == 0:
+            cpu0 = time.process_time() + cpu_s(pong_pid)
         n = len(got)
         t0 = time.perf_counter()
         pub.publish(msg)
@@ -107,23 +126,31 @@ def floor(node, executor, exchanges: int) -> tuple[float, float, float]:
             executor.spin_once(timeout_sec=1.0)
         if i >= 0:
             rtt[i] = time.perf_counter() - t0
-    return exchanges / rtt.sum(), float(np.median(rtt)), float(np.percentile(rtt, 99))
+    delivery_cpu_s = (time.process_time() + cpu_s(pong_pid) - cpu0) / (2 * exchanges)
+    rate = exchanges / rtt.sum()
+    return rate, float(np.median(rtt)), float(np.percentile(rtt, 99)), delivery_cpu_s
 
 
-def lockstep(node, trials: int) -> list[float]:
-    """Steps per second of 1-s lockstep trials through the real twin and controller."""
+def lockstep(node, trials: int, pids: list[int]) -> tuple[list[float], list[float]]:
+    """Steps per second of 1-s lockstep trials through the real twin and controller, and the
+    CPU time per step [s] of the processes ``pids`` and of this one (the client), summed
+    over the timed trials."""
     from sftb_controller.chirp import thesis_chirp
     from sftb_optimizer.live import LoopClient
 
     client = LoopClient(node)
     client.wait_ready()
-    rates = []
+    rates, steps = [], 0
     for i in range(trials + 1):
+        if i == 1:  # the first trial warms caches up
+            cpu0 = [cpu_s(pid) for pid in pids] + [time.process_time()]
         t0 = time.perf_counter()
         trial = client.run_trial(thesis_chirp(noise_seed=i), period_s=1e-4)
-        if i:  # the first trial warms caches up
+        if i:
             rates.append(trial.t.size / (time.perf_counter() - t0))
-    return rates
+            steps += trial.t.size
+    cpu1 = [cpu_s(pid) for pid in pids] + [time.process_time()]
+    return rates, [(b - a) / steps for a, b in zip(cpu0, cpu1, strict=True)]
 
 
 def realtime(node, executor, duration_s: float, period_s: float) -> tuple[int, int, int]:
@@ -192,12 +219,13 @@ def main() -> int:
         node = rclpy.create_node("bench_floor")
         executor = make_executor(node.context)
         executor.add_node(node)
-        rate_floor, rtt_median, rtt_p99 = floor(node, executor, 10_000)
+        rate_floor, rtt_median, rtt_p99, delivery_s = floor(node, executor, 10_000, procs[0].pid)
     finally:
         stop(procs)
     print(
         f"1) rclpy ping-pong floor: {rate_floor:.0f} exchanges/s "
-        f"(round trip median {rtt_median * 1e3:.3f} ms, p99 {rtt_p99 * 1e3:.3f} ms)"
+        f"(round trip median {rtt_median * 1e3:.3f} ms, p99 {rtt_p99 * 1e3:.3f} ms); "
+        f"one reliable delivery costs {delivery_s * 1e6:.0f} us of CPU"
     )
 
     rt_arg = f"--rt-priority={args.rt_priority}"
@@ -207,7 +235,7 @@ def main() -> int:
     ]
     try:
         lockstep_node = rclpy.create_node("bench_lockstep")
-        rates = lockstep(lockstep_node, args.trials)
+        rates, step_cpu_s = lockstep(lockstep_node, args.trials, [p.pid for p in procs])
     finally:
         stop(procs)
     # Observers of earlier stages would otherwise keep receiving (and costing CPU).
@@ -216,10 +244,17 @@ def main() -> int:
     best = max(rates)
     verdict = "goal met" if best >= 3000 else "goal missed"
     sched = f"SCHED_FIFO {args.rt_priority}" if args.rt_priority else "normal scheduling"
+    cores = len(os.sched_getaffinity(0))
+    bound = cores / (DELIVERIES_PER_STEP * delivery_s)
+    twin_us, controller_us, client_us = (c * 1e6 for c in step_cpu_s)
     print(
         f"2) lockstep, 1-s trial at Ts = 1e-4 s ({sched}): {best:.0f} steps/s best of {len(rates)} "
         f"({', '.join(f'{r:.0f}' for r in rates)}); ratio to the floor {best / rate_floor:.2f}; "
-        f"1-s trial in {10001 / best:.2f} s wall -> goal 3000 steps/s: {verdict}"
+        f"1-s trial in {10001 / best:.2f} s wall -> goal 3000 steps/s: {verdict}\n"
+        f"   CPU per step: twin {twin_us:.0f} us, controller {controller_us:.0f} us, client "
+        f"{client_us:.0f} us = {sum(step_cpu_s) * 1e6:.0f} us on {cores} cores "
+        f"(<= {cores / sum(step_cpu_s):.0f} steps/s); {DELIVERIES_PER_STEP} deliveries per step "
+        f"at the floor's cost bound it to {bound:.0f} steps/s ({best / bound:.2f} of it)"
     )
 
     period = 1e-3

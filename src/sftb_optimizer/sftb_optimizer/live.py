@@ -24,7 +24,7 @@ disturbance signals, and every channel's ``controller_state`` is collected.
 from __future__ import annotations
 
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Any
 
@@ -179,6 +179,10 @@ def last_episode_first(stamped: Iterable[tuple[int, Any]]) -> dict[int, Any]:
     return out
 
 
+def _nothing() -> None:
+    pass
+
+
 class _StateCollector:
     """The ``controller_state`` samples of one controller during a trial."""
 
@@ -190,6 +194,8 @@ class _StateCollector:
         self.states: dict[int, object] = {}
         self.until_ns: int | None = None  # collecting stamps up to this one; None: idle
         self.last_wall = 0.0
+        self._count = 0
+        self._on_full: Callable[[], None] = _nothing
         self.sub = node.create_subscription(
             ControllerState,
             topic,
@@ -198,11 +204,20 @@ class _StateCollector:
             QoSProfile(depth=STATE_QUEUE_DEPTH, reliability=ReliabilityPolicy.RELIABLE),
         )
 
-    def start(self, until_ns: int) -> None:
-        """Collect the stamps ``0 .. until_ns`` [ns] of the next episode."""
+    def start(self, until_ns: int, count: int, on_full: Callable[[], None]) -> None:
+        """Collect the ``count`` stamps ``0 .. until_ns`` [ns] of the next episode.
+
+        ``on_full()`` is called (from the executor) when the last of them arrives.
+        """
         self.states = {}
         self.until_ns = until_ns
+        self._count, self._on_full = count, on_full
         self.last_wall = time.monotonic()
+
+    @property
+    def full(self) -> bool:
+        """Every stamp of the episode has arrived."""
+        return len(self.states) == self._count
 
     def _on_state(self, msg) -> None:
         if self.until_ns is None:
@@ -215,6 +230,8 @@ class _StateCollector:
         if stamp <= self.until_ns:
             self.states.setdefault(stamp, msg)
             self.last_wall = time.monotonic()
+            if len(self.states) == self._count:
+                self._on_full()
 
     def trial(self, n: int, period_ns: int, profile: ChirpProfile) -> LiveTrial:
         """The samples ``0 .. n`` as a :class:`LiveTrial` (all must have arrived).
@@ -284,8 +301,9 @@ class LoopClient:
         self.state_sub = self._collector.sub
         self._channels: dict[str, tuple[object, _StateCollector]] = {}
 
-    def spin_until(self, done, timeout_s: float, what: str) -> None:
-        """Spin the node until ``done()`` holds.
+    def spin_until(self, done, timeout_s: float, what: str, future=None) -> None:
+        """Spin the node until ``done()`` holds (checked at least every 50 ms, and after
+        every callback unless a ``future`` whose completion makes it hold is given).
 
         Raises
         ------
@@ -296,7 +314,10 @@ class LoopClient:
         while not done():
             if time.monotonic() > deadline:
                 raise LiveLoopError(f"timed out after {timeout_s:g} s waiting for {what}")
-            self._executor.spin_once(timeout_sec=0.05)
+            if future is None:
+                self._executor.spin_once(timeout_sec=0.05)
+            else:  # no return to Python between callbacks: cheaper per message
+                self._executor.spin_until_future_complete(future, timeout_sec=0.05)
 
     def _call(self, client, request, timeout_s: float):
         return call_until_answered(self.spin_until, client, request, timeout_s)
@@ -467,6 +488,8 @@ class LoopClient:
         timeout_s: float,
     ) -> dict[str, LiveTrial]:
         """Set each controller's profile, reset the twin, collect every loop's states."""
+        from rclpy.task import Future
+
         from sftb_msgs.msg import ChirpProfile as ProfileMsg
         from sftb_msgs.srv import ResetTwin, SetProfile
 
@@ -479,8 +502,14 @@ class LoopClient:
         period_ns = period_ns_from_s(period_s)
         n = last_sample_index(duration_s, period_ns)
         collectors = {name: loop[1] for name, loop in loops.items()}
+        finished = Future()
+
+        def on_full() -> None:
+            if not finished.done() and all(c.full for c in collectors.values()):
+                finished.set_result(True)
+
         for collector in collectors.values():
-            collector.start(n * period_ns)
+            collector.start(n * period_ns, n + 1, on_full)
         try:
             reset = ResetTwin.Request(
                 reseed=True, noise_seed=noise_seed, run_steps=n + 1, disturbances=disturbances
@@ -502,9 +531,11 @@ class LoopClient:
                             f"states arrived (first missing: sample {gap}), none for "
                             f"{STALL_S:g} s"
                         )
-                return all(len(c.states) == n + 1 for c in collectors.values())
+                return finished.done()
 
-            self.spin_until(complete, timeout_s, f"{n + 1} controller states per loop")
+            self.spin_until(
+                complete, timeout_s, f"{n + 1} controller states per loop", future=finished
+            )
         finally:
             for collector in collectors.values():
                 collector.until_ns = None
