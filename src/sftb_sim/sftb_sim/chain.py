@@ -89,11 +89,7 @@ from sftb_sim.plant import (
     series,
 )
 from sftb_sim.twin_core import (
-    CommandQueue,
-    NoiseStream,
-    period_ns_from_s,
-    period_s_from_ns,
-    time_from_stamp_ns,
+    SampledTwin,
 )
 
 __all__ = [
@@ -1291,7 +1287,7 @@ def _signals_for(
     return signals
 
 
-class ChainTwin:
+class ChainTwin(SampledTwin):
     """A chain with its load cell, sampled like :class:`sftb_sim.twin_core.DiscreteTwin`.
 
     At sample ``k`` (stamp ``k * period_ns``)::
@@ -1321,9 +1317,7 @@ class ChainTwin:
 
     Notes
     -----
-    Lockstep use as for the SFTB twin: ``y = twin.measure()``, the controller answers
-    ``u_k``, ``twin.apply(u_k)`` advances to sample ``k + 1``; or pipelined, ``advance()``
-    while :attr:`ready` and ``enqueue(u_k)``.
+    Used as every :class:`sftb_sim.twin_core.SampledTwin`, as the SFTB twin.
     """
 
     def __init__(
@@ -1334,9 +1328,7 @@ class ChainTwin:
         noise_seed: int = 0,
         signals: Mapping[str, DisturbanceSignal] | None = None,
     ) -> None:
-        self._commands = CommandQueue(delay)
-        self._period_ns = period_ns_from_s(period_s)
-        self._noise = NoiseStream(noise_seed)
+        super().__init__(period_s, delay, noise_seed)
         self._signals = _signals_for(model.description, signals)
         self._set_model(model)
         self.reset()
@@ -1403,46 +1395,6 @@ class ChainTwin:
         return dict(self._signals)
 
     @property
-    def period_ns(self) -> int:
-        """Controller period [ns]."""
-        return self._period_ns
-
-    @property
-    def period_s(self) -> float:
-        """Controller period [s], ``period_s_from_ns(period_ns)``."""
-        return period_s_from_ns(self._period_ns)
-
-    @property
-    def delay(self) -> int:
-        """Command delay [samples]."""
-        return self._commands.delay
-
-    @property
-    def ready(self) -> bool:
-        """:meth:`advance` can go: the command acting over the next period is in."""
-        return self._commands.ready
-
-    @property
-    def noise_seed(self) -> int:
-        """Seed of the sensor noise."""
-        return self._noise.seed
-
-    @property
-    def sample_index(self) -> int:
-        """Index k of the current sample."""
-        return self._k
-
-    @property
-    def stamp_ns(self) -> int:
-        """Stamp of the current sample [ns since the trial start], ``k * period_ns``."""
-        return self._k * self._period_ns
-
-    @property
-    def time_s(self) -> float:
-        """Time of the current sample [s]."""
-        return time_from_stamp_ns(self.stamp_ns)
-
-    @property
     def physical_state(self) -> np.ndarray:
         """Positions [m], velocities [m/s] and load-cell state [Pa*s] (a copy)."""
         return self._x[: self._n_plant] * self._scale
@@ -1451,47 +1403,11 @@ class ChainTwin:
         """Sensed pressure of the current sample, ``C z_k + n_k`` [Pa]."""
         return float(self._c @ self._x) + self._noise_std * self._noise.unit(self._k)
 
-    def apply(self, command_v: float) -> None:
-        """Apply the command computed from the current sample and advance one period.
-
-        Parameters
-        ----------
-        command_v
-            Command ``u_k`` [V], finite.
-
-        Raises
-        ------
-        ValueError
-            If the command is not finite, or the current sample is answered already by
-            :meth:`enqueue` (the twin is left unchanged).
-        """
-        self.enqueue(command_v)
-        self.advance()
-
-    def enqueue(self, command_v: float) -> None:
-        """Take the command computed from the oldest sample not yet answered (pipelined use).
-
-        Raises
-        ------
-        ValueError
-            As :meth:`sftb_sim.twin_core.CommandQueue.push`.
-        """
-        self._commands.push(command_v)
-
-    def advance(self) -> None:
-        """Advance one period with ``u_{k-d}``, the command that acts next.
-
-        Raises
-        ------
-        RuntimeError
-            If that command has not arrived (not :attr:`ready`).
-        """
-        applied = self._commands.pop()
+    def _step(self, command_v: float) -> None:
         for k, row in self._steps:
             if k == self._k:
                 self._x[row] = 1.0
-        self._x = self._ad @ self._x + self._bd * applied
-        self._k += 1
+        self._x = self._ad @ self._x + self._bd * command_v
 
     def reset(
         self,
@@ -1517,9 +1433,7 @@ class ChainTwin:
             self._signals = _signals_for(self._model.description, signals)
             self._set_model(self._model)
         self._x = self._x0.copy()
-        self._commands.reset()
-        self._k = 0
-        self._noise.reset(noise_seed)
+        self._restart(noise_seed)
 
     def set_model(self, model: ChainModel) -> None:
         """Change the parameters of the same description without a restart.

@@ -42,6 +42,7 @@ __all__ = [
     "CommandQueue",
     "DiscreteTwin",
     "NoiseStream",
+    "SampledTwin",
     "advance_kernel",
     "discrete_matrices",
     "last_sample_index",
@@ -406,20 +407,22 @@ class CommandQueue:
         return self._queue.popleft()
 
 
-class DiscreteTwin:
-    """The sampled plant + load cell + noise, advanced one controller period at a time.
+class SampledTwin:
+    """What every sampled twin shares: the sample clock, the noise stream, the commands.
+
+    Sample ``k`` is stamped ``k * period_ns``; a command delay of ``d`` samples is the
+    :class:`CommandQueue`. Subclasses give :meth:`measure`, ``_step(command_v)`` (the
+    state over one period under a command) and ``reset``, which calls ``_restart``.
 
     Parameters
     ----------
-    params : PlantParameters
-        Plant parameters (including ``noise_variance`` [Pa^2]).
     period_s : float
         Controller period [s]; held internally as whole nanoseconds.
     delay : int
         Command delay d [samples], >= 0: the command computed from sample k acts from
         sample ``k + d`` (d = 1 as on a real digital controller).
     noise_seed : int
-        Seed of the sensor noise; :meth:`reset` restarts the same sequence.
+        Seed of the sensor noise; ``reset`` restarts the same sequence.
 
     Notes
     -----
@@ -429,32 +432,11 @@ class DiscreteTwin:
     the same arithmetic, so both give the same samples.
     """
 
-    def __init__(
-        self,
-        params: PlantParameters,
-        period_s: float = 1e-4,
-        delay: int = 1,
-        noise_seed: int = 0,
-    ) -> None:
+    def __init__(self, period_s: float, delay: int, noise_seed: int) -> None:
         self._commands = CommandQueue(delay)
         self._period_ns = period_ns_from_s(period_s)
         self._noise = NoiseStream(noise_seed)
-        self._no_delay = np.zeros(0)  # advance_kernel's delay line: the queue is the delay
-        self._set_model(params)
-        self._x = np.zeros(self._c.size)
-        self._work = np.zeros(self._c.size)
-        self.reset()
-
-    def _set_model(self, params: PlantParameters) -> None:
-        self._params = params
-        self._ad_t, self._bd, self._c = discrete_matrices(params, self.period_s)
-        self._scale = plant_with_sensor(params).state_scale
-        self._noise_std = noise_std_pa(params)
-
-    @property
-    def params(self) -> PlantParameters:
-        """Current plant parameters."""
-        return self._params
+        self._k = 0
 
     @property
     def period_ns(self) -> int:
@@ -496,21 +478,19 @@ class DiscreteTwin:
         """Time of the current sample [s], ``time_from_stamp_ns(stamp_ns)``."""
         return time_from_stamp_ns(self.stamp_ns)
 
-    @property
-    def physical_state(self) -> np.ndarray:
-        """Physical state ``[x1 x2 x3 [m], v1 v2 v3 [m/s], sensor [Pa*s]]`` (a copy)."""
-        return self._x * self._scale
-
     def measure(self) -> float:
-        """Sensed pressure of the current sample, ``C x_k + n_k`` [Pa].
+        """Sensed pressure of the current sample [Pa] (the same value within a sample)."""
+        raise NotImplementedError
 
-        Returns
-        -------
-        float
-            Repeated calls within a sample return the same value.
-        """
-        noise = self._noise_std * self._noise.unit(self._k)
-        return measure_kernel(self._c, self._x, noise)
+    def _step(self, command_v: float) -> None:
+        """Advance the state from sample k (:attr:`sample_index`) under ``command_v`` [V]."""
+        raise NotImplementedError
+
+    def _restart(self, noise_seed: int | None) -> None:
+        """Sample 0, only the delay's zeros queued, the noise from its start."""
+        self._commands.reset()
+        self._k = 0
+        self._noise.reset(noise_seed)
 
     def apply(self, command_v: float) -> None:
         """Apply the command computed from the current sample and advance one period.
@@ -547,10 +527,74 @@ class DiscreteTwin:
         RuntimeError
             If that command has not arrived (not :attr:`ready`).
         """
-        advance_kernel(
-            self._ad_t, self._bd, self._x, self._work, self._no_delay, 0, self._commands.pop()
-        )
+        self._step(self._commands.pop())
         self._k += 1
+
+
+class DiscreteTwin(SampledTwin):
+    """The sampled plant + load cell + noise, advanced one controller period at a time.
+
+    Parameters
+    ----------
+    params : PlantParameters
+        Plant parameters (including ``noise_variance`` [Pa^2]).
+    period_s : float
+        Controller period [s]; held internally as whole nanoseconds.
+    delay : int
+        Command delay d [samples], >= 0: the command computed from sample k acts from
+        sample ``k + d`` (d = 1 as on a real digital controller).
+    noise_seed : int
+        Seed of the sensor noise; :meth:`reset` restarts the same sequence.
+
+    Notes
+    -----
+    Used as every :class:`SampledTwin` (``measure``, then ``apply`` or ``advance`` and
+    ``enqueue``).
+    """
+
+    def __init__(
+        self,
+        params: PlantParameters,
+        period_s: float = 1e-4,
+        delay: int = 1,
+        noise_seed: int = 0,
+    ) -> None:
+        super().__init__(period_s, delay, noise_seed)
+        self._no_delay = np.zeros(0)  # advance_kernel's delay line: the queue is the delay
+        self._set_model(params)
+        self._x = np.zeros(self._c.size)
+        self._work = np.zeros(self._c.size)
+        self.reset()
+
+    def _set_model(self, params: PlantParameters) -> None:
+        self._params = params
+        self._ad_t, self._bd, self._c = discrete_matrices(params, self.period_s)
+        self._scale = plant_with_sensor(params).state_scale
+        self._noise_std = noise_std_pa(params)
+
+    @property
+    def params(self) -> PlantParameters:
+        """Current plant parameters."""
+        return self._params
+
+    @property
+    def physical_state(self) -> np.ndarray:
+        """Physical state ``[x1 x2 x3 [m], v1 v2 v3 [m/s], sensor [Pa*s]]`` (a copy)."""
+        return self._x * self._scale
+
+    def measure(self) -> float:
+        """Sensed pressure of the current sample, ``C x_k + n_k`` [Pa].
+
+        Returns
+        -------
+        float
+            Repeated calls within a sample return the same value.
+        """
+        noise = self._noise_std * self._noise.unit(self._k)
+        return measure_kernel(self._c, self._x, noise)
+
+    def _step(self, command_v: float) -> None:
+        advance_kernel(self._ad_t, self._bd, self._x, self._work, self._no_delay, 0, command_v)
 
     def reset(self, noise_seed: int | None = None) -> None:
         """Return to rest (zero state, empty delay line, k = 0) and restart the noise.
@@ -562,9 +606,7 @@ class DiscreteTwin:
             trial starts identically.
         """
         self._x[:] = 0.0
-        self._commands.reset()
-        self._k = 0
-        self._noise.reset(noise_seed)
+        self._restart(noise_seed)
 
     def set_parameters(self, params: PlantParameters) -> None:
         """Change the plant parameters without a restart.

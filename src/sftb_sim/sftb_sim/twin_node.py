@@ -369,11 +369,16 @@ class TwinNode:
                 channel.unanswered.append((stamp_ns, msg.fluid_pressure))
         self._sent_wall = time.monotonic()
 
+    def _publish_next(self) -> None:
+        """Lockstep: publish the current sample, one fewer to go."""
+        self._publish_sample()
+        if self.remaining > 0:
+            self.remaining -= 1
+
     def _start_lockstep(self) -> None:
         """Publish sample 0 (and the ones that need no answer yet)."""
         if self.remaining != 0:
-            self._publish_sample()
-            self.remaining -= self.remaining > 0
+            self._publish_next()
             self._run_ahead()
 
     def _run_ahead(self) -> None:
@@ -383,8 +388,7 @@ class TwinNode:
         ):
             for c in self.channels:
                 c.twin.advance()
-            self._publish_sample()
-            self.remaining -= self.remaining > 0
+            self._publish_next()
 
     def _on_command(self, channel: _Channel, msg) -> None:
         u = msg.command_v
