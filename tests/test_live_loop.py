@@ -79,11 +79,18 @@ def test_live_gain_change_is_bumpless_and_bad_gains_are_rejected(procs, ros_node
     assert out.returncode == 0 and "applied" in out.stdout, out.stdout + out.stderr
     spin_until(ros_node, lambda: states[-1].kp == new_kp, what="the new gains in use")
     i = next(i for i, s in enumerate(states) if s.kp == new_kp)
-    before, after = states[i - 1], states[i]
+    # The previous sample by stamp (a retransmission's answer may sit in between).
+    stamp = states[i].header.stamp.sec * 10**9 + states[i].header.stamp.nanosec - 100_000
+    before = next(s for s in states if s.header.stamp.sec * 10**9 + s.header.stamp.nanosec == stamp)
+    after = states[i]
     jump = after.command_v - before.command_v
     allowed = abs(new_kp * (after.error_pa - before.error_pa)) + abs(new_ki * 1e-4 * after.error_pa)
     naive = abs((new_kp - KP) * after.error_pa)  # the jump without bumpless transfer
-    assert abs(jump) <= allowed * (1 + 1e-9) + 1e-15
+    around = [
+        (x.header.stamp.nanosec, x.kp, x.command_v, x.error_pa, x.fault_code)
+        for x in states[max(i - 4, 0) : i + 4]
+    ]
+    assert abs(jump) <= allowed * (1 + 1e-9) + 1e-15, around
     assert naive > 10 * allowed  # the test would see a non-bumpless change
 
     bad = {
@@ -102,6 +109,32 @@ def test_live_gain_change_is_bumpless_and_bad_gains_are_rejected(procs, ros_node
     assert all(math.isfinite(s.command_v) for s in states[count:])
     got = gains_cli(procs, "get")
     assert got.returncode == 0 and f"kp={new_kp:g}" in got.stdout and f"ki={new_ki:g}" in got.stdout
+
+
+def test_ctrl_c_mid_loop_ends_both_nodes_cleanly(procs, ros_node):
+    """SIGINT/SIGTERM while the lockstep loop runs at full speed: exit 0 at once, and no
+    callback dies on a context shut down under it (rclpy's own handler did that)."""
+    import os
+    import signal
+    import time
+
+    from sftb_msgs.msg import ControllerState
+    from sftb_sim.rosutil import sample_qos
+
+    twin, ctl = start_loop(procs)
+    states: list = []
+    ros_node.create_subscription(
+        ControllerState, "/sftb/controller_state", states.append, sample_qos()
+    )
+    spin_until(ros_node, lambda: len(states) > 2000, what="the loop running")
+    for proc, signum in ((ctl, signal.SIGINT), (twin, signal.SIGTERM)):
+        t0 = time.monotonic()
+        os.killpg(proc.pid, signum)
+        assert proc.wait(timeout=5) == 0
+        assert time.monotonic() - t0 < 2.0
+        err = proc.stderr.read()
+        for sign in ("FATAL", "Traceback", "Exception", "context is invalid"):
+            assert sign not in err, err
 
 
 def test_gains_cli_reports_a_missing_controller(procs):

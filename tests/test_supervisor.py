@@ -56,8 +56,13 @@ def test_recent_samples_again_are_answered_again_in_any_order():
     other = sup.on_sample(newest * period_ns, 99.0)  # the newest stamp with another value
     assert other.fault_code == FAULT_STAMP_ORDER and "another value" in other.fault_text
     assert sup.pi.integral_v == integral
-    sup.reconfigure(sup.pi.config)  # answers given under other gains do not hold
-    assert sup.on_sample(5 * period_ns, 15.0).fault_code == FAULT_STAMP_ORDER
+    sup.reconfigure(PIConfig(kp=2e-6, ki=1e-5, period_s=TS))  # answers given still hold
+    assert sup.on_sample(5 * period_ns, 15.0) == first[5] and first[5].kp == 1e-6
+    fresh = supervisor()
+    start = fresh.on_sample(0, 5.0)
+    fresh.reconfigure(PIConfig(kp=2e-6, ki=1e-5, period_s=TS))
+    again = fresh.on_sample(0, 5.0)  # but stamp 0 now starts an episode, under the new gains
+    assert again.kp == 2e-6 and again.command_v != start.command_v
 
 
 def test_stamp_zero_with_another_value_starts_a_new_episode():

@@ -267,6 +267,9 @@ class ControllerNode:
         self._publish(out, msg.header)
 
     def _watchdog(self) -> None:
+        lockstep = self.mode == "lockstep"
+        if lockstep and self._last_header is None:
+            return  # no loop yet: a lockstep twin drives no actuator until its first sample
         if self.tripped or time.monotonic() - self.last_sample_wall < self.watchdog_s:
             return
         from std_msgs.msg import Header
@@ -277,10 +280,10 @@ class ControllerNode:
         # Lockstep time is the samples' time: the safe answer carries the last sample's
         # stamp (the twin, waiting for a later one, ignores it; recordings keep one time
         # base). In real time it carries the wall time of the trip.
-        header = Header()
-        if self.mode == "lockstep" and self._last_header is not None:
+        if lockstep:
             header = self._last_header
         else:
+            header = Header()
             header.stamp = self.node.get_clock().now().to_msg()
         stamp_ns = header.stamp.sec * 1_000_000_000 + header.stamp.nanosec
         self._publish(self.sup.fault(stamp_ns, FAULT_MEASUREMENT_TIMEOUT, reason), header)
@@ -296,7 +299,6 @@ class ControllerNode:
         cmd.saturated = out.saturated
         cmd.safe = out.safe
         self.pub_command.publish(cmd)
-        cfg = self.sup.pi.config
         st.header = header
         st.reference_pa = out.reference_pa
         st.measurement_pa = out.measurement_pa
@@ -305,8 +307,8 @@ class ControllerNode:
         st.i_term_v = out.i_term_v
         st.unsaturated_v = out.unsaturated_v
         st.command_v = out.command_v
-        st.kp = cfg.kp
-        st.ki = cfg.ki
+        st.kp = out.kp  # a retransmission's answer keeps the gains it was computed with
+        st.ki = out.ki
         st.period_s = self.period_s
         st.saturated = out.saturated
         st.deadline_misses = self.deadline_misses

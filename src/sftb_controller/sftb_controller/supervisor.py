@@ -142,6 +142,10 @@ class Outcome:
     safe: bool
     fault_code: int
     fault_text: str
+    kp: float
+    """Proportional gain the answer was computed with [V/Pa]."""
+    ki: float
+    """Integral gain the answer was computed with [V/(Pa*s)]."""
 
 
 class LoopSupervisor:
@@ -161,8 +165,7 @@ class LoopSupervisor:
         self._newest_ns: int | None = None  # newest stamp answered in order (faults included)
         self.profile = None  # a ChirpProfile (sftb_controller.chirp) or None
         self.setpoint_pa = 0.0
-        # The answers to the latest stamps (retransmissions; cleared when the law is reset or
-        # reconfigured).
+        # The answers to the latest stamps (retransmissions; cleared when the law is reset).
         self._recent: dict[int, Outcome] = {}
 
     @property
@@ -180,11 +183,12 @@ class LoopSupervisor:
     def reconfigure(self, config: PIConfig) -> None:
         """Apply a validated configuration (gain changes bumpless).
 
-        Answers given before no longer hold: a retransmission of an earlier sample is then
-        refused as a stamp going backwards.
+        A retransmitted sample still gets the answer it had (with the gains it was computed
+        with): the twin may already run on the answers after it. A sample stamped 0 now
+        always starts an episode, under the new gains.
         """
         self.pi.reconfigure(config)
-        self._recent.clear()
+        self._recent.pop(0, None)
 
     def fault(self, stamp_ns: int, code: int, text: str, measurement: float = math.nan) -> Outcome:
         """The safe answer with a fault; the PI state is left untouched.
@@ -198,10 +202,10 @@ class LoopSupervisor:
         measurement
             The offending measurement [Pa], if any.
         """
-        u = self.safe_command_v
+        u, cfg = self.safe_command_v, self.pi.config
         return Outcome(
             stamp_ns, self.reference_at(stamp_ns), measurement, math.nan, 0.0,
-            self.pi.integral_v, u, u, False, True, code, text,
+            self.pi.integral_v, u, u, False, True, code, text, cfg.kp, cfg.ki,
         )  # fmt: skip
 
     def on_sample(self, stamp_ns: int, pressure_pa: float) -> Outcome:
@@ -242,10 +246,10 @@ class LoopSupervisor:
         code, text = (FAULT_STAMP_ORDER, gap) if gap else (FAULT_NONE, "")
         ref = self.reference_at(stamp_ns)
         err = ref - pressure_pa
-        s = self.pi.step(err)
+        s, cfg = self.pi.step(err), self.pi.config
         out = Outcome(
             stamp_ns, ref, pressure_pa, err, s.p_term, s.i_term, s.unsaturated, s.command,
-            s.saturated, False, code, text,
+            s.saturated, False, code, text, cfg.kp, cfg.ki,
         )  # fmt: skip
         self._recent[stamp_ns] = out
         if len(self._recent) > LOCKSTEP_MAX_IN_FLIGHT:

@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import importlib
 import os
+import signal
+import threading
 from collections.abc import Mapping
 from typing import Any
 
@@ -96,19 +98,41 @@ def _message_class(type_name: str) -> Any:
     return getattr(importlib.import_module(f"{package}.msg"), name)
 
 
-def spin(node: Any) -> None:
-    """Spin ``node`` until shutdown (Ctrl-C, SIGTERM or ``rclpy.shutdown``).
+def stop_on_signals() -> threading.Event:
+    """Make SIGINT and SIGTERM set the returned event, and nothing else.
+
+    For a node whose rclpy context is initialised with ``SignalHandlerOptions.NO``: rclpy's
+    own handler shuts the context down at once, so a callback running at that moment fails
+    in its publish ("publisher's context is invalid", logged as FATAL), and a raised
+    KeyboardInterrupt lands inside whatever callback runs. :func:`spin` with this event
+    returns between callbacks (within its 0.2-s timeout) and the caller shuts down.
+    """
+    stop = threading.Event()
+
+    def request_stop(signum: int, frame: Any) -> None:
+        stop.set()
+
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, request_stop)
+    return stop
+
+
+def spin(node: Any, stop: threading.Event | None = None) -> None:
+    """Spin ``node`` until ``stop`` is set or its context shuts down (``rclpy.shutdown``, or
+    rclpy's signal handler when ``stop`` is None).
 
     Parameters
     ----------
     node
         The rclpy node to serve.
+    stop
+        Set to return (e.g. :func:`stop_on_signals`); checked between callbacks.
     """
     import rclpy
 
     executor = make_executor(node.context)
     executor.add_node(node)
-    while rclpy.ok(context=node.context):
+    while rclpy.ok(context=node.context) and not (stop is not None and stop.is_set()):
         executor.spin_once(timeout_sec=0.2)
 
 
@@ -362,12 +386,14 @@ def run_node(prog: str, parser: Any, factory: Any, argv: list[str] | None = None
     import rclpy
     from rclpy.exceptions import InvalidParameterTypeException
     from rclpy.executors import ExternalShutdownException
+    from rclpy.signals import SignalHandlerOptions
 
-    rclpy.init(args=[prog, *ros_args])
+    rclpy.init(args=[prog, *ros_args], signal_handler_options=SignalHandlerOptions.NO)
+    stop = stop_on_signals()
     try:
         node = factory(args.name, args.namespace).node
         freeze_startup_heap()
-        spin(node)
+        spin(node, stop)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except InvalidParameterTypeException as exc:
