@@ -155,12 +155,22 @@ class LoopWatch:
 
         self.node = node
         self.clock_ns = -1
+        self.clock_wall = 0.0  # monotonic time the last /clock arrived [s]
         node.create_subscription(Clock, "/clock", self._on_clock, sample_qos())
         self.commands = CommandWatch(node, "/sftb")
         self.run_trial = node.create_client(RunTrial, "/sftb/optimizer/run_trial")
 
     def _on_clock(self, msg) -> None:
         self.clock_ns = msg.clock.sec * 1_000_000_000 + msg.clock.nanosec
+        self.clock_wall = time.monotonic()
+
+    def held_clock_ns(self, quiet_s: float = 0.3) -> int:
+        """The last /clock of a held loop: spin until none has come for ``quiet_s`` [s] (the
+        test's subscriber may run behind the loop, which is faster than it)."""
+        self.clock_wall = time.monotonic()
+        spin_until(self.node, lambda: time.monotonic() - self.clock_wall > quiet_s, 30,
+                   "the held loop's last /clock")  # fmt: skip
+        return self.clock_ns
 
     def wait_for_optimizer(self) -> None:
         """Wait until a (restarted) optimizer process can take a ``run_trial`` request.
@@ -240,7 +250,7 @@ def test_optimizer_sigkilled_while_recording_loses_at_most_the_last_chunk(
         # The controller's watchdog answers after 0.5 s of silence; by then the recorder
         # has long taken every sample (and takes the safe command too).
         watch.commands.next_safe(n, stopped_at, LOCKSTEP_WATCHDOG_FLOOR_S, "twin SIGSTOPped")
-        last_ns = watch.clock_ns
+        last_ns = watch.held_clock_ns()
         kill(optimizer)
     finally:
         os.kill(twin.pid, signal.SIGCONT)

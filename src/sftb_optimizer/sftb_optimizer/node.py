@@ -245,7 +245,10 @@ class OptimizerNode:
                 result.gains = self._gains_msg(kp, ki, "controller", "gains of the trial")
                 if self.plant is not None:
                     self.plant.fill_msg(result.parameters)
-                self.client.spin_until(recorder.matched, 10.0, "the recorder's subscriptions")
+                loop = self._loop_topics([""])
+                self.client.spin_until(
+                    lambda: recorder.matched(loop), 10.0, "the recorder's subscriptions"
+                )
                 trial = self.client.run_trial(profile, self.period_s)
                 self.client.drain(0.2)  # the last messages of the trial reach the recorder
                 result.status = TrialResult.STATUS_OK
@@ -277,6 +280,14 @@ class OptimizerNode:
         result.header.stamp = self.node.get_clock().now().to_msg()
         self.pub_trial.publish(result)
         return result, trial
+
+    def _loop_topics(self, channels: list[str]) -> list[str]:
+        """The topics a trial's recording must have from its first sample: each channel's
+        (``""``: the SFTB's) load_cell, command and controller_state, and /clock."""
+        ns = self.namespace.rstrip("/")
+        prefixes = [f"{ns}/{c}/" if c else f"{ns}/" for c in channels]
+        names = ("load_cell", "command", "controller_state")
+        return ["/clock", *(p + n for p in prefixes for n in names)]
 
     def _check_recording(
         self, result, trial: LiveTrial, path: Path, topic: str = "controller_state"
@@ -448,7 +459,10 @@ class OptimizerNode:
                     c: self.client.get_parameters(self.client.channel_controller(c), ["kp", "ki"])
                     for c in channels
                 }
-                self.client.spin_until(recorder.matched, 10.0, "the recorder's subscriptions")
+                loop = self._loop_topics(channels)
+                self.client.spin_until(
+                    lambda: recorder.matched(loop), 10.0, "the recorder's subscriptions"
+                )
                 live = self.client.run_disturbance_trial(trial, channels, self.period_s)
                 self.client.drain(0.2)  # the last messages of the trial reach the recorder
                 result.status = DisturbanceTrialResult.STATUS_OK

@@ -36,7 +36,7 @@ from __future__ import annotations
 
 import importlib
 import time
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
 from sftb_optimizer.mcap_io import (
@@ -288,12 +288,19 @@ class Recorder:
         )
         self._subscriptions.append(holder[0])
 
-    def matched(self) -> bool:
+    def matched(self, required: Iterable[str] = ()) -> bool:
         """Whether recording has caught up with the graph (a predicate to spin on).
 
         Subscribes to what the graph shows now (:meth:`discover`), then checks that some
         topic is recorded and each subscription is matched to a publisher; in ``topics``
         mode, also that every listed topic is subscribed (or skipped with a warning).
+
+        Parameters
+        ----------
+        required
+            Topics (absolute names) that must be among them: in namespace mode a topic is
+            subscribed once the graph shows it, and its publisher's announcement may come
+            after the others' of the same node.
 
         Returns
         -------
@@ -302,6 +309,8 @@ class Recorder:
         """
         self.discover()
         if self._wanted is not None and not set(self._wanted) <= set(self.stats) | self._skipped:
+            return False
+        if not set(required) <= set(self.stats):
             return False
         return bool(self.stats) and all(s.get_publisher_count() > 0 for s in self._subscriptions)
 
