@@ -24,7 +24,7 @@ from sftb_optimizer.calibrate import (
 from sftb_optimizer.mcap_io import TrialRecording
 from sftb_optimizer.simulate import simulate_trial
 from sftb_sim.plant import PlantParameters, load_params_file, write_params_file
-from sftb_sim.twin_core import unit_noise
+from sftb_sim.twin_core import LOCKSTEP_MAX_IN_FLIGHT, unit_noise
 
 TRUE = PlantParameters(sensor_gain=1.08, b1=150.0, k12=19000.0, b2=1300.0)
 FIT = ("sensor_gain", "b1", "k12", "b2")
@@ -180,6 +180,24 @@ def test_episode_retransmissions_and_missing_command_topic(tmp_path):
     # retransmitted; the commands only in the controller states.
     record(path, TRUE, 1, earlier=(9, range(300)), stamps=[*range(200), 199, *range(200, 5001)],
            topics=("load_cell", "controller_state"))  # fmt: skip
+    trial = read_trial(path)
+    assert trial.samples == 5001
+    residual = trial.load_cell_pa - predict_load_cell(TRUE, trial)
+    np.testing.assert_allclose(residual, math.sqrt(3.0) * unit_noise(1, 5001), atol=1e-9)
+
+
+def test_pipelined_retransmissions_count_once(tmp_path):
+    # The pipelined twin repeats every unanswered sample (up to LOCKSTEP_MAX_IN_FLIGHT), the
+    # controller its answers: stamps that go back by a group are not a reset.
+    path = tmp_path / "pipelined.mcap"
+    window = LOCKSTEP_MAX_IN_FLIGHT
+    stamps = [
+        *range(200),
+        *range(200 - window, 200),
+        *range(200, 5001),
+        *range(5001 - window, 5001),
+    ]
+    record(path, TRUE, 1, stamps=stamps)
     trial = read_trial(path)
     assert trial.samples == 5001
     residual = trial.load_cell_pa - predict_load_cell(TRUE, trial)

@@ -12,11 +12,13 @@ answering the sample of its stamp) and ``controller_state`` (the reference [Pa])
 namespace ``/sftb``. A recording may hold earlier episodes: the trial is the last one. Each
 topic is cut on its own (receive times of different topics are not comparable: a recorder
 takes each topic in bursts): in receive order, its episode starts at the last message whose
-stamp went back (a twin reset), at the last of the repeats of that first stamp (an earlier
-episode that never passed sample 0, or retransmissions of the new sample 0). Repeated
-samples (lockstep retransmissions) count once. The samples must be evenly spaced (within
-10 % of the period); the period is the recording's ``sftb_trial`` metadata ``period_s`` (else
-the median spacing) and the command delay its ``delay`` (else ``--delay``, default 1).
+stamp went back (a twin reset) to one that is not a retransmission, or that repeats the
+episode's only stamp with other content (an episode that never passed its first sample).
+Retransmissions (the same content at one of the last ``LOCKSTEP_MAX_IN_FLIGHT`` stamps: the
+pipelined twin repeats every unanswered sample) count once. The samples must be evenly
+spaced (within 10 % of the period); the period is the recording's ``sftb_trial`` metadata
+``period_s`` (else the median spacing) and the command delay its ``delay`` (else ``--delay``,
+default 1).
 
 Model. The twin's sampled plant (:func:`sftb_sim.twin_core.discrete_matrices`: the plant with
 its load cell, zero-order hold at the period), started at rest at the trial's first sample
@@ -51,6 +53,7 @@ import argparse
 import json
 import math
 import sys
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -75,6 +78,7 @@ from sftb_sim.plant import (
     write_params_file,
 )
 from sftb_sim.twin_core import (
+    LOCKSTEP_MAX_IN_FLIGHT,
     N_STATES,
     advance_kernel,
     discrete_matrices,
@@ -167,15 +171,27 @@ def _stamp_ns(message: Any) -> int:
 
 
 def _last_episode(records: list) -> dict[int, Any]:
-    """The messages of one topic's last episode by stamp (the first of a repeated stamp)."""
-    ordered = sorted(records, key=lambda r: r.publish_time_ns)  # stable: file order on ties
-    stamps = [_stamp_ns(r.message) for r in ordered]
-    first = max((i for i in range(1, len(stamps)) if stamps[i] < stamps[i - 1]), default=0)
-    while first + 1 < len(stamps) and stamps[first + 1] == stamps[first]:
-        first += 1
+    """The messages of one topic's last episode by stamp (the first of a repeated stamp).
+
+    In receive order: a message at one of the last ``LOCKSTEP_MAX_IN_FLIGHT`` distinct stamps
+    with the same content is a retransmission (the twin repeats every unanswered sample, the
+    controller its answers), and so is another message at the newest stamp once the episode has
+    passed its first (the lockstep watchdog's safe answer carries the last sample's stamp).
+    Any other message whose stamp does not go forward starts an episode: a stamp going back (a
+    twin reset), or another message at the episode's only stamp (an episode that never passed
+    its first sample).
+    """
     out: dict[int, Any] = {}
-    for r, stamp in zip(ordered[first:], stamps[first:], strict=True):
-        out.setdefault(stamp, r.message)
+    recent: deque[int] = deque(maxlen=LOCKSTEP_MAX_IN_FLIGHT)
+    for r in sorted(records, key=lambda r: r.publish_time_ns):  # stable: file order on ties
+        stamp = _stamp_ns(r.message)
+        if recent and stamp <= recent[-1]:
+            if stamp in recent and (out[stamp] == r.message or stamp == recent[-1] != recent[0]):
+                continue
+            out.clear()
+            recent.clear()
+        out[stamp] = r.message
+        recent.append(stamp)
     return out
 
 
