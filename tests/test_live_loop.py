@@ -140,14 +140,3 @@ def test_ctrl_c_mid_loop_ends_both_nodes_cleanly(procs, ros_node):
 def test_gains_cli_reports_a_missing_controller(procs):
     out = gains_cli(procs, "--timeout", "1", "get")
     assert out.returncode == 2 and "no controller at /sftb/controller" in out.stderr
-
-
-def test_last_episode_first_follows_the_trial_collectors_rule():
-    from sftb_optimizer.live import last_episode_first
-
-    # An earlier episode, then the trial: its sample 0 answered twice (the second time by the
-    # watchdog, safe), a retransmission's answer, and the safe answer after the last sample.
-    stamped = [(0, "old0"), (1, "old1"), (2, "old2"), (0, "a0"), (0, "safe0"), (1, "a1"),
-               (1, "a1 again"), (2, "a2"), (2, "safe2")]  # fmt: skip
-    assert last_episode_first(stamped) == {0: "a0", 1: "a1", 2: "a2"}
-    assert last_episode_first([]) == {}

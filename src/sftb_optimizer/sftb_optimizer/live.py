@@ -24,9 +24,8 @@ disturbance signals, and every channel's ``controller_state`` is collected.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
@@ -155,30 +154,6 @@ class LiveTrial:
     """Samples answered with a fault (safe command)."""
 
 
-def last_episode_first(stamped: Iterable[tuple[int, Any]]) -> dict[int, Any]:
-    """The first item per stamp of the last episode, the rule the trial collector applies.
-
-    Parameters
-    ----------
-    stamped
-        ``(stamp [ns], item)`` in the order one controller published them.
-
-    Returns
-    -------
-    dict
-        Stamp -> item: from the last stamp 0 that follows another stamp (a twin reset; a
-        repeated stamp 0 right after the first is a retransmission's answer), the first item
-        of each stamp (a later one with the same stamp is a retransmission's answer, or the
-        watchdog's safe answer once the twin holds after the last sample).
-    """
-    out: dict[int, Any] = {}
-    for stamp, item in stamped:
-        if stamp == 0 and out.keys() - {0}:
-            out = {}
-        out.setdefault(stamp, item)
-    return out
-
-
 def _nothing() -> None:
     pass
 
@@ -224,8 +199,8 @@ class _StateCollector:
             return
         stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
         if stamp == 0 and self.states.keys() - {0}:
-            # The trial's sample 0 (see last_episode_first): everything before it belongs to
-            # the previous episode (the controller's states arrive in order from one writer).
+            # The trial's sample 0: everything before it belongs to the previous episode (the
+            # controller's states arrive in order from one writer).
             self.states = {}
         if stamp <= self.until_ns:
             self.states.setdefault(stamp, msg)

@@ -42,7 +42,7 @@ from pathlib import Path
 from typing import Any
 
 from sftb_controller.chirp import ChirpError, ChirpProfile, thesis_chirp
-from sftb_optimizer.live import LiveLoopError, LiveTrial, LoopClient, last_episode_first
+from sftb_optimizer.live import LiveLoopError, LiveTrial, LoopClient
 from sftb_optimizer.metrics import error_metrics
 from sftb_sim.plant import ParameterError, PlantParameters
 from sftb_sim.rosutil import (
@@ -298,12 +298,25 @@ class OptimizerNode:
         from sftb_optimizer.mcap_io import read_messages
 
         topic = f"{self.namespace.rstrip('/')}/{topic}"
-        # The trial's episode, state by state as the trial took it (a free-running loop before
-        # the trial's reset recorded earlier episodes with the same stamps). A repeated
-        # sample 0 is no new episode (CI: the loop stalled 2 s after sample 0, and the
-        # controller's watchdog answered it again, safe, which the check took for the trial's).
+        # The trial's episode starts at the last state stamped 0 that is the trial's own
+        # (same error): before it the recording may hold earlier episodes with the same stamps
+        # and a twin held at sample 0 answered again and again, after it the watchdog's safe
+        # answer to sample 0 when the loop stalls there (both seen in CI). In the episode, the
+        # first state per stamp, as the trial took it.
         received = sorted(read_messages(path, [topic]), key=lambda m: m.publish_time_ns)
-        recorded = last_episode_first((m.log_time_ns, m.message.error_pa) for m in received)
+        first = float(trial.e[0])
+
+        def trials_own(e: float) -> bool:
+            return e == first or (math.isnan(e) and math.isnan(first))
+
+        starts = [
+            i
+            for i, m in enumerate(received)
+            if m.log_time_ns == 0 and trials_own(m.message.error_pa)
+        ]
+        recorded: dict[int, float] = {}
+        for m in received[starts[-1] if starts else 0 :]:
+            recorded.setdefault(m.log_time_ns, m.message.error_pa)
         missing = [int(s) for s in trial.stamps_ns if int(s) not in recorded]
         differ = [int(s) for s, e in zip(trial.stamps_ns, trial.e, strict=True)
                   if int(s) in recorded and recorded[int(s)] != e]  # fmt: skip
