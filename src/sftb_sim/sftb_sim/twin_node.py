@@ -360,14 +360,20 @@ class TwinNode:
             now = self.node.get_clock().now().to_msg()
             sec, nanosec = now.sec, now.nanosec
         for channel in self.channels:
-            msg = channel.msg
-            msg.header.stamp.sec, msg.header.stamp.nanosec = sec, nanosec
-            msg.fluid_pressure = channel.twin.measure()
-            msg.variance = channel.noise_variance
-            channel.pub_sample.publish(msg)
+            pressure_pa = channel.twin.measure()
+            self._send(channel, sec, nanosec, pressure_pa)
             if lockstep:
-                channel.unanswered.append((stamp_ns, msg.fluid_pressure))
+                channel.unanswered.append((stamp_ns, pressure_pa))
         self._sent_wall = time.monotonic()
+
+    @staticmethod
+    def _send(channel: _Channel, sec: int, nanosec: int, pressure_pa: float) -> None:
+        """Publish one load-cell sample on ``channel`` (its message refilled)."""
+        msg = channel.msg
+        msg.header.stamp.sec, msg.header.stamp.nanosec = sec, nanosec
+        msg.fluid_pressure = pressure_pa
+        msg.variance = channel.noise_variance
+        channel.pub_sample.publish(msg)
 
     def _publish_next(self) -> None:
         """Lockstep: publish the current sample, one fewer to go."""
@@ -413,11 +419,7 @@ class TwinNode:
             return
         for channel in self.channels:
             for stamp_ns, pressure_pa in channel.unanswered:
-                msg = channel.msg
-                msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
-                msg.fluid_pressure = pressure_pa
-                msg.variance = channel.noise_variance
-                channel.pub_sample.publish(msg)
+                self._send(channel, *divmod(stamp_ns, 1_000_000_000), pressure_pa)
         self._sent_wall = time.monotonic()
 
     def _realtime_tick(self) -> None:
