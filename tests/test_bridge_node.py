@@ -359,8 +359,9 @@ class UdpLoop:
     def stop_bridge(self) -> dict[str, str]:
         """SIGINT the bridge, wait for it, return its final counters."""
         os.killpg(self.bridge.pid, signal.SIGINT)
-        assert self.bridge.wait(timeout=10) == 0
+        code = self.bridge.wait(timeout=10)
         time.sleep(0.1)  # the reader thread drains the pipe
+        assert code == 0, self.bridge_err.text()
         lines = [s for s in self.bridge_err.snapshot() if "bridge stats:" in s]
         assert lines, self.bridge_err.text()
         return dict(re.findall(r"(\w+)=(\S+)", lines[-1].split("bridge stats:")[1]))

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import signal
 import sys
 import threading
 import time
@@ -59,6 +58,8 @@ from sftb_sim.rosutil import (
     reject_unknown_parameters,
     sample_qos,
     sample_writer_qos,
+    spin,
+    stop_on_signals,
     watchdog_check_period,
 )
 
@@ -441,9 +442,9 @@ class BridgeNode:
         with self._lock:
             out = self.core.check(time.monotonic())
             changes = self.core.drain_changes()
-        self._log_changes(changes)
-        if out is not None:
+        if out is not None:  # the rig first: a log line is a DDS publish (/rosout), may block
             self._send(out)
+        self._log_changes(changes)
 
     def _send(self, out: Outgoing) -> None:
         try:
@@ -474,10 +475,6 @@ class BridgeNode:
         self.node.get_logger().info("bridge stats: " + BridgeCore.format_stats(self.stats()))
 
 
-def _interrupt(signum: int, frame) -> None:
-    raise KeyboardInterrupt
-
-
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``sftb-bridge``."""
     argv = sys.argv[1:] if argv is None else argv
@@ -491,21 +488,19 @@ def main(argv: list[str] | None = None) -> int:
     from rclpy.signals import SignalHandlerOptions
 
     # Our own SIGINT/SIGTERM handling: the context stays up until the bridge has sent the
-    # safe value and logged its counters. SIGINT too: Python installs no KeyboardInterrupt
-    # handler when it starts with SIGINT ignored (a job a script put in the background), and
-    # the bridge then could not be stopped by it.
+    # safe value and logged its counters, and the signal only sets an event the spin loop
+    # checks between callbacks (a KeyboardInterrupt raised from a handler lands wherever the
+    # main thread is; CI saw the bridge exit 1 on SIGINT). Installed for SIGINT too: Python
+    # installs no handler when it starts with SIGINT ignored (a script's background job).
     rclpy.init(args=["sftb-bridge", *ros_args], signal_handler_options=SignalHandlerOptions.NO)
-    for signum in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(signum, _interrupt)
+    stop = stop_on_signals()
     bridge = None
     try:
         bridge = BridgeNode(args.name, args.namespace)
         reject_unknown_parameters(bridge.node)
         bridge.start()
         freeze_startup_heap()
-        rclpy.spin(bridge.node)
-    except KeyboardInterrupt:
-        pass
+        spin(bridge.node, stop)
     except MissingDriverError as exc:
         print(f"sftb-bridge: {exc}", file=sys.stderr)
         return 2
