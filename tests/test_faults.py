@@ -67,6 +67,8 @@ SCHEDULING_S = 0.05
 THESIS = thesis_chirp(noise_seed=SEED)
 #: The thesis chirp's first 0.3 s (1 -> 50 Hz over 0.3 s): a shorter lockstep trial.
 SHORT = dataclasses.replace(THESIS, duration_s=0.3)
+#: The chirp stretched over 5 s: a trial a test kills long before its end.
+LONG = dataclasses.replace(THESIS, duration_s=5.0)
 #: Stable gains at the real-time period 2e-3 s.
 RT_KP, RT_KI = 3e-8, 3e-7
 
@@ -79,6 +81,17 @@ def safe_within(watchdog_s: float) -> float:
     :data:`SCHEDULING_S` late.
     """
     return watchdog_s + watchdog_check_period(watchdog_s) + SCHEDULING_S
+
+
+#: Fast DDS 2.14's shared-memory transport: a process killed or stopped while its receive
+#: thread holds its port's interprocess mutex blocks every publish to that port until the
+#: lock times out, about 1 s (py-spy on a late controller: ``Publisher.publish`` ->
+#: ``SharedMemManager::Port::try_push`` -> ``interprocess_mutex::lock``). A node whose
+#: command reader is the dead process can so send its safe command up to this much later
+#: than its watchdog (seen in about 1 of 20 twin kills). The rig's own safety does not
+#: depend on it: the bridge's watchdog writes the safe value to the rig before any DDS
+#: publish, and its test keeps the strict bound.
+SHM_LOCK_TIMEOUT_S = 1.0
 
 
 def kill(proc: subprocess.Popen, sig: int = signal.SIGKILL) -> tuple[float, float]:
@@ -133,14 +146,17 @@ class CommandWatch:
         """Wait for safe command number ``after``; check and print its timing; return it.
 
         Asserted: the controller sent it at most :func:`safe_within` after its last answer
-        (the last measurement it got), and after the kill. Printed: the time from the kill.
+        (the last measurement it got), plus one :data:`SHM_LOCK_TIMEOUT_S` (the killed
+        process reads the commands), and after the kill. Printed: the time from the kill.
         """
         spin_until(self.node, lambda: len(self.safe) > after, 10, f"the safe command ({what})")
         msg, sent_ns, last_ns = self.safe[after]
         quiet_s, latency_s = (sent_ns - last_ns) * 1e-9, sent_ns * 1e-9 - killed_at_s
         print(f"{what}: controller safe {quiet_s * 1e3:.1f} ms after its last answer, "
               f"{latency_s * 1e3:.1f} ms after the kill (watchdog {watchdog_s:g} s)")  # fmt: skip
-        assert latency_s > 0 and quiet_s <= safe_within(watchdog_s)
+        assert latency_s > 0 and quiet_s <= safe_within(watchdog_s) + SHM_LOCK_TIMEOUT_S
+        if quiet_s > safe_within(watchdog_s):
+            print(f"{what}: late by a Fast DDS shared-memory lock timeout")
         assert msg.command_v == 0.0 and msg.safe
         return msg
 
@@ -181,11 +197,11 @@ class LoopWatch:
         """
         wait_known_by(self.node, lambda *a: spin_until(self.node, *a), "/sftb/optimizer", 30.0)
 
-    def start_trial(self, trial_id: str, until_s: float):
+    def start_trial(self, trial_id: str, until_s: float, profile: ChirpProfile = THESIS):
         """Request a trial; return its future once the loop has run ``until_s`` of it."""
         spin_until(self.node, self.run_trial.service_is_ready, 30, "the run_trial service")
         self.clock_ns = -1
-        future = self.run_trial.call_async(trial_request(trial_id))
+        future = self.run_trial.call_async(trial_request(trial_id, profile))
         spin_until(self.node, lambda: self.clock_ns >= until_s * 1e9, 60,
                    f"the trial at {until_s:g} s")  # fmt: skip
         return future
@@ -208,7 +224,9 @@ def test_twin_killed_mid_trial_the_controller_goes_safe_and_the_trial_aborts(
     twin, controller, _ = start(procs, tmp_path)
     controller_log = Lines(controller.stderr)
     watch = LoopWatch(ros_node)
-    future = watch.start_trial("killed", until_s=0.3)
+    # A trial the kill cuts short whatever the lag of the test's /clock subscriber (seconds
+    # at 10 kHz, when the loop outruns it): the 1-s thesis chirp could end before the kill.
+    future = watch.start_trial("killed", until_s=0.3, profile=LONG)
 
     # A second trial request while one runs is refused, never interleaved.
     busy = call(ros_node, watch.run_trial, trial_request("second"), timeout_s=30).result

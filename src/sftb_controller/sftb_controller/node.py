@@ -276,7 +276,6 @@ class ControllerNode:
 
         self.tripped = True
         reason = f"no measurement for {self.watchdog_s:g} s: actuator commanded to its safe value"
-        self.node.get_logger().error(reason)
         # Lockstep time is the samples' time: the safe answer carries the last sample's
         # stamp (the twin, waiting for a later one, ignores it; recordings keep one time
         # base). In real time it carries the wall time of the trip.
@@ -287,6 +286,7 @@ class ControllerNode:
             header.stamp = self.node.get_clock().now().to_msg()
         stamp_ns = header.stamp.sec * 1_000_000_000 + header.stamp.nanosec
         self._publish(self.sup.fault(stamp_ns, FAULT_MEASUREMENT_TIMEOUT, reason), header)
+        self.node.get_logger().error(reason)  # after the safe command: a log line may block
 
     # --- outputs ----------------------------------------------------------------------------
 
