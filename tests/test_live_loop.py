@@ -75,9 +75,19 @@ def test_live_gain_change_is_bumpless_and_bad_gains_are_rejected(procs, ros_node
                what="the controller's plant model subscription")  # fmt: skip
 
     new_kp, new_ki = 2e-7, 2e-6
+    n = len(states)
     out = gains_cli(procs, "set", "--kp", str(new_kp), "--ki", str(new_ki))
     assert out.returncode == 0 and "applied" in out.stdout, out.stdout + out.stderr
-    spin_until(ros_node, lambda: states[-1].kp == new_kp, what="the new gains in use")
+
+    def last_states() -> str:
+        """What the test got since the change, for a failure message."""
+        got = [(x.header.stamp.sec * 10**9 + x.header.stamp.nanosec, x.kp) for x in states[n:]]
+        return f"{len(got)} states since the change, the last: {got[-5:]}"
+
+    try:  # 60 s: the test's subscriber can run seconds behind the loop
+        spin_until(ros_node, lambda: states[-1].kp == new_kp, 60, "the new gains in use")
+    except pytest.fail.Exception:
+        pytest.fail(f"the new gains not in use after 60 s: {last_states()}")
     i = next(i for i, s in enumerate(states) if s.kp == new_kp)
     # The previous sample by stamp (a retransmission's answer may sit in between).
     stamp = states[i].header.stamp.sec * 10**9 + states[i].header.stamp.nanosec - 100_000

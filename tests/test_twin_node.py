@@ -129,7 +129,8 @@ def test_realtime_mode_runs_on_the_wall_clock(procs, ros_node):
     # receives fewer in its window, so the rate is read from the stamps, not the count.
     stamps = np.array([m.header.stamp.sec + m.header.stamp.nanosec * 1e-9 for m in got])
     assert abs(stamps[-1] - time.time()) < 1.0  # wall time, not sample index
-    assert np.median(np.diff(stamps)) == pytest.approx(0.002, rel=0.05)
+    # Within 10 %: CI once saw a median of 2.155 ms (a loaded machine runs the timer late).
+    assert np.median(np.diff(stamps)) == pytest.approx(0.002, rel=0.1)
     assert stamps[-1] - stamps[0] > 0.5 and len(got) >= 0.9 * (stamps[-1] - stamps[0]) / 0.002
 
 
