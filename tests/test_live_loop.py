@@ -49,10 +49,25 @@ def test_lockstep_trial_reproduces_the_offline_figure(procs, ros_node):
     np.testing.assert_array_equal(again.e, trial.e)
 
 
-def gains_cli(procs, *args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        ["sftb-gains", *args], capture_output=True, text=True, timeout=60, env=procs.env
-    )
+def gains_cli(procs, *args: str, spin_node=None) -> subprocess.CompletedProcess:
+    """Run ``sftb-gains ARGS``; with ``spin_node``, spin it meanwhile (its subscriptions
+    keep up with the loop: unspun for the CLI's few seconds, a 10 000-deep reader of the
+    loop's 10-kHz stream loses samples)."""
+    if spin_node is None:
+        return subprocess.run(
+            ["sftb-gains", *args], capture_output=True, text=True, timeout=60, env=procs.env
+        )
+    proc = subprocess.Popen(
+        ["sftb-gains", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        env=procs.env,
+    )  # fmt: skip
+    try:
+        spin_until(spin_node, lambda: proc.poll() is not None, 60, "sftb-gains")
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    out, err = proc.communicate()
+    return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
 
 
 def test_live_gain_change_is_bumpless_and_bad_gains_are_rejected(procs, ros_node):
@@ -76,7 +91,7 @@ def test_live_gain_change_is_bumpless_and_bad_gains_are_rejected(procs, ros_node
 
     new_kp, new_ki = 2e-7, 2e-6
     n = len(states)
-    out = gains_cli(procs, "set", "--kp", str(new_kp), "--ki", str(new_ki))
+    out = gains_cli(procs, "set", "--kp", str(new_kp), "--ki", str(new_ki), spin_node=ros_node)
     assert out.returncode == 0 and "applied" in out.stdout, out.stdout + out.stderr
 
     def last_states() -> str:
