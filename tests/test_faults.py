@@ -149,8 +149,15 @@ class CommandWatch:
         (the last measurement it got), plus one :data:`SHM_LOCK_TIMEOUT_S` (the killed
         process reads the commands), and after the kill. Printed: the time from the kill.
         """
-        spin_until(self.node, lambda: len(self.safe) > after, 10, f"the safe command ({what})")
-        msg, sent_ns, last_ns = self.safe[after]
+
+        # The first safe command sent after the kill: the test's subscriber can run seconds
+        # behind the loop, so a safe command from before it (a stall) may still come in.
+        def answer() -> tuple | None:
+            later = (s for s in self.safe[after:] if s[1] * 1e-9 > killed_at_s)
+            return next(later, None)
+
+        spin_until(self.node, lambda: answer() is not None, 10, f"the safe command ({what})")
+        msg, sent_ns, last_ns = answer()
         quiet_s, latency_s = (sent_ns - last_ns) * 1e-9, sent_ns * 1e-9 - killed_at_s
         print(f"{what}: controller safe {quiet_s * 1e3:.1f} ms after its last answer, "
               f"{latency_s * 1e3:.1f} ms after the kill (watchdog {watchdog_s:g} s)")  # fmt: skip
@@ -259,7 +266,7 @@ def test_optimizer_sigkilled_while_recording_loses_at_most_the_last_chunk(
 ):
     twin, _, optimizer = start(procs, tmp_path)
     watch = LoopWatch(ros_node)
-    watch.start_trial("crash", until_s=0.4)
+    watch.start_trial("crash", until_s=0.4, profile=LONG)  # held mid-trial, whatever the lag
     # Hold the loop, so that what the optimizer received is what the twin published: the
     # loss measured below is then the writer's, not the recorder's lag behind the loop.
     n = len(watch.commands.safe)
