@@ -13,8 +13,14 @@ from pathlib import Path
 import pytest
 from netwatch import RtpsWatch, interfaces
 
+from sftb_sim.rosutil import apply_network_defaults
+
 ROOT = Path(__file__).resolve().parents[1]
 TESTS = ROOT / "tests"
+
+# The test process's own participants run with the project's defaults too (Fast DDS reads
+# its profiles file once, when the process creates its first participant).
+apply_network_defaults()
 
 # One DDS domain per test session, so concurrent runs on a machine don't see each other.
 SESSION_DOMAIN_ID = str(random.Random(os.getpid()).randrange(100, 200))

@@ -194,3 +194,39 @@ def test_record_stops_cleanly_on_sigint(procs, ros_node, tmp_path):
     os.kill(rec.pid, signal.SIGINT)
     assert rec.wait(timeout=30) == 0
     check_loop_recording(out)
+
+
+#: How long a stopped recorder may take to get back the samples it missed [s]. With Fast DDS's
+#: default heartbeat (3 s) the rest came 6 s after the last publish, measured three times;
+#: with the project's profile (every 20 ms) 0.55-0.59 s, most of it the recorder's own work.
+RECOVERY_S = 2.0
+
+
+@pytest.mark.ros
+def test_a_recorder_stopped_behind_a_burst_records_every_sample(procs, ros_node, tmp_path):
+    """A reader that misses samples (its shared-memory port overflows while it is stopped)
+    gets them again from the writer's history within a heartbeat period of the profile."""
+    from conftest import spin_until
+    from sensor_msgs.msg import FluidPressure
+
+    from sftb_sim.rosutil import sample_writer_qos
+
+    topic, n = "/burst/load_cell", 3000
+    pub = ros_node.create_publisher(FluidPressure, topic, sample_writer_qos(False))
+    out = tmp_path / "burst.mcap"
+    rec = procs.start("sftb-mcap", "record", "--namespace", "/burst", "--out", str(out))
+    read_until_subscribed(rec, [topic])
+    spin_until(ros_node, lambda: pub.get_subscription_count() > 0, 30, "the recorder's match")
+    os.kill(rec.pid, signal.SIGSTOP)  # idle: its receive thread waits, holding no lock
+    try:
+        msg = FluidPressure()
+        for k in range(n):  # 3000 samples > the 512 its port holds
+            msg.header.stamp.nanosec = k * PERIOD_NS
+            pub.publish(msg)
+    finally:
+        os.kill(rec.pid, signal.SIGCONT)
+    time.sleep(RECOVERY_S)
+    os.kill(rec.pid, signal.SIGINT)
+    assert rec.wait(timeout=30) == 0
+    stamps = sorted(m.log_time_ns for m in read_messages(out, [topic]))
+    assert stamps == [k * PERIOD_NS for k in range(n)], f"{len(stamps)} of {n} recorded"

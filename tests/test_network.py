@@ -12,6 +12,7 @@ from __future__ import annotations
 import os
 import struct
 import time
+from pathlib import Path
 
 import pytest
 from netwatch import RtpsWatch, is_rtps_frame, rtps_multicast_joined
@@ -55,13 +56,16 @@ def test_rtps_frames_are_recognised(frame: bytes, expected: bool) -> None:
     assert is_rtps_frame(frame) is expected
 
 
-def test_processes_default_to_loopback_discovery() -> None:
+def test_processes_default_to_loopback_discovery_and_the_projects_profiles() -> None:
     env: dict[str, str] = {}
     apply_network_defaults(env)
     assert env["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST"
-    configured = {"ROS_AUTOMATIC_DISCOVERY_RANGE": "SUBNET"}
-    apply_network_defaults(configured)  # a lab's explicit choice is kept
+    profiles = Path(env["FASTRTPS_DEFAULT_PROFILES_FILE"])
+    assert "<heartbeatPeriod>" in profiles.read_text()  # installed with the package
+    configured = {"ROS_AUTOMATIC_DISCOVERY_RANGE": "SUBNET", "FASTRTPS_DEFAULT_PROFILES_FILE": "x"}
+    apply_network_defaults(configured)  # a lab's explicit choices are kept
     assert configured["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "SUBNET"
+    assert configured["FASTRTPS_DEFAULT_PROFILES_FILE"] == "x"
 
 
 @pytest.mark.ros

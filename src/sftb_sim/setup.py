@@ -8,7 +8,10 @@ setup(
     name=PACKAGE,
     version="0.1.0",
     packages=find_packages(exclude=["test"]),
-    package_data={"sftb_sim.bridge": ["*.dbc", "*.yaml"], "sftb_sim": ["models/*.yaml"]},
+    package_data={
+        "sftb_sim.bridge": ["*.dbc", "*.yaml"],
+        "sftb_sim": ["models/*.yaml", "fastdds_profiles.xml"],
+    },
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + PACKAGE]),
         ("share/" + PACKAGE, ["package.xml"]),

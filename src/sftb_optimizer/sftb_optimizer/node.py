@@ -32,6 +32,7 @@ twin's model of the machine it drives), which a recommendation must not replace.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import math
@@ -58,6 +59,11 @@ from sftb_sim.rosutil import (
 TWIN_TOLERANCE = 1e-6
 #: The same on a rig, where the model is only a model [1].
 RIG_TOLERANCE = 0.10
+#: How long a trial's recording may take to reach the trial's last sample on every loop
+#: topic [s]. A reader that missed samples (its shared-memory port overflowed) is sent them
+#: again at the writer's next heartbeat (``sftb_sim/fastdds_profiles.xml``: every 20 ms; the
+#: Fast DDS default of 3 s held such a recording's tail back for 6 s, measured).
+RECORDING_CATCH_UP_S = 5.0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -250,8 +256,9 @@ class OptimizerNode:
                     lambda: recorder.matched(loop), 10.0, "the recorder's subscriptions"
                 )
                 trial = self.client.run_trial(profile, self.period_s)
-                self.client.drain(0.2)  # the last messages of the trial reach the recorder
-                result.status = TrialResult.STATUS_OK
+                result.status, result.message = self._await_recording(
+                    recorder, loop, int(trial.stamps_ns[-1]), TrialResult
+                )
             except LiveLoopError as exc:
                 result.status = TrialResult.STATUS_ABORTED
                 result.message = str(exc)
@@ -280,6 +287,31 @@ class OptimizerNode:
         result.header.stamp = self.node.get_clock().now().to_msg()
         self.pub_trial.publish(result)
         return result, trial
+
+    def _await_recording(
+        self, recorder, topics: list[str], last_stamp_ns: int, result_type
+    ) -> tuple[str, str]:
+        """Spin until ``recorder`` has every one of ``topics`` up to the trial's last sample
+        (stamped ``last_stamp_ns`` [ns]), at most :data:`RECORDING_CATCH_UP_S`.
+
+        Returns
+        -------
+        (str, str)
+            ``result_type.STATUS_OK`` and ``""``, or ``STATUS_FAILED`` and which topics the
+            recording lacks the end of.
+        """
+        with contextlib.suppress(LiveLoopError):  # the timeout: reported below
+            self.client.spin_until(
+                lambda: not recorder.behind(topics, last_stamp_ns),
+                RECORDING_CATCH_UP_S,
+                "the recording",
+            )
+        if behind := recorder.behind(topics, last_stamp_ns):
+            return result_type.STATUS_FAILED, (
+                f"the recording lacks the trial's last samples on {', '.join(behind)} "
+                f"({RECORDING_CATCH_UP_S:g} s after the trial)"
+            )
+        return result_type.STATUS_OK, ""
 
     def _loop_topics(self, channels: list[str]) -> list[str]:
         """The topics a trial's recording must have from its first sample: each channel's
@@ -477,8 +509,10 @@ class OptimizerNode:
                     lambda: recorder.matched(loop), 10.0, "the recorder's subscriptions"
                 )
                 live = self.client.run_disturbance_trial(trial, channels, self.period_s)
-                self.client.drain(0.2)  # the last messages of the trial reach the recorder
-                result.status = DisturbanceTrialResult.STATUS_OK
+                last_ns = max(int(t.stamps_ns[-1]) for t in live.values())
+                result.status, result.message = self._await_recording(
+                    recorder, loop, last_ns, DisturbanceTrialResult
+                )
             except LiveLoopError as exc:
                 result.status = DisturbanceTrialResult.STATUS_ABORTED
                 result.message = str(exc)

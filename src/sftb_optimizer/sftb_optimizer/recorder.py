@@ -69,6 +69,8 @@ class TopicStats:
     """Messages DDS reported lost for this subscription [count] (with ``count_lost``)."""
     publishers: int = 0
     """Publishers when the topic was subscribed [count]."""
+    last_log_ns: int | None = None
+    """Log time of the latest message recorded [ns] (None before the first)."""
 
 
 def _qos_profile(qos) -> QosProfile:
@@ -251,8 +253,10 @@ class Recorder:
 
         def record(data: bytes) -> None:
             received = time.time_ns()
-            write(topic, type_name, data, leading_stamp_ns(data) if stamped else received, received)
+            log_ns = leading_stamp_ns(data) if stamped else received
+            write(topic, type_name, data, log_ns, received)
             stats.received += 1
+            stats.last_log_ns = log_ns
 
         def on_message(data: bytes) -> None:
             # rclpy's EventsExecutor can still deliver events queued before close().
@@ -313,6 +317,28 @@ class Recorder:
         if not set(required) <= set(self.stats):
             return False
         return bool(self.stats) and all(s.get_publisher_count() > 0 for s in self._subscriptions)
+
+    def behind(self, topics: Iterable[str], log_time_ns: int) -> list[str]:
+        """The ``topics`` whose latest recorded message is logged before ``log_time_ns``.
+
+        Parameters
+        ----------
+        topics
+            Topics (absolute names).
+        log_time_ns
+            Log time [ns] (a lockstep sample's stamp) each topic must have reached.
+
+        Returns
+        -------
+        list of str
+            The topics behind, in the order given (empty when every one has reached it).
+        """
+        behind = []
+        for topic in topics:
+            stats = self.stats.get(topic)
+            if stats is None or stats.last_log_ns is None or stats.last_log_ns < log_time_ns:
+                behind.append(topic)
+        return behind
 
     # --- results ----------------------------------------------------------------------------
 

@@ -10,15 +10,22 @@ import os
 import signal
 import threading
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+#: The project's Fast DDS profiles: reliable writers heartbeat every 20 ms (see the file).
+FASTDDS_PROFILES = Path(__file__).with_name("fastdds_profiles.xml")
+
 
 def apply_network_defaults(environ: dict[str, str] | None = None) -> None:
-    """Keep DDS discovery on the loopback unless the user configured otherwise.
+    """Keep DDS discovery on the loopback and load the project's Fast DDS profiles, unless
+    the user configured otherwise.
 
-    Every process of the project calls this before ``rclpy.init`` (DESIGN.md, Network).
+    Every process of the project calls this before ``rclpy.init`` (DESIGN.md, Network): it
+    sets ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``, ``RMW_IMPLEMENTATION=rmw_fastrtps_cpp``
+    and ``FASTRTPS_DEFAULT_PROFILES_FILE`` = :data:`FASTDDS_PROFILES` where they are unset.
 
     Parameters
     ----------
@@ -28,6 +35,7 @@ def apply_network_defaults(environ: dict[str, str] | None = None) -> None:
     env = os.environ if environ is None else environ
     env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     env.setdefault("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
+    env.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", str(FASTDDS_PROFILES))
 
 
 def message_to_dict(msg: Any) -> Any:
