@@ -204,11 +204,13 @@ class LoopWatch:
         """
         wait_known_by(self.node, lambda *a: spin_until(self.node, *a), "/sftb/optimizer", 30.0)
 
-    def start_trial(self, trial_id: str, until_s: float, profile: ChirpProfile = THESIS):
-        """Request a trial; return its future once the loop has run ``until_s`` of it."""
+    def start_trial(self, trial_id: str, until_s: float):
+        """Request a trial of the 5-s chirp (:data:`LONG`); return its future once the loop
+        has run ``until_s`` of it. The fault the caller injects then comes mid-trial however
+        far this process lags the loop (a 1-s trial can end in 0.3 s of wall time)."""
         spin_until(self.node, self.run_trial.service_is_ready, 30, "the run_trial service")
         self.clock_ns = -1
-        future = self.run_trial.call_async(trial_request(trial_id, profile))
+        future = self.run_trial.call_async(trial_request(trial_id, LONG))
         spin_until(self.node, lambda: self.clock_ns >= until_s * 1e9, 60,
                    f"the trial at {until_s:g} s")  # fmt: skip
         return future
@@ -233,7 +235,7 @@ def test_twin_killed_mid_trial_the_controller_goes_safe_and_the_trial_aborts(
     watch = LoopWatch(ros_node)
     # A trial the kill cuts short whatever the lag of the test's /clock subscriber (seconds
     # at 10 kHz, when the loop outruns it): the 1-s thesis chirp could end before the kill.
-    future = watch.start_trial("killed", until_s=0.3, profile=LONG)
+    future = watch.start_trial("killed", until_s=0.3)
 
     # A second trial request while one runs is refused, never interleaved.
     busy = call(ros_node, watch.run_trial, trial_request("second"), timeout_s=30).result
@@ -266,7 +268,7 @@ def test_optimizer_sigkilled_while_recording_loses_at_most_the_last_chunk(
 ):
     twin, _, optimizer = start(procs, tmp_path)
     watch = LoopWatch(ros_node)
-    watch.start_trial("crash", until_s=0.4, profile=LONG)  # held mid-trial, whatever the lag
+    watch.start_trial("crash", until_s=0.4)
     # Hold the loop, so that what the optimizer received is what the twin published: the
     # loss measured below is then the writer's, not the recorder's lag behind the loop.
     n = len(watch.commands.safe)
