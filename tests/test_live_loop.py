@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import signal
 import subprocess
 
 import numpy as np
@@ -49,20 +50,16 @@ def test_lockstep_trial_reproduces_the_offline_figure(procs, ros_node):
     np.testing.assert_array_equal(again.e, trial.e)
 
 
-def gains_cli(procs, *args: str, spin_node=None) -> subprocess.CompletedProcess:
-    """Run ``sftb-gains ARGS``; with ``spin_node``, spin it meanwhile (its subscriptions
-    keep up with the loop: unspun for the CLI's few seconds, a 10 000-deep reader of the
-    loop's 10-kHz stream loses samples)."""
-    if spin_node is None:
-        return subprocess.run(
-            ["sftb-gains", *args], capture_output=True, text=True, timeout=60, env=procs.env
-        )
+def gains_cli(procs, node, *args: str) -> subprocess.CompletedProcess:
+    """Run ``sftb-gains ARGS`` while spinning ``node`` (its subscriptions keep up with the
+    loop: unspun for the CLI's few seconds, a 10 000-deep reader of the loop's 10-kHz stream
+    loses samples)."""
     proc = subprocess.Popen(
         ["sftb-gains", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         env=procs.env,
     )  # fmt: skip
     try:
-        spin_until(spin_node, lambda: proc.poll() is not None, 60, "sftb-gains")
+        spin_until(node, lambda: proc.poll() is not None, 60, "sftb-gains")
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -70,10 +67,17 @@ def gains_cli(procs, *args: str, spin_node=None) -> subprocess.CompletedProcess:
     return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
 
 
-def test_live_gain_change_is_bumpless_and_bad_gains_are_rejected(procs, ros_node):
+def stamp_ns(msg) -> int:
+    """A message's header stamp [ns]."""
+    return msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
+
+
+def test_live_gain_change_is_bumpless_and_bad_gains_are_rejected(procs, ros_node, tmp_path):
     from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from test_mcap_cli import read_until_subscribed
 
     from sftb_msgs.msg import ControllerState, Setpoint
+    from sftb_optimizer.mcap_io import read_messages
 
     start_loop(procs)
     states: list = []
@@ -88,32 +92,33 @@ def test_live_gain_change_is_bumpless_and_bad_gains_are_rejected(procs, ros_node
                what="the loop running on the setpoint")  # fmt: skip
     spin_until(ros_node, lambda: ros_node.count_subscribers("/sftb/plant_parameters") > 0,
                what="the controller's plant model subscription")  # fmt: skip
+    # The states around the change come from a recording: the loop runs 3 000-4 000 steps/s
+    # here, faster than this process's subscriber takes states one by one (it then drops
+    # some, seen); sftb-mcap record takes them in batches.
+    recording = tmp_path / "change.mcap"
+    rec = procs.start("sftb-mcap", "record", "--namespace", "/sftb", "--out", str(recording))
+    read_until_subscribed(rec, ["/sftb/controller_state"])
 
     new_kp, new_ki = 2e-7, 2e-6
-    n = len(states)
-    out = gains_cli(procs, "set", "--kp", str(new_kp), "--ki", str(new_ki), spin_node=ros_node)
+    out = gains_cli(procs, ros_node, "set", "--kp", str(new_kp), "--ki", str(new_ki))
     assert out.returncode == 0 and "applied" in out.stdout, out.stdout + out.stderr
-
-    def last_states() -> str:
-        """What the test got since the change, for a failure message."""
-        got = [(x.header.stamp.sec * 10**9 + x.header.stamp.nanosec, x.kp) for x in states[n:]]
-        return f"{len(got)} states since the change, the last: {got[-5:]}"
-
-    try:  # 60 s: the test's subscriber can run seconds behind the loop
-        spin_until(ros_node, lambda: states[-1].kp == new_kp, 60, "the new gains in use")
-    except pytest.fail.Exception:
-        pytest.fail(f"the new gains not in use after 60 s: {last_states()}")
-    i = next(i for i, s in enumerate(states) if s.kp == new_kp)
-    # The previous sample by stamp (a retransmission's answer may sit in between).
-    stamp = states[i].header.stamp.sec * 10**9 + states[i].header.stamp.nanosec - 100_000
-    before = next(s for s in states if s.header.stamp.sec * 10**9 + s.header.stamp.nanosec == stamp)
-    after = states[i]
+    # 60 s: the test's subscriber can run seconds behind the loop
+    spin_until(ros_node, lambda: states[-1].kp == new_kp, 60, "the new gains in use")
+    rec.send_signal(signal.SIGINT)
+    assert rec.wait(timeout=30) == 0
+    by_stamp: dict[int, object] = {}  # the first answer per stamp (retransmissions repeat it)
+    for m in read_messages(recording, ["/sftb/controller_state"]):
+        by_stamp.setdefault(stamp_ns(m.message), m.message)
+    changed = min(t for t, x in by_stamp.items() if x.kp == new_kp)
+    before, after = by_stamp[changed - 100_000], by_stamp[changed]  # the previous sample
+    assert before.kp == KP
     jump = after.command_v - before.command_v
     allowed = abs(new_kp * (after.error_pa - before.error_pa)) + abs(new_ki * 1e-4 * after.error_pa)
     naive = abs((new_kp - KP) * after.error_pa)  # the jump without bumpless transfer
     around = [
-        (x.header.stamp.nanosec, x.kp, x.command_v, x.error_pa, x.fault_code)
-        for x in states[max(i - 4, 0) : i + 4]
+        (t, by_stamp[t].kp, by_stamp[t].command_v, by_stamp[t].error_pa, by_stamp[t].fault_code)
+        for t in range(changed - 400_000, changed + 400_000, 100_000)
+        if t in by_stamp
     ]
     assert abs(jump) <= allowed * (1 + 1e-9) + 1e-15, around
     assert naive > 10 * allowed  # the test would see a non-bumpless change
@@ -125,14 +130,14 @@ def test_live_gain_change_is_bumpless_and_bad_gains_are_rejected(procs, ros_node
         "unstable": (["--kp", "1.4e-6", "--ki", "3.3e-5"], "closed loop unstable"),
     }
     for case, (args, reason) in bad.items():
-        out = gains_cli(procs, "set", *args)
+        out = gains_cli(procs, ros_node, "set", *args)
         assert out.returncode == 1, (case, out.stdout, out.stderr)
         assert "rejected" in out.stdout and reason in out.stdout, (case, out.stdout)
     count = len(states)
     spin_until(ros_node, lambda: len(states) > count + 1000, what="the loop still running")
     assert states[-1].kp == new_kp and states[-1].ki == new_ki
     assert all(math.isfinite(s.command_v) for s in states[count:])
-    got = gains_cli(procs, "get")
+    got = gains_cli(procs, ros_node, "get")
     assert got.returncode == 0 and f"kp={new_kp:g}" in got.stdout and f"ki={new_ki:g}" in got.stdout
 
 
@@ -162,6 +167,6 @@ def test_ctrl_c_mid_loop_ends_both_nodes_cleanly(procs, ros_node):
             assert sign not in err, err
 
 
-def test_gains_cli_reports_a_missing_controller(procs):
-    out = gains_cli(procs, "--timeout", "1", "get")
+def test_gains_cli_reports_a_missing_controller(procs, ros_node):
+    out = gains_cli(procs, ros_node, "--timeout", "1", "get")
     assert out.returncode == 2 and "no controller at /sftb/controller" in out.stderr
