@@ -233,8 +233,6 @@ def test_twin_killed_mid_trial_the_controller_goes_safe_and_the_trial_aborts(
     twin, controller, _ = start(procs, tmp_path)
     controller_log = Lines(controller.stderr)
     watch = LoopWatch(ros_node)
-    # A trial the kill cuts short whatever the lag of the test's /clock subscriber (seconds
-    # at 10 kHz, when the loop outruns it): the 1-s thesis chirp could end before the kill.
     future = watch.start_trial("killed", until_s=0.3)
 
     # A second trial request while one runs is refused, never interleaved.

@@ -6,7 +6,7 @@
   Reliable writers send a heartbeat every 20 ms instead of Fast DDS's 3 s. A reader that
   missed samples (its shared-memory port holds 512 messages; a reader stalled for a moment
   behind a 10-kHz loop overflows it) asks for them again only when a heartbeat comes: with the
-  default, its recording or its loop waited up to 6 s (measured, tests/test_dds_profile.py).
+  default, a recorder waited 6 s for the rest (measured; tests/test_mcap_cli.py checks it).
   rmw_fastrtps applies the ROS QoS (history, depth, reliability, durability) over this.
 -->
 <profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
