@@ -87,11 +87,15 @@ def safe_within(watchdog_s: float) -> float:
 #: thread holds its port's interprocess mutex blocks every publish to that port until the
 #: lock times out, about 1 s (py-spy on a late controller: ``Publisher.publish`` ->
 #: ``SharedMemManager::Port::try_push`` -> ``interprocess_mutex::lock``). A node whose
-#: command reader is the dead process can so send its safe command up to this much later
-#: than its watchdog (seen in about 1 of 20 twin kills). The rig's own safety does not
-#: depend on it: the bridge's watchdog writes the safe value to the rig before any DDS
-#: publish, and its test keeps the strict bound.
+#: command reader is the dead process can so send its safe command later than its
+#: watchdog, by one timeout per send queued to that port before it (its writers' heartbeats
+#: included): 1.0 s in about 1 of 20 twin kills, 3.0 s twice (in a loop of kills before
+#: the 20-ms heartbeat profile, in CI after it; 15 kills in a row after it: none late).
+#: The rig's own safety does not depend on it: the bridge's watchdog writes the safe value
+#: to the rig before any DDS publish, and its test keeps the strict bound.
 SHM_LOCK_TIMEOUT_S = 1.0
+#: The lock timeouts a safe command may wait behind [count].
+SHM_LOCK_TIMEOUTS = 3
 
 
 def kill(proc: subprocess.Popen, sig: int = signal.SIGKILL) -> tuple[float, float]:
@@ -146,7 +150,7 @@ class CommandWatch:
         """Wait for safe command number ``after``; check and print its timing; return it.
 
         Asserted: the controller sent it at most :func:`safe_within` after its last answer
-        (the last measurement it got), plus one :data:`SHM_LOCK_TIMEOUT_S` (the killed
+        (the last measurement it got), plus :data:`SHM_LOCK_TIMEOUTS` lock timeouts (the killed
         process reads the commands), and after the kill. Printed: the time from the kill.
         """
 
@@ -161,9 +165,10 @@ class CommandWatch:
         quiet_s, latency_s = (sent_ns - last_ns) * 1e-9, sent_ns * 1e-9 - killed_at_s
         print(f"{what}: controller safe {quiet_s * 1e3:.1f} ms after its last answer, "
               f"{latency_s * 1e3:.1f} ms after the kill (watchdog {watchdog_s:g} s)")  # fmt: skip
-        assert latency_s > 0 and quiet_s <= safe_within(watchdog_s) + SHM_LOCK_TIMEOUT_S
+        shm_s = SHM_LOCK_TIMEOUTS * SHM_LOCK_TIMEOUT_S
+        assert latency_s > 0 and quiet_s <= safe_within(watchdog_s) + shm_s
         if quiet_s > safe_within(watchdog_s):
-            print(f"{what}: late by a Fast DDS shared-memory lock timeout")
+            print(f"{what}: late by Fast DDS shared-memory lock timeouts")
         assert msg.command_v == 0.0 and msg.safe
         return msg
 
