@@ -67,11 +67,6 @@ def gains_cli(procs, node, *args: str) -> subprocess.CompletedProcess:
     return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
 
 
-def stamp_ns(msg) -> int:
-    """A message's header stamp [ns]."""
-    return msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
-
-
 def test_live_gain_change_is_bumpless_and_bad_gains_are_rejected(procs, ros_node, tmp_path):
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from test_mcap_cli import read_until_subscribed
@@ -108,7 +103,7 @@ def test_live_gain_change_is_bumpless_and_bad_gains_are_rejected(procs, ros_node
     assert rec.wait(timeout=30) == 0
     by_stamp: dict[int, object] = {}  # the first answer per stamp (retransmissions repeat it)
     for m in read_messages(recording, ["/sftb/controller_state"]):
-        by_stamp.setdefault(stamp_ns(m.message), m.message)
+        by_stamp.setdefault(m.log_time_ns, m.message)  # logged on its header stamp
     changed = min(t for t, x in by_stamp.items() if x.kp == new_kp)
     before, after = by_stamp[changed - 100_000], by_stamp[changed]  # the previous sample
     assert before.kp == KP

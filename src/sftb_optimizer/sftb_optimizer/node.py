@@ -256,8 +256,9 @@ class OptimizerNode:
                     lambda: recorder.matched(loop), 10.0, "the recorder's subscriptions"
                 )
                 trial = self.client.run_trial(profile, self.period_s)
-                result.status, result.message = self._await_recording(
-                    recorder, loop, int(trial.stamps_ns[-1]), TrialResult
+                result.message = self._await_recording(recorder, loop, int(trial.stamps_ns[-1]))
+                result.status = (
+                    TrialResult.STATUS_FAILED if result.message else TrialResult.STATUS_OK
                 )
             except LiveLoopError as exc:
                 result.status = TrialResult.STATUS_ABORTED
@@ -288,17 +289,14 @@ class OptimizerNode:
         self.pub_trial.publish(result)
         return result, trial
 
-    def _await_recording(
-        self, recorder, topics: list[str], last_stamp_ns: int, result_type
-    ) -> tuple[str, str]:
+    def _await_recording(self, recorder, topics: list[str], last_stamp_ns: int) -> str:
         """Spin until ``recorder`` has every one of ``topics`` up to the trial's last sample
         (stamped ``last_stamp_ns`` [ns]), at most :data:`RECORDING_CATCH_UP_S`.
 
         Returns
         -------
-        (str, str)
-            ``result_type.STATUS_OK`` and ``""``, or ``STATUS_FAILED`` and which topics the
-            recording lacks the end of.
+        str
+            ``""``, or which topics the recording lacks the end of.
         """
         with contextlib.suppress(LiveLoopError):  # the timeout: reported below
             self.client.spin_until(
@@ -307,11 +305,11 @@ class OptimizerNode:
                 "the recording",
             )
         if behind := recorder.behind(topics, last_stamp_ns):
-            return result_type.STATUS_FAILED, (
+            return (
                 f"the recording lacks the trial's last samples on {', '.join(behind)} "
                 f"({RECORDING_CATCH_UP_S:g} s after the trial)"
             )
-        return result_type.STATUS_OK, ""
+        return ""
 
     def _loop_topics(self, channels: list[str]) -> list[str]:
         """The topics a trial's recording must have from its first sample: each channel's
@@ -510,8 +508,11 @@ class OptimizerNode:
                 )
                 live = self.client.run_disturbance_trial(trial, channels, self.period_s)
                 last_ns = max(int(t.stamps_ns[-1]) for t in live.values())
-                result.status, result.message = self._await_recording(
-                    recorder, loop, last_ns, DisturbanceTrialResult
+                result.message = self._await_recording(recorder, loop, last_ns)
+                result.status = (
+                    DisturbanceTrialResult.STATUS_FAILED
+                    if result.message
+                    else DisturbanceTrialResult.STATUS_OK
                 )
             except LiveLoopError as exc:
                 result.status = DisturbanceTrialResult.STATUS_ABORTED
