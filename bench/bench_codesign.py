@@ -38,6 +38,7 @@ from timing import best_time
 
 from sftb_controller.chirp import thesis_chirp
 from sftb_controller.loops import LoopResponse
+from sftb_controller.margins import loop_margins, margin_grid
 from sftb_optimizer.codesign import (
     DESIGN_VARIABLES,
     CodesignConfig,
@@ -46,7 +47,6 @@ from sftb_optimizer.codesign import (
     sensitivity_ceilings,
     stabilise_gains,
 )
-from sftb_optimizer.margins import loop_margins, margin_grid
 from sftb_optimizer.sensitivity import max_sensitivities
 from sftb_optimizer.simulate import simulate_trial
 from sftb_sim.plant import PlantParameters

@@ -11,6 +11,7 @@ import pytest
 
 from sftb_controller.chirp import thesis_chirp
 from sftb_controller.loops import LoopResponse, closed_loop_poles
+from sftb_controller.margins import loop_margins, margin_grid
 from sftb_optimizer.codesign import (
     TABLE4_BOUNDS,
     TABLE5_CEILINGS,
@@ -22,7 +23,6 @@ from sftb_optimizer.codesign import (
     stabilise_gains,
 )
 from sftb_optimizer.evaluate import evaluate_design
-from sftb_optimizer.margins import loop_margins, margin_grid
 from sftb_optimizer.sensitivity import max_sensitivities
 from sftb_sim.plant import SENSITIVITY_NAMES, PlantParameters
 

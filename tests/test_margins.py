@@ -1,4 +1,4 @@
-"""Tests of the stability margins (sftb_optimizer.margins)."""
+"""Tests of the stability margins (sftb_controller.margins)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from sftb_controller.loops import closed_loop_poles, loop_frequency_response, open_loop_modes
-from sftb_optimizer.margins import loop_margins, margin_grid
+from sftb_controller.margins import loop_margins, margin_grid
 from sftb_sim.plant import PlantParameters, plant_with_sensor
 
 NOMINAL = PlantParameters()

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from sftb_controller.chirp import thesis_chirp
+from sftb_controller.margins import loop_margins
 from sftb_optimizer.codesign import CodesignConfig, optimize_design
-from sftb_optimizer.margins import loop_margins
 from sftb_optimizer.robustness import (
     GROUPS,
     THESIS_UNCERTAINTY,

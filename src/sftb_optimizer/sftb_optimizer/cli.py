@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any, NoReturn, TextIO
 
 from sftb_controller.chirp import THESIS_AMPLITUDE_PA, ChirpError, ChirpProfile, thesis_chirp
+from sftb_controller.margins import MIN_GAIN_MARGIN_DB, MIN_PHASE_MARGIN_DEG
 from sftb_controller.validation import finite_float
 from sftb_sim.plant import PARAMETER_NAMES, ParameterError, PlantParameters, load_params_file
 
@@ -145,8 +146,13 @@ def _add_optimize_parser(sub: argparse._SubParsersAction) -> None:
         help="hold the margin floor over the manufacturing tolerances (default: on for "
         "deployed loops with a period >= 5e-4 s)",
     )  # fmt: skip
-    op.add_argument("--min-gm", type=float, default=6.0, metavar="DB", help="gain-margin floor")
-    op.add_argument("--min-pm", type=float, default=45.0, metavar="DEG", help="phase-margin floor")
+    op.add_argument(
+        "--min-gm", type=float, default=MIN_GAIN_MARGIN_DB, metavar="DB", help="gain-margin floor"
+    )
+    op.add_argument(
+        "--min-pm", type=float, default=MIN_PHASE_MARGIN_DEG, metavar="DEG",
+        help="phase-margin floor",
+    )  # fmt: skip
     op.add_argument("--json", metavar="PATH", help="write the full result as JSON ('-': stdout)")
 
 

@@ -36,10 +36,10 @@ Numerics.
   phase-margin slack [rad] at a gain crossing and at most the gain-margin slack ``g - |L|``
   at a phase crossing; a curve that avoids the horn cannot encircle -1, so the (open-loop
   stable) loop is closed-loop stable. The constraint is the minimum clearance over the grid
-  of :func:`sftb_optimizer.margins.margin_grid`, refined by bounded Brent around every
+  of :func:`sftb_controller.margins.margin_grid`, refined by bounded Brent around every
   near-lowest grid minimum; its gradient is central differences of the refined minimum
   (it often sits at a kink, a crossing, so Danskin's rule does not apply). The real floor
-  is then verified with :func:`sftb_optimizer.margins.loop_margins`; if the grid was
+  is then verified with :func:`sftb_controller.margins.loop_margins`; if the grid was
   optimistic the local search is repeated with more safety.
 - Sensitivity maxima come from :func:`sftb_optimizer.sensitivity.max_sensitivities` (the
   figures ``evaluate`` and the verification report) and their gradients by Danskin's rule
@@ -81,8 +81,13 @@ from scipy.stats import qmc
 
 from sftb_controller.chirp import ChirpProfile, thesis_chirp
 from sftb_controller.loops import LOOPS, LoopResponse
+from sftb_controller.margins import (
+    MIN_GAIN_MARGIN_DB,
+    MIN_PHASE_MARGIN_DEG,
+    loop_margins,
+    margin_grid,
+)
 from sftb_optimizer.evaluate import evaluate_design
-from sftb_optimizer.margins import loop_margins, margin_grid
 from sftb_optimizer.robustness import (
     THESIS_UNCERTAINTY,
     TOLERANCES,
@@ -289,8 +294,8 @@ class CodesignConfig:
     loop: str = "deployed"
     period_s: float = 1e-4
     delay: int = 1
-    min_gm_db: float = 6.0
-    min_pm_deg: float = 45.0
+    min_gm_db: float = MIN_GAIN_MARGIN_DB
+    min_pm_deg: float = MIN_PHASE_MARGIN_DEG
     bounds: Mapping[str, tuple[float, float]] = field(default_factory=dict)
     starts: int = 8
     global_search: bool = False
@@ -467,7 +472,9 @@ def sensitivity_ceilings(
     return ceilings
 
 
-def margin_clearance(L: np.ndarray, min_gm_db: float = 6.0, min_pm_deg: float = 45.0) -> np.ndarray:
+def margin_clearance(
+    L: np.ndarray, min_gm_db: float = MIN_GAIN_MARGIN_DB, min_pm_deg: float = MIN_PHASE_MARGIN_DEG
+) -> np.ndarray:
     """Clearance of open-loop values from the margin floor's forbidden "horn".
 
     The horn is ``{r >= g : |arg(-L)| <= PM * min(1, (r - g)/(1 - g))}`` with
@@ -504,7 +511,7 @@ def margin_clearance(L: np.ndarray, min_gm_db: float = 6.0, min_pm_deg: float = 
 
 
 def _margin_grid(params: PlantParameters, loop: str, period_s: float) -> np.ndarray:
-    """:func:`sftb_optimizer.margins.margin_grid`, quiet about modes too fast to alias.
+    """:func:`sftb_controller.margins.margin_grid`, quiet about modes too fast to alias.
 
     A mode with ``|exp(s Ts)|`` below the smallest float (heavily overdamped designs met in
     the search) makes ``open_loop_modes`` take ``log(0)``; its points are dropped anyway.
@@ -1022,8 +1029,8 @@ def stabilise_gains(
     loop: str = "deployed",
     period_s: float = 1e-4,
     delay: int = 1,
-    min_gm_db: float = 6.0,
-    min_pm_deg: float = 45.0,
+    min_gm_db: float = MIN_GAIN_MARGIN_DB,
+    min_pm_deg: float = MIN_PHASE_MARGIN_DEG,
     members: Sequence[Mapping[str, float]] = ({},),
     safety: float = MARGIN_SAFETY,
     max_halvings: int = 60,
@@ -1346,7 +1353,7 @@ def _checks(
 
     Bounds against Table 4 (with overrides), ceilings from
     :func:`~sftb_optimizer.sensitivity.max_sensitivities`, margins and stability from
-    :func:`~sftb_optimizer.margins.loop_margins` (and over the robust members if the search
+    :func:`~sftb_controller.margins.loop_margins` (and over the robust members if the search
     held them). Returns the checks, the binding constraints and the worst ceiling ratio.
     """
     checks: list[dict[str, Any]] = []

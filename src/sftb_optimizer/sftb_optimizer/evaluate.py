@@ -12,7 +12,7 @@ from typing import Any
 
 from sftb_controller.chirp import ChirpProfile
 from sftb_controller.loops import closed_loop_poles
-from sftb_optimizer.margins import loop_margins
+from sftb_controller.margins import loop_margins
 from sftb_optimizer.sensitivity import BANDS, max_sensitivities
 from sftb_optimizer.simulate import simulate_trial
 from sftb_sim.plant import PlantParameters

@@ -43,6 +43,7 @@ from pathlib import Path
 from typing import Any
 
 from sftb_controller.chirp import ChirpError, ChirpProfile, thesis_chirp
+from sftb_controller.margins import MIN_GAIN_MARGIN_DB, MIN_PHASE_MARGIN_DEG
 from sftb_optimizer.live import LiveLoopError, LiveTrial, LoopClient
 from sftb_optimizer.metrics import error_metrics
 from sftb_sim.plant import ParameterError, PlantParameters
@@ -678,10 +679,10 @@ class OptimizerNode:
 
     def _optimize(self, handle):
         """Co-design, verify, decide the push; returns an OptimizationResult message."""
+        from sftb_controller.margins import loop_margins
         from sftb_msgs.action import Optimize
         from sftb_msgs.msg import OptimizationResult
         from sftb_optimizer.codesign import CodesignConfig, optimize_design
-        from sftb_optimizer.margins import loop_margins
 
         goal = handle.request
         out = OptimizationResult(mode=goal.mode, loop_model="deployed", live_iae=math.nan)
@@ -696,8 +697,8 @@ class OptimizerNode:
                 loop="deployed",
                 period_s=self.period_s,
                 delay=self.delay,
-                min_gm_db=goal.min_gain_margin_db or 6.0,
-                min_pm_deg=goal.min_phase_margin_deg or 45.0,
+                min_gm_db=goal.min_gain_margin_db or MIN_GAIN_MARGIN_DB,
+                min_pm_deg=goal.min_phase_margin_deg or MIN_PHASE_MARGIN_DEG,
                 global_search=goal.global_search,
                 robust=True if goal.robust else None,
                 **({"starts": int(goal.starts)} if goal.starts else {}),

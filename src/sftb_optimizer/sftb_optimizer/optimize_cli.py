@@ -19,6 +19,7 @@ import sys
 import time
 from typing import Any
 
+from sftb_controller.margins import MIN_GAIN_MARGIN_DB, MIN_PHASE_MARGIN_DEG
 from sftb_optimizer.optimizer_client import (
     Parser,
     add_chirp_options,
@@ -79,12 +80,12 @@ def build_parser() -> argparse.ArgumentParser:
         "choice, on for deployed loops with a period >= 5e-4 s)",
     )  # fmt: skip
     parser.add_argument(
-        "--min-gm", type=number(0.0, strict=True), default=6.0, metavar="DB",
-        help="gain-margin floor [dB] (default 6)",
+        "--min-gm", type=number(0.0, strict=True), default=MIN_GAIN_MARGIN_DB, metavar="DB",
+        help=f"gain-margin floor [dB] (default {MIN_GAIN_MARGIN_DB:g})",
     )  # fmt: skip
     parser.add_argument(
-        "--min-pm", type=number(0.0, strict=True), default=45.0, metavar="DEG",
-        help="phase-margin floor [deg] (default 45)",
+        "--min-pm", type=number(0.0, strict=True), default=MIN_PHASE_MARGIN_DEG, metavar="DEG",
+        help=f"phase-margin floor [deg] (default {MIN_PHASE_MARGIN_DEG:g})",
     )  # fmt: skip
     parser.add_argument(
         "--push", action="store_true",

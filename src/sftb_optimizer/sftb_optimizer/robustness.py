@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from sftb_controller.chirp import ChirpProfile
-from sftb_optimizer.margins import loop_margins
+from sftb_controller.margins import MIN_GAIN_MARGIN_DB, MIN_PHASE_MARGIN_DEG, loop_margins
 from sftb_optimizer.simulate import simulate_batch
 from sftb_sim.plant import PlantParameters
 
@@ -278,8 +278,8 @@ def robustness_report(
     uncertainty: UncertaintySet = THESIS_UNCERTAINTY,
     samples: int = 64,
     seed: int = 0,
-    min_gm_db: float = 6.0,
-    min_pm_deg: float = 45.0,
+    min_gm_db: float = MIN_GAIN_MARGIN_DB,
+    min_pm_deg: float = MIN_PHASE_MARGIN_DEG,
 ) -> RobustnessReport:
     """Seeded Monte Carlo of a design over an uncertainty set.
 

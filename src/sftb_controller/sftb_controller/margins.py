@@ -45,6 +45,13 @@ import scipy.optimize
 from sftb_controller.loops import LoopResponse, closed_loop_poles, open_loop_modes
 from sftb_sim.plant import PlantParameters
 
+MIN_GAIN_MARGIN_DB = 6.0
+"""The gain-margin floor [dB] of the deployed loop: the controller refuses gains below it, the
+optimizer designs and pushes nothing below it, the CLIs default to it."""
+
+MIN_PHASE_MARGIN_DEG = 45.0
+"""The phase-margin floor [deg], with the same role as :data:`MIN_GAIN_MARGIN_DB`."""
+
 MARGIN_GRID_POINTS = 4000
 """Log-spaced base points of the margin grid."""
 
