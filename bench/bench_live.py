@@ -204,9 +204,12 @@ def main() -> int:
         pong()
         return 0
 
-    import rclpy
+    from sftb_sim.rosutil import apply_network_defaults, make_executor
 
-    from sftb_sim.rosutil import make_executor
+    # This process (floor, trial client, observer) loads the same Fast DDS profile as the
+    # nodes: a participant left on the defaults would be sent to over shared memory.
+    apply_network_defaults()
+    import rclpy
 
     env = dict(os.environ, ROS_DOMAIN_ID=str(150 + os.getpid() % 50))
     env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"

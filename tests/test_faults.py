@@ -25,6 +25,7 @@ import json
 import os
 import signal
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -74,28 +75,20 @@ RT_KP, RT_KI = 3e-8, 3e-7
 
 
 def safe_within(watchdog_s: float) -> float:
-    """Longest a node may take from the last sample to its safe command [s].
-
-    The watchdog trips once ``watchdog_s`` has passed without input; its timer looks every
-    :func:`~sftb_sim.rosutil.watchdog_check_period`, and the callback may run
-    :data:`SCHEDULING_S` late.
-    """
+    """Longest the bridge may take from the controller's last command to the rig's safe
+    value [s], measured at the fake DAQ: its watchdog trips once ``watchdog_s`` has passed,
+    its timer looks every :func:`~sftb_sim.rosutil.watchdog_check_period`, the callback may
+    run :data:`SCHEDULING_S` late, and the value then crosses a UDP socket to the DAQ."""
     return watchdog_s + watchdog_check_period(watchdog_s) + SCHEDULING_S
 
 
-#: Fast DDS 2.14's shared-memory transport: a process killed or stopped while its receive
-#: thread holds its port's interprocess mutex blocks every publish to that port until the
-#: lock times out, about 1 s (py-spy on a late controller: ``Publisher.publish`` ->
-#: ``SharedMemManager::Port::try_push`` -> ``interprocess_mutex::lock``). A node whose
-#: command reader is the dead process can so send its safe command later than its
-#: watchdog, by one timeout per send queued to that port before it (its writers' heartbeats
-#: included): 1.0 s in about 1 of 20 twin kills, 3.0 s twice (in a loop of kills before
-#: the 20-ms heartbeat profile, in CI after it; 15 kills in a row after it: none late).
-#: The rig's own safety does not depend on it: the bridge's watchdog writes the safe value
-#: to the rig before any DDS publish, and its test keeps the strict bound.
-SHM_LOCK_TIMEOUT_S = 1.0
-#: The lock timeouts a safe command may wait behind [count].
-SHM_LOCK_TIMEOUTS = 3
+def controller_safe_within(watchdog_s: float) -> float:
+    """Longest the controller may take from the last sample to its safe command [s]:
+    ``watchdog_s`` plus two of its watchdog's check periods (the timer's phase, then its
+    callback waiting behind the sample callback that just ran). Sending never waits for a
+    peer: user data goes over UDP on the loopback (``sftb_sim/fastdds_profiles.xml``), so a
+    dead process holds no lock a publish could wait on (issue 19)."""
+    return watchdog_s + 2 * watchdog_check_period(watchdog_s)
 
 
 def kill(proc: subprocess.Popen, sig: int = signal.SIGKILL) -> tuple[float, float]:
@@ -149,9 +142,9 @@ class CommandWatch:
     def next_safe(self, after: int, killed_at_s: float, watchdog_s: float, what: str):
         """Wait for safe command number ``after``; check and print its timing; return it.
 
-        Asserted: the controller sent it at most :func:`safe_within` after its last answer
-        (the last measurement it got), plus :data:`SHM_LOCK_TIMEOUTS` lock timeouts (the killed
-        process reads the commands), and after the kill. Printed: the time from the kill.
+        Asserted: the controller sent it at most :func:`controller_safe_within` after its
+        last answer (its answer to the last measurement it got), and after the kill.
+        Printed: the time from the kill. Returns (message, quiet time [s]).
         """
 
         # The first safe command sent after the kill: the test's subscriber can run seconds
@@ -165,12 +158,9 @@ class CommandWatch:
         quiet_s, latency_s = (sent_ns - last_ns) * 1e-9, sent_ns * 1e-9 - killed_at_s
         print(f"{what}: controller safe {quiet_s * 1e3:.1f} ms after its last answer, "
               f"{latency_s * 1e3:.1f} ms after the kill (watchdog {watchdog_s:g} s)")  # fmt: skip
-        shm_s = SHM_LOCK_TIMEOUTS * SHM_LOCK_TIMEOUT_S
-        assert latency_s > 0 and quiet_s <= safe_within(watchdog_s) + shm_s
-        if quiet_s > safe_within(watchdog_s):
-            print(f"{what}: late by Fast DDS shared-memory lock timeouts")
+        assert latency_s > 0 and quiet_s <= controller_safe_within(watchdog_s), what
         assert msg.command_v == 0.0 and msg.safe
-        return msg
+        return msg, quiet_s
 
 
 class LoopWatch:
@@ -428,3 +418,86 @@ def test_controller_restarted_mid_trial_the_trial_is_aborted_not_misreported(
         and "restarted during the trial?" in result.message
     ) or "the loop stalled" in result.message, result.message
     check_mcap(result.mcap_path)  # still a complete recording of what happened
+
+
+#: Kills in a row of each process kind in the repeated-kill tests [count].
+KILLS = 20
+OBSERVER = Path(__file__).with_name("observer.py")
+
+
+def wait_line(lines: Lines, text: str, timeout_s: float, what: str) -> None:
+    """Wait until a process's stream ``lines`` has printed ``text``."""
+    wait_for(lambda: text in lines.text(), timeout_s, what)
+
+
+def kill_everything_in_turn(procs, watch: CommandWatch, ns: str, twin_args, victims, watchdog_s):
+    """:data:`KILLS` rounds against one running controller, each on the controller's clock.
+
+    A round starts a twin and every victim (``name -> (argv, stream, what it prints once
+    up)``) at once, waits until each is up and the loop has run 200 more steps, SIGKILLs the victims
+    one by one in an order that changes from round to round (the loop must keep running
+    after each), then SIGKILLs the twin: the controller's safe command must then come
+    within :func:`controller_safe_within` of its last answer, whatever died before. Only
+    what was killed is restarted, so a round costs the victims' start-up (seconds), not the
+    controller's. Returns the quiet times [s].
+    """
+    quiet = []
+    names = list(victims)
+    for i in range(KILLS):
+        twin = procs.start(*twin_args)
+        running = {name: procs.start(*argv) for name, (argv, _, _) in victims.items()}
+        outs = {name: Lines(getattr(running[name], victims[name][1])) for name in victims}
+        for name, (_, _, ready) in victims.items():
+            wait_line(outs[name], ready, 60, f"round {i}: the {name} up")
+        watch.wait_running(f"round {i}: the loop", count=200)
+        for name in names[i % len(names) :] + names[: i % len(names)]:
+            kill(running[name])
+            watch.wait_running(f"round {i}: the loop after the {name}'s SIGKILL", count=20)
+        n = len(watch.safe)
+        killed_at, _ = kill(twin)
+        _, quiet_s = watch.next_safe(n, killed_at, watchdog_s, f"round {i}: twin SIGKILLed")
+        quiet.append(quiet_s)
+    print(f"{KILLS} rounds of SIGKILLs ({', '.join(names)}, twin): safe command "
+          f"{min(quiet) * 1e3:.1f}-{max(quiet) * 1e3:.1f} ms after the last answer "
+          f"(bound {controller_safe_within(watchdog_s) * 1e3:.0f} ms)")  # fmt: skip
+    return quiet
+
+
+def victims_of(ns: str, tmp_path: Path, optimizer: bool) -> dict[str, tuple[tuple, str, str]]:
+    """The processes a round kills before the twin: an observer (receiving), a recorder
+    (subscribed to the loop's topics), the optimizer (up; idle, it reads controller_state)."""
+    victims = {
+        "observer": ((sys.executable, str(OBSERVER), "--namespace", ns), "stdout", "ready"),
+        "recorder": (
+            ("sftb-mcap", "record", "--namespace", ns, "--out", str(tmp_path / "rec.mcap")),
+            "stdout",
+            f"subscribed to {ns}/controller_state",
+        ),
+    }
+    if optimizer:
+        victims["optimizer"] = (
+            ("sftb-optimizer", "--namespace", ns, "--ros-args", "-p", f"out_dir:={tmp_path}"),
+            "stderr",
+            "optimizer up",
+        )
+    return victims
+
+
+@pytest.mark.slow
+def test_lockstep_safe_command_on_time_after_20_rounds_of_kills(procs, ros_node, tmp_path):
+    procs.start(*controller_args())
+    watch = CommandWatch(ros_node, "/sftb")
+    victims = victims_of("/sftb", tmp_path, optimizer=True)
+    free_twin = ("sftb-twin",)  # runs freely from its start (TWIN_ARGS holds until a trial)
+    kill_everything_in_turn(procs, watch, "/sftb", free_twin, victims, LOCKSTEP_WATCHDOG_FLOOR_S)
+
+
+@pytest.mark.slow
+def test_realtime_safe_command_on_time_after_20_rounds_of_kills(procs, ros_node, tmp_path):
+    ns = namespace()
+    rt_controller(procs, ns)
+    watch = CommandWatch(ros_node, ns)
+    twin = ("sftb-twin", "--namespace", ns, "--ros-args", "-p", "mode:=realtime",
+            "-p", f"period:={PERIOD_S}")  # fmt: skip
+    victims = victims_of(ns, tmp_path, optimizer=False)
+    kill_everything_in_turn(procs, watch, ns, twin, victims, WATCHDOG_PERIODS * PERIOD_S)

@@ -5,6 +5,7 @@ Importing this module does not import rclpy; functions that need it import it la
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import os
 import signal
@@ -15,8 +16,16 @@ from typing import Any
 
 import numpy as np
 
-#: The project's Fast DDS profiles: reliable writers heartbeat every 20 ms (see the file).
+#: The project's Fast DDS profiles: user data over UDPv4 on 127.0.0.1 (never shared
+#: memory), reliable writers heartbeat every 20 ms (see the file).
 FASTDDS_PROFILES = Path(__file__).with_name("fastdds_profiles.xml")
+
+#: Where Fast DDS keeps its shared-memory segments (Linux).
+SHM_DIR = Path("/dev/shm")
+
+#: A Fast DDS lock file younger than this may belong to a process that has created it and
+#: not yet locked it (the two are separate calls) [s].
+SHM_LOCK_GRACE_S = 5.0
 
 
 def apply_network_defaults(environ: dict[str, str] | None = None) -> None:
@@ -36,6 +45,62 @@ def apply_network_defaults(environ: dict[str, str] | None = None) -> None:
     env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     env.setdefault("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
     env.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", str(FASTDDS_PROFILES))
+    if environ is None:
+        remove_stale_shm_segments()
+
+
+def remove_stale_shm_segments(directory: Path = SHM_DIR) -> list[str]:
+    """Remove the Fast DDS shared-memory files of processes that no longer exist.
+
+    Fast DDS (2.14) still creates a segment per participant (``fastrtps_<id>``, about
+    0.5 MB) even though the project's profile sends nothing through it, and other
+    processes may use shared-memory ports (``fastrtps_port<N>``). Each has a lock file
+    ``<name>_el`` that its live owners hold with ``flock``; a SIGKILLed process leaves all
+    of them behind (hundreds after ~100 kills). A file set whose lock this call can take,
+    and that is older than :data:`SHM_LOCK_GRACE_S`, has no live owner: it is removed (the
+    segment, the lock file, and a port's ``sem.<name>_mutex``). Called at start-up by every
+    process of the project (:func:`apply_network_defaults`).
+
+    Parameters
+    ----------
+    directory
+        The shared-memory directory (:data:`SHM_DIR`).
+
+    Returns
+    -------
+    list of str
+        The names of the segments removed (empty where there is no such directory).
+    """
+    import fcntl
+    import time
+
+    removed: list[str] = []
+    try:
+        locks = sorted(directory.glob("fastrtps_*_el"))
+    except OSError:
+        return removed
+    now = time.time()
+    for lock in locks:
+        name = lock.name[: -len("_el")]
+        try:
+            if now - lock.stat().st_mtime < SHM_LOCK_GRACE_S:
+                continue
+            fd = os.open(lock, os.O_RDONLY)
+        except OSError:  # gone meanwhile, or not ours to open
+            continue
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:  # held: a live process owns it
+            os.close(fd)
+            continue
+        try:  # removed while locked, so no process can take it over meanwhile
+            for path in (directory / name, directory / f"sem.{name}_mutex", lock):
+                with contextlib.suppress(FileNotFoundError, PermissionError):
+                    path.unlink()
+            removed.append(name)
+        finally:
+            os.close(fd)
+    return removed
 
 
 def message_to_dict(msg: Any) -> Any:
