@@ -20,6 +20,7 @@ SIGKILL, so the delivery to the test process does not count.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import json
 import os
@@ -27,6 +28,7 @@ import signal
 import subprocess
 import sys
 import time
+import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import pytest
@@ -56,7 +58,7 @@ from sftb_optimizer.mcap_io import (
 )
 from sftb_optimizer.simulate import simulate_trial
 from sftb_sim.plant import PlantParameters
-from sftb_sim.rosutil import sample_qos, watchdog_check_period
+from sftb_sim.rosutil import FASTDDS_PROFILES, sample_qos, watchdog_check_period
 
 pytestmark = pytest.mark.ros
 
@@ -174,13 +176,25 @@ class LoopWatch:
         self.node = node
         self.clock_ns = -1
         self.clock_wall = 0.0  # monotonic time the last /clock arrived [s]
+        # (sent [ns, the twin's clock], /clock [ns]) of the latest /clock messages.
+        self.clock_sent: collections.deque[tuple[int, int]] = collections.deque(maxlen=5000)
         node.create_subscription(Clock, "/clock", self._on_clock, sample_qos())
         self.commands = CommandWatch(node, "/sftb")
         self.run_trial = node.create_client(RunTrial, "/sftb/optimizer/run_trial")
 
-    def _on_clock(self, msg) -> None:
+    def _on_clock(self, msg, info) -> None:
         self.clock_ns = msg.clock.sec * 1_000_000_000 + msg.clock.nanosec
         self.clock_wall = time.monotonic()
+        self.clock_sent.append((info["source_timestamp"], self.clock_ns))
+
+    def loop_rate(self, window_s: float = 0.1) -> float:
+        """The lockstep loop's speed over its last ``window_s`` of running [simulated s per
+        wall s], on the twin's own clock (the send times of its /clock messages)."""
+        sent_end, clock_end = self.clock_sent[-1]
+        sent, clock = next(
+            (p for p in self.clock_sent if sent_end - p[0] <= window_s * 1e9), self.clock_sent[0]
+        )
+        return (clock_end - clock) / max(sent_end - sent, 1)
 
     def held_clock_ns(self, quiet_s: float = 0.3) -> int:
         """The last /clock of a held loop: spin until none has come for ``quiet_s`` [s] (the
@@ -255,6 +269,37 @@ def test_twin_killed_mid_trial_the_controller_goes_safe_and_the_trial_aborts(
     assert controller.poll() is None
 
 
+#: Fast DDS 2.14's reader heartbeat response delay and writer NACK response delay [s]
+#: (defaults; the project's profile changes neither).
+RESPONSE_DELAYS_S = 0.005 + 0.005
+
+
+def heartbeat_period_s() -> float:
+    """The reliable writers' heartbeat period in the project's Fast DDS profile [s]."""
+    ns = {"p": "http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles"}
+    period = ET.parse(FASTDDS_PROFILES).find("p:data_writer/p:times/p:heartbeatPeriod", ns)
+    return (
+        int(period.findtext("p:sec", "0", ns)) + int(period.findtext("p:nanosec", "0", ns)) * 1e-9
+    )
+
+
+def recovery_loss_bound_ns(rate: float) -> float:
+    """Most loop time ``sftb-mcap recover`` may lack of a recording whose writer was
+    SIGKILLed once the loop was held (the twin SIGSTOPped) [ns], at the loop's speed
+    ``rate`` [simulated s per wall s] before the hold:
+
+    - the open chunk: it spans less than :data:`CHUNK_SPAN_NS` of log time, and a topic's
+      last sample in the closed chunks lies at most one period before its lowest;
+    - what never reached the recorder: a sample its receive buffer dropped is sent again
+      only after the writer's next heartbeat and the two response delays; the twin, stopped,
+      repairs nothing, so the samples it sent in that window before the stop can be missing
+      (the recorder has long written everything it received: the loop is held for the
+      controller's 0.5-s watchdog and 0.3 s more before the kill).
+    """
+    repair_s = heartbeat_period_s() + RESPONSE_DELAYS_S
+    return CHUNK_SPAN_NS + LOCKSTEP_PERIOD_NS + repair_s * rate * 1e9
+
+
 @pytest.mark.slow
 def test_optimizer_sigkilled_while_recording_loses_at_most_the_last_chunk(
     procs, ros_node, tmp_path
@@ -269,6 +314,7 @@ def test_optimizer_sigkilled_while_recording_loses_at_most_the_last_chunk(
     try:
         # The controller's watchdog answers after 0.5 s of silence; by then the recorder
         # has long taken every sample (and takes the safe command too).
+        rate = watch.loop_rate()  # before anything else arrives
         watch.commands.next_safe(n, stopped_at, LOCKSTEP_WATCHDOG_FLOOR_S, "twin SIGSTOPped")
         last_ns = watch.held_clock_ns()
         kill(optimizer)
@@ -284,6 +330,7 @@ def test_optimizer_sigkilled_while_recording_loses_at_most_the_last_chunk(
     assert "cut short" in done.stdout
 
     counts = check_mcap(str(fixed))
+    bound_ns = recovery_loss_bound_ns(rate)
     lost_s = {}
     for topic in LOOP_TOPICS:
         samples = sorted(
@@ -291,9 +338,10 @@ def test_optimizer_sigkilled_while_recording_loses_at_most_the_last_chunk(
         )
         assert samples == list(range(len(samples))), topic  # the trial from sample 0, no gap
         lost_ns = last_ns - samples[-1] * LOCKSTEP_PERIOD_NS
-        assert 0 <= lost_ns <= CHUNK_SPAN_NS, (topic, lost_ns)
+        assert 0 <= lost_ns <= bound_ns, (topic, lost_ns, bound_ns)
         lost_s[topic] = lost_ns * 1e-9
-    print(f"optimizer SIGKILL at sample {last_ns // LOCKSTEP_PERIOD_NS}: lost {lost_s} s")
+    print(f"optimizer SIGKILL at sample {last_ns // LOCKSTEP_PERIOD_NS}: lost {lost_s} s "
+          f"(bound {bound_ns * 1e-9:.4f} s at {rate:.3f} s of loop per s)")  # fmt: skip
     assert counts["/sftb/controller_state"] >= 3000
     meta = read_metadata(fixed)
     assert json.loads(meta["sftb_trial"]["trial_id"]) == "crash"
@@ -501,3 +549,112 @@ def test_realtime_safe_command_on_time_after_20_rounds_of_kills(procs, ros_node,
             "-p", f"period:={PERIOD_S}")  # fmt: skip
     victims = victims_of(ns, tmp_path, optimizer=False)
     kill_everything_in_turn(procs, watch, ns, twin, victims, WATCHDOG_PERIODS * PERIOD_S)
+
+
+#: How long the observer tests keep the observer stopped [s] (issue 13: 10 s).
+OBSERVER_STOP_S = 10.0
+#: The chirp of the stopped-observer lockstep trial: 3 s of the thesis chirp, a trial of
+#: 10-25 s wall on the test machine, so the stop (from 0.3 s into it) spans most of it.
+OBSERVED = dataclasses.replace(THESIS, duration_s=3.0)
+
+
+def start_observer(procs, ns: str) -> subprocess.Popen:
+    """The test's own observer process (tests/observer.py), once it receives."""
+    observer = procs.python(str(OBSERVER), "--namespace", ns)
+    wait_line(Lines(observer.stdout), "ready", 60, "the observer receiving")
+    return observer
+
+
+@pytest.mark.slow
+def test_a_stopped_observer_changes_nothing_in_a_lockstep_trial(procs, ros_node, tmp_path):
+    _, controller, _ = start(procs, tmp_path)
+    controller_log = Lines(controller.stderr)
+    observer = start_observer(procs, "/sftb")
+    offline = simulate_trial(PlantParameters(), KP, KI, OBSERVED).metrics
+    watch = LoopWatch(ros_node)
+    trip = "no measurement for"
+    spin_until(ros_node, watch.run_trial.service_is_ready, 30, "the run_trial service")
+    watch.clock_ns = -1
+    future = watch.run_trial.call_async(trial_request("observed", OBSERVED))
+    spin_until(ros_node, lambda: watch.clock_ns >= 0.3e9, 60, "the trial at 0.3 s")
+    trips = controller_log.text().count(trip)
+    stopped_at = time.monotonic()
+    kill(observer, signal.SIGSTOP)
+    try:
+        spin_until(ros_node,
+                   lambda: future.done() or time.monotonic() - stopped_at > OBSERVER_STOP_S,
+                   OBSERVER_STOP_S + 5, "the trial or the stop's end")  # fmt: skip
+        stopped_s = time.monotonic() - stopped_at
+    finally:
+        os.kill(observer.pid, signal.SIGCONT)
+    spin_until(ros_node, future.done, 120, "the trial's end")
+    result = future.result().result
+    print(f"observer SIGSTOPped for {stopped_s:.1f} s of the trial: {result.status}, iae "
+          f"{result.iae:.6g} (offline {offline.iae:.6g}), {result.samples} samples")  # fmt: skip
+    # The samples and the figure of the deployed loop, as if nobody had been stopped; no
+    # stall of the loop long enough for the controller's watchdog.
+    assert result.status == "ok", result.message
+    assert result.samples == offline.samples == 30001
+    assert result.iae == pytest.approx(offline.iae, rel=1e-6)
+    assert controller_log.text().count(trip) == trips
+    assert observer.poll() is None
+
+
+def controller_states(ros_node, ns: str) -> list[tuple[int, int]]:
+    """(stamp [ns], deadline misses) of every controller_state the test node receives."""
+    from sftb_msgs.msg import ControllerState
+
+    states: list[tuple[int, int]] = []
+
+    def on_state(msg) -> None:
+        stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+        states.append((stamp, msg.deadline_misses))
+
+    ros_node.create_subscription(ControllerState, f"{ns}/controller_state", on_state, sample_qos())
+    return states
+
+
+@pytest.mark.slow
+def test_a_stopped_observer_causes_no_stall_in_real_time(procs, ros_node):
+    """The real-time loop's samples and deadline misses while an observer is stopped for
+    10 s and just after it resumes, against the 10 s before it in the same run, and no
+    watchdog trip."""
+    ns = namespace()
+    twin = procs.start("sftb-twin", "--namespace", ns, "--ros-args", "-p", "mode:=realtime",
+                       "-p", f"period:={PERIOD_S}")  # fmt: skip
+    controller = rt_controller(procs, ns)
+    logs = Lines(twin.stderr), Lines(controller.stderr)
+    states = controller_states(ros_node, ns)
+    watch = CommandWatch(ros_node, ns)
+    watch.wait_running("the real-time loop")
+    observer = start_observer(procs, ns)
+
+    def window(seconds: float) -> tuple[int, int]:
+        """(samples, deadline misses) the controller reports over the next ``seconds``."""
+        n = len(states)
+        end = time.monotonic() + seconds
+        spin_until(ros_node, lambda: time.monotonic() > end, seconds + 5, "the window")
+        got = states[n:]
+        return len(got), got[-1][1] - got[0][1]
+
+    trips = [log.text().count("no measurement") + log.text().count("no command") for log in logs]
+    before = window(OBSERVER_STOP_S)
+    kill(observer, signal.SIGSTOP)
+    try:
+        during = window(OBSERVER_STOP_S)
+    finally:
+        os.kill(observer.pid, signal.SIGCONT)
+    after = window(2.0)  # the resumed observer catching up
+    print(f"real time, observer SIGSTOPped {OBSERVER_STOP_S:g} s: (samples, misses) before "
+          f"{before}, during {during}, after {after}")  # fmt: skip
+    # A stall of the loop's exchange for ``t`` seconds costs t / PERIOD_S samples and as
+    # many misses in a row; one of W = 0.2 s or more trips a watchdog (checked below).
+    # Allowed against the 10 s before the stop in the same run (the machine's own load):
+    # 10 % fewer samples, and 2 % of the samples (0.2 s) more misses.
+    for window_, seconds in ((during, OBSERVER_STOP_S), (after, 2.0)):
+        assert window_[0] >= 0.9 * before[0] * seconds / OBSERVER_STOP_S, (before, window_)
+        share = (window_[1] / window_[0]) - (before[1] / before[0])
+        assert share <= 0.02, (before, window_)
+    now = [log.text().count("no measurement") + log.text().count("no command") for log in logs]
+    assert now == trips
+    assert observer.poll() is None and controller.poll() is None
