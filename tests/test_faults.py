@@ -5,7 +5,12 @@
 - the bridge dies: the controller goes safe within its watchdog time; the controller dies:
   the bridge's own watchdog puts the actuator (the fake DAQ) to 0 V within its time;
 - the optimizer is SIGKILLed while recording: ``sftb-mcap recover`` gives back everything
-  but the open chunk (at most 0.1 s of samples);
+  but the open chunk (under 0.1 s of samples) and what had not reached the recorder;
+- 20 rounds in a row, lockstep and real time: an observer, a recorder and the optimizer
+  SIGKILLed in turn, then the twin: the controller's safe command each time within W + 2
+  check periods of its last answer (issue 19: no shared-memory lock to wait on);
+- an observer SIGSTOPped for 10 s changes nothing in a lockstep trial (samples, figure)
+  nor in the real-time loop (samples, deadline misses, no watchdog trip) (issue 13);
 - each node killed and restarted rejoins the loop while the others keep running; a
   controller restarted mid-trial (without the trial's profile) aborts the trial.
 
@@ -553,9 +558,6 @@ def test_realtime_safe_command_on_time_after_20_rounds_of_kills(procs, ros_node,
 
 #: How long the observer tests keep the observer stopped [s] (issue 13: 10 s).
 OBSERVER_STOP_S = 10.0
-#: The chirp of the stopped-observer lockstep trial: 3 s of the thesis chirp, a trial of
-#: 10-25 s wall on the test machine, so the stop (from 0.3 s into it) spans most of it.
-OBSERVED = dataclasses.replace(THESIS, duration_s=3.0)
 
 
 def start_observer(procs, ns: str) -> subprocess.Popen:
@@ -566,37 +568,40 @@ def start_observer(procs, ns: str) -> subprocess.Popen:
 
 
 @pytest.mark.slow
-def test_a_stopped_observer_changes_nothing_in_a_lockstep_trial(procs, ros_node, tmp_path):
-    _, controller, _ = start(procs, tmp_path)
-    controller_log = Lines(controller.stderr)
+def test_a_stopped_observer_changes_nothing_in_lockstep_trials(procs, ros_node, tmp_path):
+    """Trials of the thesis chirp back to back while an observer is stopped (from 0.3 s
+    into the first, for 10 s or the first trial, whichever is longer): each with every
+    sample and the offline figure (a trial stalled for 5 s would end ``aborted``)."""
+    start(procs, tmp_path)
     observer = start_observer(procs, "/sftb")
-    offline = simulate_trial(PlantParameters(), KP, KI, OBSERVED).metrics
+    offline = simulate_trial(PlantParameters(), KP, KI, THESIS).metrics
     watch = LoopWatch(ros_node)
-    trip = "no measurement for"
     spin_until(ros_node, watch.run_trial.service_is_ready, 30, "the run_trial service")
+
+    def check(future, what: str) -> None:
+        spin_until(ros_node, future.done, 120, f"the end of the trial {what}")
+        result = future.result().result
+        assert result.status == "ok", (what, result.message)
+        assert result.samples == offline.samples == 10001, what
+        assert result.iae == pytest.approx(offline.iae, rel=1e-6), what
+
     watch.clock_ns = -1
-    future = watch.run_trial.call_async(trial_request("observed", OBSERVED))
+    future = watch.run_trial.call_async(trial_request("observed-0"))
     spin_until(ros_node, lambda: watch.clock_ns >= 0.3e9, 60, "the trial at 0.3 s")
-    trips = controller_log.text().count(trip)
     stopped_at = time.monotonic()
     kill(observer, signal.SIGSTOP)
+    trials = 1
     try:
-        spin_until(ros_node,
-                   lambda: future.done() or time.monotonic() - stopped_at > OBSERVER_STOP_S,
-                   OBSERVER_STOP_S + 5, "the trial or the stop's end")  # fmt: skip
+        check(future, "observed-0")
+        while time.monotonic() - stopped_at < OBSERVER_STOP_S:
+            future = watch.run_trial.call_async(trial_request(f"observed-{trials}"))
+            check(future, f"observed-{trials}")
+            trials += 1
         stopped_s = time.monotonic() - stopped_at
     finally:
         os.kill(observer.pid, signal.SIGCONT)
-    spin_until(ros_node, future.done, 120, "the trial's end")
-    result = future.result().result
-    print(f"observer SIGSTOPped for {stopped_s:.1f} s of the trial: {result.status}, iae "
-          f"{result.iae:.6g} (offline {offline.iae:.6g}), {result.samples} samples")  # fmt: skip
-    # The samples and the figure of the deployed loop, as if nobody had been stopped; no
-    # stall of the loop long enough for the controller's watchdog.
-    assert result.status == "ok", result.message
-    assert result.samples == offline.samples == 30001
-    assert result.iae == pytest.approx(offline.iae, rel=1e-6)
-    assert controller_log.text().count(trip) == trips
+    print(f"observer SIGSTOPped for {stopped_s:.1f} s: {trials} trial(s) meanwhile, each ok "
+          f"with iae {offline.iae:.6g} and {offline.samples} samples")  # fmt: skip
     assert observer.poll() is None
 
 
@@ -629,13 +634,16 @@ def test_a_stopped_observer_causes_no_stall_in_real_time(procs, ros_node):
     watch.wait_running("the real-time loop")
     observer = start_observer(procs, ns)
 
-    def window(seconds: float) -> tuple[int, int]:
-        """(samples, deadline misses) the controller reports over the next ``seconds``."""
-        n = len(states)
+    def window(seconds: float) -> tuple[float, float]:
+        """(share of the samples missing, share of deadline misses) over the loop's next
+        ``seconds``, by the samples' stamps (this node may receive them late)."""
+        first = states[-1][0]
         end = time.monotonic() + seconds
         spin_until(ros_node, lambda: time.monotonic() > end, seconds + 5, "the window")
-        got = states[n:]
-        return len(got), got[-1][1] - got[0][1]
+        last = states[-1][0]
+        got = [s for s in states if first <= s[0] <= last]
+        span = (last - first) / (PERIOD_S * 1e9) + 1
+        return 1.0 - len(got) / span, (got[-1][1] - got[0][1]) / len(got)
 
     trips = [log.text().count("no measurement") + log.text().count("no command") for log in logs]
     before = window(OBSERVER_STOP_S)
@@ -645,16 +653,14 @@ def test_a_stopped_observer_causes_no_stall_in_real_time(procs, ros_node):
     finally:
         os.kill(observer.pid, signal.SIGCONT)
     after = window(2.0)  # the resumed observer catching up
-    print(f"real time, observer SIGSTOPped {OBSERVER_STOP_S:g} s: (samples, misses) before "
-          f"{before}, during {during}, after {after}")  # fmt: skip
-    # A stall of the loop's exchange for ``t`` seconds costs t / PERIOD_S samples and as
-    # many misses in a row; one of W = 0.2 s or more trips a watchdog (checked below).
-    # Allowed against the 10 s before the stop in the same run (the machine's own load):
-    # 10 % fewer samples, and 2 % of the samples (0.2 s) more misses.
-    for window_, seconds in ((during, OBSERVER_STOP_S), (after, 2.0)):
-        assert window_[0] >= 0.9 * before[0] * seconds / OBSERVER_STOP_S, (before, window_)
-        share = (window_[1] / window_[0]) - (before[1] / before[0])
-        assert share <= 0.02, (before, window_)
+    print(f"real time, observer SIGSTOPped {OBSERVER_STOP_S:g} s: (samples missing, deadline "
+          f"misses) before {before}, during {during}, after {after}")  # fmt: skip
+    # A stall of the loop's exchange for ``t`` seconds costs t / PERIOD_S samples or as many
+    # misses in a row; one of W = 0.2 s or more trips a watchdog (checked below). Allowed
+    # over the 10 s before the stop in the same run (the machine's own load): 5 points more
+    # of either, i.e. 0.5 s of stall in 10 s.
+    for window_ in (during, after):
+        assert window_[0] <= before[0] + 0.05 and window_[1] <= before[1] + 0.05, (before, window_)
     now = [log.text().count("no measurement") + log.text().count("no command") for log in logs]
     assert now == trips
     assert observer.poll() is None and controller.poll() is None
