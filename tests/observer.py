@@ -12,7 +12,7 @@ import argparse
 import sys
 import time
 
-from sftb_sim.rosutil import apply_network_defaults
+from sftb_sim.rosutil import apply_network_defaults, stop_on_signals
 
 TIMEOUT_S = 60.0
 
@@ -24,12 +24,14 @@ def main() -> int:
     apply_network_defaults()
 
     import rclpy
+    from rclpy.signals import SignalHandlerOptions
     from rosgraph_msgs.msg import Clock
     from sensor_msgs.msg import FluidPressure
 
     from sftb_msgs.msg import ActuatorCommand, ControllerState
 
-    rclpy.init()
+    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
+    stop = stop_on_signals()
     node = rclpy.create_node("sftb_test_observer")
     got = {"n": 0}
 
@@ -45,15 +47,15 @@ def main() -> int:
     ]
     deadline = time.monotonic() + TIMEOUT_S
     while not all(s.get_publisher_count() > 0 for s in subs[:2]) or got["n"] == 0:
+        if stop.is_set():
+            return 0
         if time.monotonic() > deadline:
             sys.exit("observer: no loop to observe")
         rclpy.spin_once(node, timeout_sec=0.05)
     print("ready", flush=True)
     try:
-        while rclpy.ok():
+        while not stop.is_set():
             rclpy.spin_once(node, timeout_sec=0.2)
-    except KeyboardInterrupt:
-        pass
     finally:
         rclpy.try_shutdown()
     return 0

@@ -89,13 +89,21 @@ def safe_within(watchdog_s: float) -> float:
     return watchdog_s + watchdog_check_period(watchdog_s) + SCHEDULING_S
 
 
-def controller_safe_within(watchdog_s: float) -> float:
+def controller_safe_within(watchdog_s: float, cpu_wait_s: float = 0.0) -> float:
     """Longest the controller may take from the last sample to its safe command [s]:
     ``watchdog_s`` plus two of its watchdog's check periods (the timer's phase, then its
-    callback waiting behind the sample callback that just ran). Sending never waits for a
-    peer: user data goes over UDP on the loopback (``sftb_sim/fastdds_profiles.xml``), so a
-    dead process holds no lock a publish could wait on (issue 19)."""
-    return watchdog_s + 2 * watchdog_check_period(watchdog_s)
+    callback waiting behind the sample callback that just ran), plus ``cpu_wait_s``, the
+    time its executor thread waited for a CPU meanwhile (a machine running other test
+    sessions; :func:`cpu_wait_s`). Sending never waits for a peer: user data goes over UDP
+    on the loopback (``sftb_sim/fastdds_profiles.xml``), so a dead process holds no lock a
+    publish could wait on (issue 19)."""
+    return watchdog_s + 2 * watchdog_check_period(watchdog_s) + cpu_wait_s
+
+
+def cpu_wait_s(pid: int) -> float:
+    """Time the main thread of process ``pid`` (the rclpy executor of a node) has spent
+    runnable but waiting for a CPU so far [s] (Linux ``/proc/PID/schedstat``)."""
+    return int(Path(f"/proc/{pid}/schedstat").read_text().split()[1]) * 1e-9
 
 
 def kill(proc: subprocess.Popen, sig: int = signal.SIGKILL) -> tuple[float, float]:
@@ -146,13 +154,18 @@ class CommandWatch:
         n = self.answers
         spin_until(self.node, lambda: self.answers >= n + count, 30, what)
 
-    def next_safe(self, after: int, killed_at_s: float, watchdog_s: float, what: str):
+    def next_safe(
+        self, after: int, killed_at_s: float, watchdog_s: float, what: str, pid: int | None = None
+    ):
         """Wait for safe command number ``after``; check and print its timing; return it.
 
         Asserted: the controller sent it at most :func:`controller_safe_within` after its
-        last answer (its answer to the last measurement it got), and after the kill.
-        Printed: the time from the kill. Returns (message, quiet time [s]).
+        last answer (its answer to the last measurement it got), and after the kill. Called
+        just after the kill; with the controller's ``pid``, the bound includes the time its
+        executor waited for a CPU from then until the safe command arrived here. Printed:
+        the time from the kill. Returns (message, quiet time [s]).
         """
+        waited0 = cpu_wait_s(pid) if pid else 0.0
 
         # The first safe command sent after the kill: the test's subscriber can run seconds
         # behind the loop, so a safe command from before it (a stall) may still come in.
@@ -165,7 +178,11 @@ class CommandWatch:
         quiet_s, latency_s = (sent_ns - last_ns) * 1e-9, sent_ns * 1e-9 - killed_at_s
         print(f"{what}: controller safe {quiet_s * 1e3:.1f} ms after its last answer, "
               f"{latency_s * 1e3:.1f} ms after the kill (watchdog {watchdog_s:g} s)")  # fmt: skip
-        assert latency_s > 0 and quiet_s <= controller_safe_within(watchdog_s), what
+        waited_s = cpu_wait_s(pid) - waited0 if pid else 0.0
+        if waited_s > 0.001:
+            print(f"{what}: the controller waited {waited_s * 1e3:.1f} ms for a CPU")
+        assert latency_s > 0, what
+        assert quiet_s <= controller_safe_within(watchdog_s, waited_s), what
         assert msg.command_v == 0.0 and msg.safe
         return msg, quiet_s
 
@@ -257,7 +274,9 @@ def test_twin_killed_mid_trial_the_controller_goes_safe_and_the_trial_aborts(
     trips = controller_log.text().count(trip)  # the twin holding before the trial: one
     n = len(watch.commands.safe)
     killed_at, _ = kill(twin)
-    watch.commands.next_safe(n, killed_at, LOCKSTEP_WATCHDOG_FLOOR_S, "twin SIGKILLed")
+    watch.commands.next_safe(
+        n, killed_at, LOCKSTEP_WATCHDOG_FLOOR_S, "twin SIGKILLed", controller.pid
+    )
     wait_for(lambda: controller_log.text().count(trip) > trips, 5, "the controller's log")
 
     spin_until(ros_node, future.done, 60, "the trial's end")
@@ -309,7 +328,7 @@ def recovery_loss_bound_ns(rate: float) -> float:
 def test_optimizer_sigkilled_while_recording_loses_at_most_the_last_chunk(
     procs, ros_node, tmp_path
 ):
-    twin, _, optimizer = start(procs, tmp_path)
+    twin, controller, optimizer = start(procs, tmp_path)
     watch = LoopWatch(ros_node)
     watch.start_trial("crash", until_s=0.4)
     # Hold the loop, so that what the optimizer received is what the twin published: the
@@ -320,7 +339,9 @@ def test_optimizer_sigkilled_while_recording_loses_at_most_the_last_chunk(
         # The controller's watchdog answers after 0.5 s of silence; by then the recorder
         # has long taken every sample (and takes the safe command too).
         rate = watch.loop_rate()  # before anything else arrives
-        watch.commands.next_safe(n, stopped_at, LOCKSTEP_WATCHDOG_FLOOR_S, "twin SIGSTOPped")
+        watch.commands.next_safe(
+            n, stopped_at, LOCKSTEP_WATCHDOG_FLOOR_S, "twin SIGSTOPped", controller.pid
+        )
         last_ns = watch.held_clock_ns()
         kill(optimizer)
     finally:
@@ -371,7 +392,7 @@ def test_bridge_killed_the_controller_goes_safe_and_a_new_bridge_rejoins(procs, 
 
     n = len(watch.safe)
     killed_at, _ = kill(loop.bridge)
-    watch.next_safe(n, killed_at, WATCHDOG_PERIODS * PERIOD_S, "bridge SIGKILLed")
+    watch.next_safe(n, killed_at, WATCHDOG_PERIODS * PERIOD_S, "bridge SIGKILLed", controller.pid)
 
     loop.start_bridge()  # same ports, same parameters; the controller and DAQ keep running
     watch.wait_running("commands through the new bridge")
@@ -483,7 +504,9 @@ def wait_line(lines: Lines, text: str, timeout_s: float, what: str) -> None:
     wait_for(lambda: text in lines.text(), timeout_s, what)
 
 
-def kill_everything_in_turn(procs, watch: CommandWatch, ns: str, twin_args, victims, watchdog_s):
+def kill_everything_in_turn(
+    procs, watch: CommandWatch, controller, twin_args, victims, watchdog_s: float
+):
     """:data:`KILLS` rounds against one running controller, each on the controller's clock.
 
     A round starts a twin and every victim (``name -> (argv, stream, what it prints once
@@ -508,7 +531,8 @@ def kill_everything_in_turn(procs, watch: CommandWatch, ns: str, twin_args, vict
             watch.wait_running(f"round {i}: the loop after the {name}'s SIGKILL", count=20)
         n = len(watch.safe)
         killed_at, _ = kill(twin)
-        _, quiet_s = watch.next_safe(n, killed_at, watchdog_s, f"round {i}: twin SIGKILLed")
+        what = f"round {i}: twin SIGKILLed"
+        _, quiet_s = watch.next_safe(n, killed_at, watchdog_s, what, controller.pid)
         quiet.append(quiet_s)
     print(f"{KILLS} rounds of SIGKILLs ({', '.join(names)}, twin): safe command "
           f"{min(quiet) * 1e3:.1f}-{max(quiet) * 1e3:.1f} ms after the last answer "
@@ -538,22 +562,22 @@ def victims_of(ns: str, tmp_path: Path, optimizer: bool) -> dict[str, tuple[tupl
 
 @pytest.mark.slow
 def test_lockstep_safe_command_on_time_after_20_rounds_of_kills(procs, ros_node, tmp_path):
-    procs.start(*controller_args())
+    controller = procs.start(*controller_args())
     watch = CommandWatch(ros_node, "/sftb")
     victims = victims_of("/sftb", tmp_path, optimizer=True)
     free_twin = ("sftb-twin",)  # runs freely from its start (TWIN_ARGS holds until a trial)
-    kill_everything_in_turn(procs, watch, "/sftb", free_twin, victims, LOCKSTEP_WATCHDOG_FLOOR_S)
+    kill_everything_in_turn(procs, watch, controller, free_twin, victims, LOCKSTEP_WATCHDOG_FLOOR_S)
 
 
 @pytest.mark.slow
 def test_realtime_safe_command_on_time_after_20_rounds_of_kills(procs, ros_node, tmp_path):
     ns = namespace()
-    rt_controller(procs, ns)
+    controller = rt_controller(procs, ns)
     watch = CommandWatch(ros_node, ns)
     twin = ("sftb-twin", "--namespace", ns, "--ros-args", "-p", "mode:=realtime",
             "-p", f"period:={PERIOD_S}")  # fmt: skip
     victims = victims_of(ns, tmp_path, optimizer=False)
-    kill_everything_in_turn(procs, watch, ns, twin, victims, WATCHDOG_PERIODS * PERIOD_S)
+    kill_everything_in_turn(procs, watch, controller, twin, victims, WATCHDOG_PERIODS * PERIOD_S)
 
 
 #: How long the observer tests keep the observer stopped [s] (issue 13: 10 s).
@@ -645,22 +669,30 @@ def test_a_stopped_observer_causes_no_stall_in_real_time(procs, ros_node):
         span = (last - first) / (PERIOD_S * 1e9) + 1
         return 1.0 - len(got) / span, (got[-1][1] - got[0][1]) / len(got)
 
-    trips = [log.text().count("no measurement") + log.text().count("no command") for log in logs]
+    def trips() -> int:
+        """Watchdog trips the twin and the controller have logged so far."""
+        return sum(log.text().count("no measurement") + log.text().count("no command")
+                   for log in logs)  # fmt: skip
+
+    tripped = [trips()]
     before = window(OBSERVER_STOP_S)
+    tripped.append(trips())
     kill(observer, signal.SIGSTOP)
     try:
         during = window(OBSERVER_STOP_S)
     finally:
         os.kill(observer.pid, signal.SIGCONT)
     after = window(2.0)  # the resumed observer catching up
+    tripped.append(trips())
     print(f"real time, observer SIGSTOPped {OBSERVER_STOP_S:g} s: (samples missing, deadline "
-          f"misses) before {before}, during {during}, after {after}")  # fmt: skip
+          f"misses) before {before}, during {during}, after {after}; watchdog trips before "
+          f"{tripped[1] - tripped[0]}, during and after {tripped[2] - tripped[1]}")  # fmt: skip
     # A stall of the loop's exchange for ``t`` seconds costs t / PERIOD_S samples or as many
-    # misses in a row; one of W = 0.2 s or more trips a watchdog (checked below). Allowed
-    # over the 10 s before the stop in the same run (the machine's own load): 5 points more
-    # of either, i.e. 0.5 s of stall in 10 s.
+    # misses in a row; one of W = 0.2 s or more trips a watchdog. Allowed over the 10 s
+    # before the stop in the same run (the machine's own load): 5 points more of either
+    # share, i.e. 0.5 s of stall in 10 s, and no more watchdog trips (none on a machine
+    # that runs the loop on time).
     for window_ in (during, after):
         assert window_[0] <= before[0] + 0.05 and window_[1] <= before[1] + 0.05, (before, window_)
-    now = [log.text().count("no measurement") + log.text().count("no command") for log in logs]
-    assert now == trips
+    assert tripped[2] - tripped[1] <= tripped[1] - tripped[0]
     assert observer.poll() is None and controller.poll() is None

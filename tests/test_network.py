@@ -4,7 +4,9 @@ The session-wide guard (``conftest.loopback_guard``) captures every non-loopback
 for the whole test run and fails the session if one RTPS datagram crosses one. These tests
 show the capture works (it sees the loop's traffic on ``lo``), that the loop's processes
 join no RTPS multicast group outside the loopback, and that the frame parser recognises
-RTPS in the frame shapes it meets.
+RTPS in the frame shapes it meets. Also: no node opens a Fast DDS shared-memory port (user
+data goes over UDP on 127.0.0.1), and a killed node's shared-memory segment is removed by the
+next node that starts (issue 19).
 """
 
 from __future__ import annotations
