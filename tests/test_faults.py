@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import itertools
 import json
 import os
 import signal
@@ -645,9 +646,9 @@ def controller_states(ros_node, ns: str) -> list[tuple[int, int]]:
 
 @pytest.mark.slow
 def test_a_stopped_observer_causes_no_stall_in_real_time(procs, ros_node):
-    """The real-time loop's samples and deadline misses while an observer is stopped for
-    10 s, against the 10 s before it in the same run, and no watchdog trip meanwhile nor
-    just after it resumes."""
+    """The real-time loop while an observer is stopped for 10 s: no gap between samples as
+    long as the watchdog time, and no watchdog trip meanwhile nor just after it resumes;
+    its samples and deadline misses printed beside the 10 s before it."""
     ns = namespace()
     twin = procs.start("sftb-twin", "--namespace", ns, "--ros-args", "-p", "mode:=realtime",
                        "-p", f"period:={PERIOD_S}")  # fmt: skip
@@ -658,16 +659,18 @@ def test_a_stopped_observer_causes_no_stall_in_real_time(procs, ros_node):
     watch.wait_running("the real-time loop")
     observer = start_observer(procs, ns)
 
-    def window(seconds: float) -> tuple[float, float]:
-        """(share of the samples missing, share of deadline misses) over the loop's next
-        ``seconds``, by the samples' stamps (this node may receive them late)."""
+    def window(seconds: float) -> tuple[float, float, float]:
+        """(share of the samples missing, share of deadline misses, longest gap between two
+        samples [s]) over the loop's next ``seconds``, by the samples' stamps (this node
+        may receive them late)."""
         first = states[-1][0]
         end = time.monotonic() + seconds
         spin_until(ros_node, lambda: time.monotonic() > end, seconds + 5, "the window")
         last = states[-1][0]
-        got = [s for s in states if first <= s[0] <= last]
+        got = sorted(s for s in states if first <= s[0] <= last)
         span = (last - first) / (PERIOD_S * 1e9) + 1
-        return 1.0 - len(got) / span, (got[-1][1] - got[0][1]) / len(got)
+        gap_s = max(b[0] - a[0] for a, b in itertools.pairwise(got)) * 1e-9
+        return 1.0 - len(got) / span, (got[-1][1] - got[0][1]) / len(got), gap_s
 
     def trips() -> int:
         """Watchdog trips the twin and the controller have logged so far."""
@@ -685,15 +688,15 @@ def test_a_stopped_observer_causes_no_stall_in_real_time(procs, ros_node):
     after = window(2.0)  # the resumed observer catching up
     tripped.append(trips())
     print(f"real time, observer SIGSTOPped {OBSERVER_STOP_S:g} s: (samples missing, deadline "
-          f"misses) before {before}, during {during}, after {after}; watchdog trips before "
+          f"misses, longest gap [s]) before {before}, during {during}, after {after}; watchdog "
+          f"trips before "
           f"{tripped[1] - tripped[0]}, during and after {tripped[2] - tripped[1]}")  # fmt: skip
-    # A stall of the loop's exchange for ``t`` seconds costs t / PERIOD_S samples or as many
-    # misses in a row; one of W = 0.2 s or more trips a watchdog. Allowed over the 10 s
-    # before the stop in the same run (the machine's own load): 5 points more of either
-    # share, i.e. 0.5 s of stall in 10 s, and no more watchdog trips (none on a machine
-    # that runs the loop on time).
-    # The 2 s after the resume are printed, not asserted: the resumed reliable observer asks
-    # the writers for everything they still hold (README, Faults: a known limit).
-    assert during[0] <= before[0] + 0.05 and during[1] <= before[1] + 0.05, (before, during)
+    # A publish that waited on the stopped reader would stall the loop's exchange: no
+    # sample, or no answer, for that long. Asserted: no gap between samples as long as the
+    # watchdog time W while it is stopped, and no more watchdog trips (a stall >= W) during
+    # and just after than before. The shares are printed only: on a machine shared with
+    # other test sessions they swing by tens of points from one 10-s window to the next.
+    watchdog_s = WATCHDOG_PERIODS * PERIOD_S
+    assert during[2] < watchdog_s, (before, during)
     assert tripped[2] - tripped[1] <= tripped[1] - tripped[0]
     assert observer.poll() is None and controller.poll() is None
