@@ -42,9 +42,16 @@ def test_summary_lists_topics_counts_time_range_and_metadata(trial_file, capsys)
     assert main(["summary", str(trial_file)]) == 0
     out = capsys.readouterr().out
     assert "profile ros2" in out and "messages: 6000 in 3 chunks" in out
-    assert "log time: 0.000000000 .. 0.299900000 s" in out
-    assert "/sftb/load_cell  sensor_msgs/msg/FluidPressure       3000" in out
-    assert "/clock           rosgraph_msgs/msg/Clock             3000" in out
+    assert "log time: 0 .. 299900000 ns (span 299900000 ns = 0.299900000 s" in out
+    assert (
+        "/sftb/load_cell  sensor_msgs/msg/FluidPressure       3000       3000  0 .. 299900000"
+        in out
+    )
+    assert (
+        "/clock           rosgraph_msgs/msg/Clock             3000       3000  0 .. 299900000"
+        in out
+    )
+    assert "metadata rosbag2: rosbag2 bag metadata, version 9" in out
     assert "metadata sftb_trial:" in out
     assert "  trial_id = cli" in out and "  kp = 1e-07" in out and "  iae = 1418.5" in out
 
@@ -56,7 +63,10 @@ def test_recover_rebuilds_a_file_cut_short(trial_file, tmp_path):
     fixed = tmp_path / "fixed.mcap"
     code, out, err = run("recover", str(cut), str(fixed))
     assert code == 0, err
-    assert "recovered 4000 messages from 2 intact chunks" in out and "cut short" in out
+    assert (
+        "recovered 4000 messages, 2 schemas and 2 channels (ids kept) from 2 intact chunks" in out
+    )
+    assert "cut short" in out and out.rstrip().endswith("last log time 199900000 ns")
     assert len(read_messages(fixed)) == 4000
     with AnyReader([fixed]) as reader:
         assert reader.message_count == 4000

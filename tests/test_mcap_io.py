@@ -339,6 +339,7 @@ def test_metadata_values_and_merging(tmp_path):
         rec.add_metadata("sftb_trial", {"n": 4, "ok": True})
         rec.add_metadata("other", {"a": [1, 2]})
     meta = read_metadata(path)
+    assert set(meta.pop("rosbag2")) == {"serialized_metadata"}
     assert meta == {
         "sftb_trial": {"mode": "integrated", "gm_db": "Infinity", "n": "4", "ok": "true"},
         "other": {"a": "[1, 2]"},

@@ -21,6 +21,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/ChirpProfile.msg"
   "msg/TrialResult.msg"
   "msg/OptimizationResult.msg"
+  "msg/OptimizationStep.msg"
   "msg/ChainParameters.msg"
   "msg/DisturbanceSignal.msg"
   "msg/DisturbanceProfile.msg"

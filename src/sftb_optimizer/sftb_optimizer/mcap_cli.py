@@ -20,7 +20,13 @@ import time
 from pathlib import Path
 from typing import NoReturn
 
-from sftb_optimizer.mcap_io import McapFormatError, RecordingSummary, recover, summarize
+from sftb_optimizer.mcap_io import (
+    ROSBAG2_METADATA,
+    McapFormatError,
+    RecordingSummary,
+    recover,
+    summarize,
+)
 
 RECORDING_METADATA = "sftb_recording"
 """Metadata record of ``sftb-mcap record``: what was recorded, when, counts and losses."""
@@ -87,17 +93,27 @@ def format_summary(s: RecordingSummary) -> str:
     ]
     if s.message_count:
         lines.append(
-            f"log time: {_seconds(s.start_ns)} .. {_seconds(s.end_ns)} s "
-            f"(span {(s.end_ns - s.start_ns) / 1e9:.6f} s; log time = the message's stamp, "
-            "else its receive time)"
+            f"log time: {s.start_ns} .. {s.end_ns} ns (span {s.end_ns - s.start_ns} ns = "
+            f"{_seconds(s.end_ns - s.start_ns)} s, one time base: see the recording's "
+            "metadata)"
         )
     width = max((len(t.topic) for t in s.topics), default=5)
     type_width = max((len(t.type_name) for t in s.topics), default=4)
-    lines.append(f"topics: {len(s.topics)} (topic, type, messages, log time range)")
+    lines.append(
+        f"topics: {len(s.topics)} (topic, type, messages, samples, log time range [ns]; "
+        "samples: distinct stamps of a stamped type)"
+    )
     for t in s.topics:
-        span = "" if t.first_ns is None else f"  {_seconds(t.first_ns)} .. {_seconds(t.last_ns)} s"
-        lines.append(f"  {t.topic:<{width}}  {t.type_name:<{type_width}}  {t.count:>9}{span}")
+        span = "" if t.first_ns is None else f"  {t.first_ns} .. {t.last_ns}"
+        lines.append(
+            f"  {t.topic:<{width}}  {t.type_name:<{type_width}}  {t.count:>9}  {t.samples:>9}{span}"
+        )
     for name, values in s.metadata.items():
+        if name == ROSBAG2_METADATA and set(values) == {"serialized_metadata"}:
+            text = values["serialized_metadata"]
+            version = text.split("\n", 1)[0].removeprefix("version: ")
+            lines.append(f"metadata {name}: rosbag2 bag metadata, version {version}")
+            continue
         lines.append(f"metadata {name}:")
         lines.extend(f"  {key} = {value}" for key, value in values.items())
     return "\n".join(lines)
@@ -179,10 +195,12 @@ def main(argv: list[str] | None = None) -> int:
             report = recover(args.input, args.output)
             state = "complete file" if report.complete else f"cut short ({report.reason})"
             last = report.last_log_time_ns
+            ids = "ids kept" if report.ids_kept else "ids renumbered: the source's had gaps"
             print(
-                f"recovered {report.messages} messages from {report.chunks} intact chunks of "
+                f"recovered {report.messages} messages, {report.schemas} schemas and "
+                f"{report.channels} channels ({ids}) from {report.chunks} intact chunks of "
                 f"{args.input} ({state}; {report.discarded_bytes} bytes discarded) into "
-                f"{args.output}; last log time " + ("-" if last is None else f"{_seconds(last)} s")
+                f"{args.output}; last log time " + ("-" if last is None else f"{last} ns")
             )
         else:
             return _record(args)

@@ -45,6 +45,7 @@ __all__ = [
     "CHUNK_BYTES",
     "CHUNK_SPAN_NS",
     "RECOVERY_METADATA",
+    "ROSBAG2_METADATA",
     "TRIAL_METADATA",
     "McapFormatError",
     "McapWriter",
@@ -62,6 +63,7 @@ __all__ = [
     "read_messages",
     "read_metadata",
     "recover",
+    "rosbag2_metadata_yaml",
     "summarize",
 ]
 
@@ -198,8 +200,12 @@ def has_leading_stamp(type_name: str) -> bool:
     bool
         True when the serialized message starts with ``int32 sec, uint32 nanosec``.
     """
-    pkg, _ = _split_type(type_name)
-    for line in _definition_text(type_name).splitlines():
+    return _text_has_leading_stamp(_definition_text(type_name), _split_type(type_name)[0])
+
+
+def _text_has_leading_stamp(text: str, pkg: str) -> bool:
+    """Whether the first field of a ``.msg`` text (of package ``pkg``) is a stamp."""
+    for line in text.split(_DELIMITER, 1)[0].splitlines():
         words = line.split("#", 1)[0].split()
         if not words or "=" in line.split("#", 1)[0]:
             continue  # blank, comment or constant
@@ -315,6 +321,92 @@ def _metadata_strings(values: Mapping[str, Any]) -> dict[str, str]:
     return {str(k): v if isinstance(v, str) else json.dumps(v) for k, v in values.items()}
 
 
+ROSBAG2_METADATA = "rosbag2"
+"""Name of the metadata record rosbag2's MCAP storage plugin writes (key
+``serialized_metadata``: the bag's ``BagMetadata`` as YAML)."""
+ROSBAG2_METADATA_VERSION = 9
+"""``BagMetadata.version`` of Jazzy's rosbag2."""
+_TIME_MAX_NS = 2**63 - 1  # rosbag2's starting_time before the first message
+
+
+def _indent(text: str, spaces: int) -> str:
+    return "\n".join(" " * spaces + line for line in text.splitlines())
+
+
+def rosbag2_metadata_yaml(
+    file_name: str,
+    topics: Sequence[tuple[str, str, str, str, str, int]],
+    start_ns: int | None,
+    end_ns: int | None,
+    ros_distro: str | None = None,
+) -> str:
+    """``serialized_metadata`` of the ``rosbag2`` record, as Jazzy's rosbag2 writes it.
+
+    rosbag2_storage_mcap's ``update_metadata`` stores ``YAML::Dump`` of the node that
+    rosbag2_storage's ``convert<BagMetadata>::encode`` builds (version 9: QoS profiles as
+    YAML lists, not strings); the sequential writer sends it when the bag opens (no topics,
+    ``starting_time`` the largest time point) and when it closes. This function renders that
+    node as yaml-cpp's emitter does (block style, 2-space indentation, keys in insertion
+    order, ``""`` for an empty string, ``~`` for the empty ``custom_data``).
+
+    Parameters
+    ----------
+    file_name
+        The MCAP file's name (``relative_file_paths`` and ``files[0].path``).
+    topics
+        ``(topic, type, serialization format, offered_qos_profiles YAML, type hash,
+        message count)`` per channel, the QoS as :func:`qos_yaml` writes it.
+    start_ns, end_ns
+        Earliest and latest log time [ns], None without messages.
+    ros_distro
+        ``ROS_DISTRO`` (the environment's, else ``jazzy``).
+
+    Returns
+    -------
+    str
+        The YAML text (ends with a newline-free last line, as ``YAML::Dump``).
+    """
+    distro = ros_distro or os.environ.get("ROS_DISTRO") or "jazzy"
+    start = _TIME_MAX_NS if start_ns is None else int(start_ns)
+    duration = 0 if start_ns is None or end_ns is None else int(end_ns) - int(start_ns)
+    count = sum(t[5] for t in topics)
+    lines = [
+        f"version: {ROSBAG2_METADATA_VERSION}",
+        "storage_identifier: mcap",
+        f"duration:\n  nanoseconds: {duration}",
+        f"starting_time:\n  nanoseconds_since_epoch: {start}",
+        f"message_count: {count}",
+    ]
+    if topics:
+        lines.append("topics_with_message_count:")
+        empty = '""'
+        for name, type_name, encoding, qos, type_hash, n in topics:
+            qos_text = (
+                "offered_qos_profiles: []"
+                if qos.strip() in ("", "[]")
+                else ("offered_qos_profiles:\n" + _indent(qos, 8))
+            )
+            lines.append(
+                f"  - topic_metadata:\n      name: {name}\n      type: {type_name}\n"
+                f"      serialization_format: {encoding}\n      {qos_text.lstrip()}\n"
+                f"      type_description_hash: {type_hash or empty}\n"
+                f"    message_count: {n}"
+            )
+    else:
+        lines.append("topics_with_message_count: []")
+    lines += [
+        'compression_format: ""',
+        'compression_mode: ""',
+        f"relative_file_paths:\n  - {file_name}",
+        f"files:\n  - path: {file_name}\n    starting_time:\n"
+        f"      nanoseconds_since_epoch: {start}\n    duration:\n      nanoseconds: {duration}\n"
+        f"    message_count: {count}",
+        "custom_data: ~",
+        f"ros_distro: {distro}",
+    ]
+    return "\n".join(lines)
+
+
 # --- writing ---------------------------------------------------------------------------------
 
 
@@ -323,6 +415,9 @@ class _ChannelState:
     channel_id: int
     type_name: str
     count: int = 0
+    topic: str = ""
+    metadata: dict[str, str] = field(default_factory=dict)
+    encoding: str = MESSAGE_ENCODING
 
 
 class _PackedChunkIndexes:
@@ -413,6 +508,7 @@ class McapWriter:
         *,
         chunk_bytes: int = CHUNK_BYTES,
         chunk_span_ns: int = CHUNK_SPAN_NS,
+        rosbag2: bool = True,
     ) -> None:
         if chunk_bytes <= 0 or chunk_span_ns <= 0:
             raise ValueError("chunk_bytes and chunk_span_ns must be > 0")
@@ -434,7 +530,13 @@ class McapWriter:
         self._chunk_size = 0
         self._chunk_lo = 0
         self._chunk_hi = 0
+        self._by_id: dict[int, _ChannelState] = {}
+        self._start_ns: int | None = None
+        self._end_ns: int | None = None
         self.closed = False
+        self._rosbag2 = rosbag2
+        if rosbag2:  # as rosbag2's writer when it opens the bag
+            self._write_rosbag2_metadata()
 
     # -- channels
 
@@ -474,13 +576,34 @@ class McapWriter:
             text = message_definition(name) if definition is None else definition
             schema_id = self._writer.register_schema(name, SCHEMA_ENCODING, text.encode())
             self._schemas[name] = schema_id
+        meta = dict(channel_metadata() if metadata is None else metadata)
+        channel_id = self._writer.register_channel(topic, MESSAGE_ENCODING, schema_id, meta)
+        state = _ChannelState(channel_id, name, topic=topic, metadata=meta)
+        self._channels[topic] = state
+        self._by_id[channel_id] = state
+
+    def copy_schema(self, schema: Schema) -> int:
+        """Register a schema read from another file (:func:`recover`); returns its new id."""
+        schema_id = self._writer.register_schema(schema.name, schema.encoding, schema.data)
+        self._schemas.setdefault(schema.name, schema_id)
+        return schema_id
+
+    def copy_channel(self, channel: Channel, schema_id: int, type_name: str) -> int:
+        """Register a channel read from another file (:func:`recover`); returns its new id.
+
+        Messages go to it through :meth:`write_to`; a topic's first channel is also the one
+        :meth:`write` uses.
+        """
         channel_id = self._writer.register_channel(
-            topic,
-            MESSAGE_ENCODING,
-            schema_id,
-            dict(channel_metadata() if metadata is None else metadata),
+            channel.topic, channel.message_encoding, schema_id, dict(channel.metadata)
         )
-        self._channels[topic] = _ChannelState(channel_id, name)
+        state = _ChannelState(
+            channel_id, type_name, topic=channel.topic, metadata=dict(channel.metadata),
+            encoding=channel.message_encoding,
+        )  # fmt: skip
+        self._channels.setdefault(channel.topic, state)
+        self._by_id[channel_id] = state
+        return channel_id
 
     # -- messages
 
@@ -514,6 +637,26 @@ class McapWriter:
         if state is None:
             self.add_channel(topic, type_name)
             state = self._channels[topic]
+        self._append(state, cdr, log_time_ns, publish_time_ns, sequence)
+
+    def write_to(
+        self, channel_id: int, data: bytes, log_time_ns: int, publish_time_ns: int, sequence: int
+    ) -> None:
+        """Append one message to a channel registered by :meth:`copy_channel`."""
+        self._append(self._by_id[channel_id], data, log_time_ns, publish_time_ns, sequence)
+
+    def _append(
+        self,
+        state: _ChannelState,
+        cdr: bytes,
+        log_time_ns: int,
+        publish_time_ns: int | None,
+        sequence: int,
+    ) -> None:
+        if self._start_ns is None or log_time_ns < self._start_ns:
+            self._start_ns = log_time_ns
+        if self._end_ns is None or log_time_ns > self._end_ns:
+            self._end_ns = log_time_ns
         if self._chunk_messages:
             lo = min(self._chunk_lo, log_time_ns)
             hi = max(self._chunk_hi, log_time_ns)
@@ -562,10 +705,31 @@ class McapWriter:
         """Messages written per topic [count]."""
         return {topic: s.count for topic, s in self._channels.items()}
 
+    def _write_rosbag2_metadata(self) -> None:
+        topics = [
+            (
+                st.topic, st.type_name, st.encoding,
+                st.metadata.get("offered_qos_profiles", "[]"),
+                st.metadata.get("topic_type_hash", ""), st.count,
+            )
+            for st in sorted(self._by_id.values(), key=lambda st: (st.topic, st.channel_id))
+        ]  # fmt: skip
+        text = rosbag2_metadata_yaml(self.path.name, topics, self._start_ns, self._end_ns)
+        self._writer.add_metadata(ROSBAG2_METADATA, {"serialized_metadata": text})
+        self.flush()
+
+    @property
+    def log_time_range(self) -> tuple[int, int] | None:
+        """Earliest and latest log time written [ns] (None before the first message)."""
+        return None if self._start_ns is None else (self._start_ns, self._end_ns)
+
     def close(self) -> None:
-        """Write the last chunk, the summary (indexes, statistics) and the footer."""
+        """Write the last chunk, the ``rosbag2`` metadata record (as rosbag2 does when it
+        closes a bag), the summary (indexes, statistics) and the footer."""
         if self.closed:
             return
+        if self._rosbag2:
+            self._write_rosbag2_metadata()
         self.closed = True
         self._pending_indexes[:0] = self._packed.unpack()
         self._writer.finish()
@@ -729,6 +893,9 @@ class TopicSummary:
     """Latest log time on the topic [ns] (None without messages)."""
     metadata: dict[str, str]
     """Channel metadata (``offered_qos_profiles`` ...)."""
+    samples: int = 0
+    """Distinct samples [count]: distinct leading stamps of a stamped type (each sample
+    once: equal to ``count`` when no sample was recorded twice), else ``count``."""
 
 
 @dataclass(frozen=True)
@@ -768,6 +935,7 @@ def summarize(path: str | os.PathLike[str]) -> RecordingSummary:
     path = Path(path)
     _check_file(path)
     ranges: dict[int, tuple[int, int]] = {}
+    stamps: dict[int, set[int]] = {}
     try:
         with open(path, "rb") as f:
             reader = make_reader(f)
@@ -775,9 +943,17 @@ def summarize(path: str | os.PathLike[str]) -> RecordingSummary:
             summary = reader.get_summary()
             if summary is None or summary.statistics is None:
                 raise McapFormatError(f"{path}: no summary section; use sftb-mcap recover")
+            for ch in summary.channels.values():
+                schema = summary.schemas.get(ch.schema_id)
+                if schema is not None and _text_has_leading_stamp(
+                    schema.data.decode(errors="replace"), schema.name.split("/")[0]
+                ):
+                    stamps[ch.id] = set()
             for _, channel, message in reader.iter_messages(log_time_order=False):
                 lo, hi = ranges.get(channel.id, (message.log_time, message.log_time))
                 ranges[channel.id] = (min(lo, message.log_time), max(hi, message.log_time))
+                if channel.id in stamps and len(message.data) >= 12:
+                    stamps[channel.id].add(leading_stamp_ns(message.data))
     except (McapError, ValueError, struct.error) as exc:
         raise McapFormatError(f"{path}: unreadable: {exc}") from exc
     stats = summary.statistics
@@ -788,6 +964,7 @@ def summarize(path: str | os.PathLike[str]) -> RecordingSummary:
             stats.channel_message_counts.get(ch.id, 0),
             *ranges.get(ch.id, (None, None)),
             dict(ch.metadata),
+            len(stamps[ch.id]) if ch.id in stamps else stats.channel_message_counts.get(ch.id, 0),
         )
         for ch in summary.channels.values()
     ]
@@ -823,13 +1000,21 @@ class RecoveryReport:
     """True when the source was a complete file (nothing was lost)."""
     reason: str
     """Why reading stopped."""
+    schemas: int = 0
+    """Intact schemas copied [count]."""
+    channels: int = 0
+    """Intact channels copied, with or without messages [count]."""
+    ids_kept: bool = True
+    """Whether every schema and channel kept its id (False: the source's ids had gaps)."""
 
 
 def recover(src: str | os.PathLike[str], dst: str | os.PathLike[str]) -> RecoveryReport:
     """Rebuild a recording cut short (e.g. by a crash) into a complete file.
 
-    Every intact record of the source's data section is kept in order: schemas, channels,
-    the messages of every chunk whose CRC checks, metadata records. Reading stops at the
+    Every intact record of the source's data section is kept: every schema and channel
+    (with its id, messages or not), the messages of every chunk whose CRC checks in order,
+    the metadata records (the source's ``rosbag2`` record is replaced by the rebuilt file's
+    own). Log and publish times are copied unchanged (the file's time base). Reading stops at the
     first truncated or corrupt record (in a file written by :class:`McapWriter`, the chunk
     that was being written). The result is re-chunked like a fresh recording and gets a
     :data:`RECOVERY_METADATA` record describing what was recovered.
@@ -895,18 +1080,31 @@ def recover(src: str | os.PathLike[str], dst: str | os.PathLike[str]) -> Recover
             reason = f"{type(exc).__name__} at byte {good_offset}: {exc}".rstrip(": ")
     messages = 0
     last_log: int | None = None
+    kept_ids = True
     with McapWriter(dst) as out:
+        # Every intact schema and channel, with its id (ids are given in order from 1: a
+        # source whose ids have gaps is renumbered, and the report says so).
+        schema_ids: dict[int, int] = {}
+        for sid in sorted(schemas):
+            schema_ids[sid] = out.copy_schema(schemas[sid])
+            kept_ids &= schema_ids[sid] == sid
+        channel_ids: dict[int, int] = {}
+        for cid in sorted(channels):
+            ch = channels[cid]
+            schema = schemas.get(ch.schema_id)
+            channel_ids[cid] = out.copy_channel(
+                ch, schema_ids.get(ch.schema_id, 0), schema.name if schema else ""
+            )
+            kept_ids &= channel_ids[cid] == cid
         for rec in items:
             if isinstance(rec, Metadata):
-                out.add_metadata(rec.name, rec.metadata)
+                if rec.name != ROSBAG2_METADATA:  # the writer writes the rebuilt file's own
+                    out.add_metadata(rec.name, rec.metadata)
                 continue
-            channel = channels.get(rec.channel_id)
-            schema = schemas.get(channel.schema_id) if channel else None
-            if channel is None or schema is None:
+            if rec.channel_id not in channel_ids:
                 continue  # cannot happen with McapWriter files: channels precede messages
-            out.add_channel(channel.topic, schema.name, channel.metadata, schema.data.decode())
-            out.write(
-                channel.topic, schema.name, rec.data, rec.log_time, rec.publish_time,
+            out.write_to(
+                channel_ids[rec.channel_id], rec.data, rec.log_time, rec.publish_time,
                 rec.sequence,
             )  # fmt: skip
             messages += 1
@@ -918,6 +1116,9 @@ def recover(src: str | os.PathLike[str], dst: str | os.PathLike[str]) -> Recover
             discarded_bytes=0 if complete else size - good_offset,
             complete=complete,
             reason=reason,
+            schemas=len(schemas),
+            channels=len(channels),
+            ids_kept=kept_ids,
         )
         out.add_metadata(
             RECOVERY_METADATA,

@@ -222,7 +222,6 @@ class OptimizerNode:
         """
         from sftb_msgs.msg import TrialResult
         from sftb_optimizer.mcap_io import TrialRecording
-        from sftb_optimizer.recorder import Recorder
 
         result = TrialResult(trial_id=trial_id, source=self.source)
         profile.fill_msg(result.profile)
@@ -240,7 +239,7 @@ class OptimizerNode:
             **(context or {}),
         }
         with TrialRecording(path, {k: json.dumps(v) for k, v in meta.items()}) as rec:
-            recorder = Recorder(self.loop_node, rec, namespace=self.namespace)
+            recorder = self._trial_recorder(rec)
             try:
                 if gains is not None:
                     ok, reason = self.client.set_gains(
@@ -256,6 +255,7 @@ class OptimizerNode:
                 self.client.spin_until(
                     lambda: recorder.matched(loop), 10.0, "the recorder's subscriptions"
                 )
+                recorder.begin()
                 trial = self.client.run_trial(profile, self.period_s)
                 result.message = self._await_recording(recorder, loop, int(trial.stamps_ns[-1]))
                 result.status = (
@@ -281,6 +281,7 @@ class OptimizerNode:
                     "itae": str(result.itae),
                     "itse": str(result.itse),
                     "samples": str(result.samples),
+                    "recording": json.dumps(recorder.report()),
                 },
             )
         if trial is not None:
@@ -289,6 +290,14 @@ class OptimizerNode:
         result.header.stamp = self.node.get_clock().now().to_msg()
         self.pub_trial.publish(result)
         return result, trial
+
+    def _trial_recorder(self, rec):
+        """A recorder of the namespace for one trial's file: lockstep trials on their
+        samples' stamps, rig trials on the wall clock (one time base per file)."""
+        from sftb_optimizer.recorder import Recorder
+
+        base = "stamp" if self.source == "twin" else "wall"
+        return Recorder(self.loop_node, rec, namespace=self.namespace, time_base=base, trial=True)
 
     def _await_recording(self, recorder, topics: list[str], last_stamp_ns: int) -> str:
         """Spin until ``recorder`` has every one of ``topics`` up to the trial's last sample
@@ -463,7 +472,6 @@ class OptimizerNode:
         from sftb_msgs.msg import DisturbanceSignal, DisturbanceTrialResult
         from sftb_optimizer.disturbance import DisturbanceTrial
         from sftb_optimizer.mcap_io import TrialRecording
-        from sftb_optimizer.recorder import Recorder
 
         channels, description = self._chain_twin()
         trial = DisturbanceTrial.from_msg(profile_msg, description)
@@ -489,7 +497,7 @@ class OptimizerNode:
         }
         live = None
         with TrialRecording(path, {k: json.dumps(v) for k, v in meta.items()}) as rec:
-            recorder = Recorder(self.loop_node, rec, namespace=self.namespace)
+            recorder = self._trial_recorder(rec)
             try:
                 for channel, pair in zip(channels, gains or [], strict=False):
                     ok, reason = self.client.set_parameters(
@@ -507,6 +515,7 @@ class OptimizerNode:
                 self.client.spin_until(
                     lambda: recorder.matched(loop), 10.0, "the recorder's subscriptions"
                 )
+                recorder.begin()
                 live = self.client.run_disturbance_trial(trial, channels, self.period_s)
                 last_ns = max(int(t.stamps_ns[-1]) for t in live.values())
                 result.message = self._await_recording(recorder, loop, last_ns)
@@ -531,6 +540,7 @@ class OptimizerNode:
                     "status": result.status,
                     "message": result.message,
                     "channels": json.dumps([message_to_dict(m) for m in result.channels]),
+                    "recording": json.dumps(recorder.report()),
                 },
             )
         if live is not None:

@@ -9,12 +9,24 @@ once a publisher has been discovered, with a QoS compatible with what the publis
 ``gains`` and ``plant_parameters`` deliver their last sample), and the offered profiles are
 stored as the channel's ``offered_qos_profiles``.
 
-Times: log time = the message's leading stamp (``header.stamp`` of every SFTB sample, the
-``clock`` of ``rosgraph_msgs/Clock``), so a lockstep trial is logged on its sample time; other
-messages are logged at their receive time. Publish time = receive time: the system clock
-[ns since the Unix epoch] when the recorder takes the message. (Callbacks take the message
-only: rclpy's EventsExecutor fails on callbacks that also ask for the message info, so the
-DDS reception stamp and publication sequence number are not used.)
+One time base per file (``time_base``), as rosbag2 records: ``"stamp"`` (lockstep,
+simulated time; rosbag2 with ``--use-sim-time`` logs at the ``/clock`` time of reception): a
+sample is logged at its stamp; ``"wall"`` (a rig, real time): every message at its receive
+time (system clock, ns since the Unix epoch). A message without a stamp (``gains``,
+``plant_parameters``) is logged at the loop's current time (the latest sample's stamp, or its
+receive time); latched ones in force when the recording's first sample arrives are logged at
+that sample's time. With ``trial=True`` nothing is recorded before :meth:`Recorder.begin`
+(and in lockstep each stamped topic starts at its episode's stamp-0 sample), so a trial's
+file spans the trial. Publish time = the send time (DDS source timestamp) when the callbacks
+take the message info (``message_info=True``, wait-set executors only: rclpy's
+EventsExecutor fails on such callbacks, measured), else the receive time.
+
+Each sample once: a stamped sample whose stamp is not after the topic's last recorded one (a
+retransmission, a held twin's repeated sample) is counted (:attr:`TopicStats.repeated`), not
+written. ``/clock`` is recorded only at the stamps of recorded ``load_cell`` samples (the
+loop's clock source, the lockstep twin, publishes it with each), each stamp once: a foreign
+``/clock`` publisher's messages are not recorded (rclpy does not say which writer sent a
+message, so the content decides).
 
 Throughput, measured on the lab PC (2 cores; bench/bench_recorder.py). With a wait-set
 executor (``SingleThreadedExecutor``, ``MultiThreadedExecutor``) rclpy takes one message per
@@ -36,8 +48,9 @@ from __future__ import annotations
 
 import importlib
 import time
+from collections import deque
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from sftb_optimizer.mcap_io import (
     McapFormatError,
@@ -50,10 +63,22 @@ from sftb_optimizer.mcap_io import (
     message_definition,
 )
 
-__all__ = ["DEFAULT_DEPTH", "Recorder", "TopicStats"]
+__all__ = ["CLOCK_PENDING", "DEFAULT_DEPTH", "LOOP_STAMPS", "TIME_BASES", "Recorder", "TopicStats"]
 
 DEFAULT_DEPTH = 10_000
 """Depth of each subscription's queue [messages] (about 3 s of a lockstep sample topic)."""
+TIME_BASES = ("stamp", "wall")
+"""Log time of a recording: the samples' stamps (lockstep, simulated time) or the system
+clock at reception (a rig, real time)."""
+LOOP_STAMPS = 65_536
+"""Recent loop-sample stamps a ``/clock`` message is matched against [count] (6.5 s of the
+lockstep loop at 1e-4 s; a /clock message arrives within milliseconds of its sample)."""
+CLOCK_PENDING = 4096
+"""``/clock`` messages waiting for their loop sample, at most [count]."""
+
+
+def _node_name(info) -> str:
+    return f"{info.node_namespace.rstrip('/')}/{info.node_name}"
 
 
 @dataclass
@@ -71,6 +96,16 @@ class TopicStats:
     """Publishers when the topic was subscribed [count]."""
     last_log_ns: int | None = None
     """Log time of the latest message recorded [ns] (None before the first)."""
+    last_stamp_ns: int | None = None
+    """Stamp of the latest sample recorded [ns] (stamped types; None before the first)."""
+    repeated: int = 0
+    """Messages not written because their sample was already recorded (retransmissions, a
+    held twin's repeats, a latched message replaced before the trial) [count]."""
+    outside: int = 0
+    """Messages not written because they came before the trial (or an earlier episode's,
+    or a foreign ``/clock``'s) [count]."""
+    publisher_nodes: list[str] = field(default_factory=list)
+    """Nodes publishing the topic when it was subscribed (namespace/name)."""
 
 
 def _qos_profile(qos) -> QosProfile:
@@ -122,6 +157,15 @@ class Recorder:
         1000 lifts the recorder's ceiling from ~12k to >= 40k msg/s.
     count_lost
         Count the messages DDS reports lost (wait-set executors only, see above).
+    time_base
+        ``"stamp"`` or ``"wall"`` (:data:`TIME_BASES`, see above).
+    trial
+        Record nothing before :meth:`begin` (a trial's recording).
+    message_info
+        Take each message's info (send and receive time); wait-set executors only.
+    clock_follows
+        Record ``/clock`` only at the stamps of the samples of topics with this last name
+        part (None: ``/clock`` like any stamped topic).
 
     Raises
     ------
@@ -141,6 +185,10 @@ class Recorder:
         discovery_period_s: float = 0.25,
         batch: int = 1,
         count_lost: bool = False,
+        time_base: str = "stamp",
+        trial: bool = False,
+        message_info: bool = False,
+        clock_follows: str | None = "load_cell",
     ) -> None:
         from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 
@@ -148,6 +196,8 @@ class Recorder:
             raise ValueError("Recorder: give either topics or namespace")
         if batch < 1:
             raise ValueError(f"Recorder: batch must be >= 1 (got {batch})")
+        if time_base not in TIME_BASES:
+            raise ValueError(f"Recorder: time_base must be one of {TIME_BASES} (got {time_base!r})")
         self.node = node
         self.writer = writer
         self.depth = int(depth)
@@ -166,6 +216,22 @@ class Recorder:
                 raise ValueError(f"Recorder: namespace {namespace!r} must start with '/'")
             self._prefix = namespace.rstrip("/") + "/"
         self._clock = clock
+        self.time_base = time_base
+        self._stamp_base = time_base == "stamp"
+        self.message_info = bool(message_info)
+        self._clock_follows = clock_follows
+        self._write = writer.write
+        self._armed = bool(trial)  # a trial's recording: wait for begin()
+        self._open = not trial
+        self._started = not trial and not self._stamp_base
+        self._now_ns = 0  # the loop's current time [ns] (stamp base: the latest stamp)
+        self._pending: dict[str, tuple] = {}  # topic -> (stats, cdr, publish time), latest
+        self._latched: dict[str, bool] = {}
+        self._flushers: list = []
+        self._loop_stamps: set[int] = set()
+        self._loop_order: deque[int] = deque(maxlen=LOOP_STAMPS)
+        self._clock_done: set[int] = set()
+        self._clock_pending: dict[int, tuple[bytes, int, int]] = {}
         self.stats: dict[str, TopicStats] = {}
         self._subscriptions: list = []
         self._skipped: set[str] = set()
@@ -238,6 +304,7 @@ class Recorder:
             reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
             durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE,
         )
+        self._latched[topic] = latched
         self.writer.add_channel(
             topic,
             type_name,
@@ -245,24 +312,26 @@ class Recorder:
                 [_qos_profile(q) for q in offered], str(publishers[0].topic_type_hash)
             ),
         )
-        stats = TopicStats(topic, type_name, publishers=len(publishers))
+        stats = TopicStats(
+            topic, type_name, publishers=len(publishers),
+            publisher_nodes=sorted({_node_name(p) for p in publishers}),
+        )  # fmt: skip
         self.stats[topic] = stats
         stamped = has_leading_stamp(type_name)
-        write = self.writer.write
+        if topic == "/clock" and self._clock_follows is not None:
+            take = self._clock_taker(stats)
+        elif stamped:
+            take = self._sample_taker(stats, topic.endswith(f"/{self._clock_follows}"))
+        else:
+            take = self._unstamped_taker(stats, latched)
         holder: list = []
+        with_info = self.message_info
 
-        def record(data: bytes) -> None:
-            received = time.time_ns()
-            log_ns = leading_stamp_ns(data) if stamped else received
-            write(topic, type_name, data, log_ns, received)
-            stats.received += 1
-            stats.last_log_ns = log_ns
-
-        def on_message(data: bytes) -> None:
+        def on_message(data: bytes, info: dict | None = None) -> None:
             # rclpy's EventsExecutor can still deliver events queued before close().
             if self._closed:
                 return
-            record(data)
+            take(data, info)
             if self.batch == 1:
                 return
             handle, msg_type = holder[0].handle, holder[0].msg_type
@@ -271,7 +340,10 @@ class Recorder:
                     taken = handle.take_message(msg_type, True)
                     if taken is None:
                         break
-                    record(taken[0])
+                    take(taken[0], taken[1] if with_info else None)
+
+        def on_message_with_info(data: bytes, info: dict) -> None:
+            on_message(data, info)
 
         def on_lost(event) -> None:
             if stats.received:  # before: samples published before the subscription
@@ -283,7 +355,7 @@ class Recorder:
             self.node.create_subscription(
                 msg_class,
                 topic,
-                on_message,
+                on_message_with_info if with_info else on_message,
                 qos,
                 callback_group=self._group,
                 event_callbacks=events,
@@ -291,6 +363,192 @@ class Recorder:
             )
         )
         self._subscriptions.append(holder[0])
+
+    # --- what is written, and when ----------------------------------------------------------
+
+    def _times(self, info: dict | None) -> tuple[int, int]:
+        """(receive, send) time [ns, system clock] of a message: its message info's when the
+        callbacks take it, else the time it is taken now (both)."""
+        if info is None:
+            now = time.time_ns()
+            return now, now
+        return info["received_timestamp"], info["source_timestamp"]
+
+    def _emit(self, stats: TopicStats, data: bytes, log_ns: int, publish_ns: int) -> None:
+        self._write(stats.topic, stats.type_name, data, log_ns, publish_ns)
+        stats.received += 1
+        stats.last_log_ns = log_ns
+
+    def _start_at(self, log_ns: int) -> None:
+        """The recording's first sample, logged at ``log_ns``: latched messages in force
+        are logged there, before it."""
+        self._started = True
+        self._now_ns = log_ns
+        pending, self._pending = self._pending, {}
+        for stats, data, publish_ns in pending.values():
+            self._emit(stats, data, log_ns, publish_ns)
+
+    def _write_sample(
+        self, stats: TopicStats, data: bytes, stamp: int, recv: int, publish_ns: int
+    ) -> None:
+        log_ns = stamp if self._stamp_base else recv
+        if not self._started:
+            self._start_at(log_ns)
+        self._emit(stats, data, log_ns, publish_ns)
+        stats.last_stamp_ns = stamp
+        if log_ns > self._now_ns:
+            self._now_ns = log_ns
+
+    def _sample_taker(self, stats: TopicStats, clock_follows: bool):
+        """Callback body of a stamped topic: each sample once, from the trial's start.
+
+        A sample whose stamp is not after the topic's latest recorded one is a
+        retransmission (or an earlier episode's) and is counted in ``stats.repeated``, not
+        written. In lockstep (``time_base="stamp"``) a stamp-0 sample starts an episode;
+        after :meth:`begin` a topic waits for it and keeps the latest stamp-0 sample until
+        one stamped later follows (a twin held at sample 0 sends it again and again; the
+        trial's sample 0 is the last before sample 1).
+        """
+        pending: list = []  # the topic's last stamp-0 sample, waiting for its successor
+        stamp_base = self._stamp_base
+
+        def take(data: bytes, info: dict | None) -> None:
+            stamp = leading_stamp_ns(data)
+            recv, publish_ns = self._times(info)
+            if not self._open:
+                stats.outside += 1
+                return
+            last = stats.last_stamp_ns
+            if stamp_base and stamp == 0 and (last is None or last > 0):
+                if self._armed:  # wait for its successor (see above)
+                    if pending:
+                        stats.repeated += 1
+                    pending[:] = [(data, recv, publish_ns)]
+                    stats.last_stamp_ns = None
+                    return
+                last = None  # a new episode: record it
+                if clock_follows:
+                    self._new_episode()
+            elif last is None:
+                if pending:  # the episode's sample 0, then this one
+                    if clock_follows:
+                        self._new_episode()
+                    self._write_sample(stats, pending[0][0], 0, pending[0][1], pending[0][2])
+                    pending.clear()
+                    if clock_follows:
+                        self._sample_seen(0)
+                elif self._armed and stamp_base:
+                    stats.outside += 1  # the previous episode's
+                    return
+            elif stamp <= last:
+                stats.repeated += 1
+                return
+            self._write_sample(stats, data, stamp, recv, publish_ns)
+            if clock_follows:
+                self._sample_seen(stamp)
+
+        def flush() -> None:  # at close: a stamp-0 sample nothing followed
+            if pending and stats.last_stamp_ns is None and self._open:
+                self._write_sample(stats, pending[0][0], 0, pending[0][1], pending[0][2])
+                pending.clear()
+
+        self._flushers.append(flush)
+        return take
+
+    def _new_episode(self) -> None:
+        self._loop_stamps.clear()
+        self._loop_order.clear()
+        self._clock_done.clear()
+
+    def _sample_seen(self, stamp: int) -> None:
+        """A loop sample stamped ``stamp`` was recorded: so may ``/clock`` at that time."""
+        if stamp not in self._loop_stamps:
+            if len(self._loop_order) == self._loop_order.maxlen:
+                self._loop_stamps.discard(self._loop_order[0])
+            self._loop_order.append(stamp)
+            self._loop_stamps.add(stamp)
+        waiting = self._clock_pending.pop(stamp, None)
+        if waiting is not None:
+            self._write_clock(stamp, *waiting)
+
+    def _write_clock(self, stamp: int, data: bytes, recv: int, publish_ns: int) -> None:
+        self._clock_done.add(stamp)
+        stats = self.stats["/clock"]
+        log_ns = stamp if self._stamp_base else recv
+        self._emit(stats, data, log_ns, publish_ns)
+        stats.last_stamp_ns = (
+            stamp if stats.last_stamp_ns is None else max(stats.last_stamp_ns, stamp)
+        )
+
+    def _clock_taker(self, stats: TopicStats):
+        """Callback body of ``/clock``: only the loop's own clock is recorded.
+
+        Any participant may publish ``/clock``, and discovery does not tell which writer sent
+        a message (rclpy's message info carries no publisher id). The loop's clock source (the
+        lockstep twin) publishes ``/clock`` at the stamp of each sample it sends on
+        ``load_cell``; so a ``/clock`` message is recorded once a loop sample with its stamp
+        has been recorded, each stamp once. A foreign clock's messages at other times are
+        never recorded (those waiting are bounded: the oldest are dropped and counted).
+        """
+
+        def take(data: bytes, info: dict | None) -> None:
+            stamp = leading_stamp_ns(data)
+            recv, publish_ns = self._times(info)
+            if not self._open:
+                stats.outside += 1
+            elif stamp in self._clock_done:
+                stats.repeated += 1
+            elif stamp in self._loop_stamps:
+                self._write_clock(stamp, data, recv, publish_ns)
+            else:
+                if stamp in self._clock_pending:
+                    stats.repeated += 1
+                elif len(self._clock_pending) >= CLOCK_PENDING:
+                    self._clock_pending.pop(next(iter(self._clock_pending)))
+                    stats.outside += 1
+                self._clock_pending[stamp] = (data, recv, publish_ns)
+
+        return take
+
+    def _unstamped_taker(self, stats: TopicStats, latched: bool):
+        """Callback body of a topic without a stamp (``gains``, ``plant_parameters`` ...).
+
+        Logged at the loop's current time: the latest sample's stamp (lockstep) or the
+        receive time (wall clock). Before the recording's first sample, a latched topic's
+        latest message (the one in force) waits and is logged at that first sample;
+        after :meth:`begin`, a volatile one is outside the trial and dropped.
+        """
+
+        def take(data: bytes, info: dict | None) -> None:
+            recv, publish_ns = self._times(info)
+            if not self._started:
+                if self._open and (latched or not self._armed):
+                    if stats.topic in self._pending:
+                        stats.repeated += 1
+                    self._pending[stats.topic] = (stats, data, publish_ns)
+                else:
+                    stats.outside += 1
+                return
+            self._emit(stats, data, self._now_ns if self._stamp_base else recv, publish_ns)
+
+        return take
+
+    def begin(self) -> None:
+        """The trial starts now: record from its first sample on.
+
+        Call it once the subscriptions are matched (:meth:`matched`) and before the loop is
+        started. Samples received before are dropped; in lockstep each stamped topic starts
+        at its episode's stamp-0 sample. Latched messages in force at that moment are
+        logged at the first sample's log time, so the file spans the trial only.
+        """
+        self._armed = True
+        self._open = True
+        self._started = False
+        self._pending = {t: v for t, v in self._pending.items() if self._latched.get(t, False)}
+        for stats in self.stats.values():
+            stats.last_stamp_ns = None
+        self._new_episode()
+        self._clock_pending.clear()
 
     def matched(self, required: Iterable[str] = ()) -> bool:
         """Whether recording has caught up with the graph (a predicate to spin on).
@@ -326,7 +584,8 @@ class Recorder:
         topics
             Topics (absolute names).
         log_time_ns
-            Log time [ns] (a lockstep sample's stamp) each topic must have reached.
+            Stamp [ns] (a sample's) each topic must have reached (a topic without stamps:
+            its log time).
 
         Returns
         -------
@@ -336,11 +595,28 @@ class Recorder:
         behind = []
         for topic in topics:
             stats = self.stats.get(topic)
-            if stats is None or stats.last_log_ns is None or stats.last_log_ns < log_time_ns:
+            reached = stats and (
+                stats.last_stamp_ns if stats.last_stamp_ns is not None else stats.last_log_ns
+            )
+            if reached is None or reached is False or reached < log_time_ns:
                 behind.append(topic)
         return behind
 
     # --- results ----------------------------------------------------------------------------
+
+    def report(self) -> dict:
+        """What was recorded, for the file's metadata: time base, and per topic the samples
+        written, repeats and out-of-trial messages not written, and its publishers."""
+        return {
+            "time_base": self.time_base,
+            "topics": {
+                t: {
+                    "written": s.received, "repeated": s.repeated, "outside": s.outside,
+                    "publishers": s.publisher_nodes,
+                }
+                for t, s in self.stats.items()
+            },
+        }  # fmt: skip
 
     @property
     def counts(self) -> dict[str, int]:
@@ -358,6 +634,8 @@ class Recorder:
         Messages an executor delivers afterwards (events queued before) are dropped, so the
         writer may be closed right after.
         """
+        for flush in self._flushers:
+            flush()
         self._closed = True
         for sub in self._subscriptions:
             self.node.destroy_subscription(sub)
