@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import subprocess
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -77,11 +78,9 @@ def test_run_trial_reproduces_the_offline_figure_and_records_it(procs, ros_node,
 
     path = result.mcap_path
     recorded = read_messages(path, ["/sftb/controller_state"])
-    assert len(recorded) >= 10001
+    assert len(recorded) == 10001
     meta = read_metadata(path)["sftb_trial"]
     assert json.loads(meta["iae"]) == pytest.approx(result.iae, rel=1e-12)
-    from pathlib import Path
-
     from rosbags.highlevel import AnyReader
 
     values_mcap = [m.message.error_pa for m in recorded]
@@ -92,6 +91,130 @@ def test_run_trial_reproduces_the_offline_figure_and_records_it(procs, ros_node,
             values_rosbags.append(reader.deserialize(raw, conn.msgtype).error_pa)
     # A watchdog's safe answer after the trial has error NaN (no measurement): NaN == NaN here.
     np.testing.assert_array_equal(values_rosbags, values_mcap)
+
+    # One time base (the samples' stamps), the trial's span, each sample once; the latched
+    # model in force at the start logged at the first stamp.
+    from recording_checks import check_recording
+
+    n = result.samples
+    loop = ("/clock", "/sftb/load_cell", "/sftb/command", "/sftb/controller_state")
+    messages = check_recording(
+        Path(path), span_ns=(0, (n - 1) * 100_000), samples=dict.fromkeys(loop, n)
+    )
+    assert [log for log, _ in messages["/sftb/plant_parameters"]] == [0]
+    check_play_reproduces(procs, ros_node, Path(path), messages)
+    check_export_round_trips(Path(path), tmp_path / "export")
+    check_recover_at_60_percent(Path(path), tmp_path)
+
+
+def check_play_reproduces(procs, ros_node, path, messages) -> None:
+    """``sftb-mcap play`` into a fresh subscriber: the trial's messages byte for byte, in
+    order, with its /clock. The loop is stopped first (its nodes would answer the played
+    samples)."""
+    import time
+
+    from mcap.reader import make_reader
+    from rclpy.serialization import deserialize_message
+    from rosgraph_msgs.msg import Clock
+    from sensor_msgs.msg import FluidPressure
+
+    from sftb_msgs.msg import ControllerState
+    from sftb_sim.rosutil import make_executor
+
+    procs.stop_all()
+    played = ("/sftb/load_cell", "/sftb/controller_state")
+    types = {"/sftb/load_cell": FluidPressure, "/sftb/controller_state": ControllerState,
+             "/clock": Clock}  # fmt: skip
+    got: dict[str, list] = {t: [] for t in types}
+    subs = [ros_node.create_subscription(types[t], t, got[t].append, 20_000, raw=True)
+            for t in types]  # fmt: skip
+    player = procs.start("sftb-mcap", "play", str(path), "--wait-subscribers", "30",
+                         "--topics", *played)  # fmt: skip
+    want: dict[str, list[bytes]] = {t: [] for t in played}
+    with open(path, "rb") as f:
+        for _, channel, message in make_reader(f).iter_messages(topics=list(played)):
+            want[channel.topic].append(message.data)
+    # rclpy's EventsExecutor (the nodes' own) takes a message per callback, not per wait.
+    executor = make_executor(ros_node.context)
+    executor.add_node(ros_node)
+    deadline = time.monotonic() + 120
+    while player.poll() is None or any(len(got[t]) < len(want[t]) for t in played):
+        assert time.monotonic() < deadline, {t: len(v) for t, v in got.items()}
+        executor.spin_once(timeout_sec=0.05)
+    executor.remove_node(ros_node)
+    assert player.returncode == 0
+    for topic in played:
+        assert got[topic] == want[topic], topic
+    clocks = [stamp_ns(deserialize_message(c, Clock).clock) for c in got["/clock"]]
+    assert clocks == [log for log, _ in messages["/clock"]]
+    for sub in subs:
+        ros_node.destroy_subscription(sub)
+
+
+def stamp_ns(stamp) -> int:
+    return stamp.sec * 1_000_000_000 + stamp.nanosec
+
+
+def check_export_round_trips(path, out) -> None:
+    """CSV and Parquet tables read back (csv module, pyarrow) hold rosbags' decoded values."""
+    import csv
+
+    import pyarrow.parquet as pq
+
+    for fmt in ("csv", "parquet"):
+        done = subprocess.run(["sftb-mcap", "export", str(path), "--format", fmt, "--out",
+                               str(out), "--topics", "/sftb/controller_state"],
+                              capture_output=True, text=True, timeout=120)  # fmt: skip
+        assert done.returncode == 0, done.stderr
+    with open(out / "sftb__controller_state.csv", newline="") as f:
+        rows = list(csv.reader(f))
+    table = pq.read_table(out / "sftb__controller_state.parquet").to_pydict()
+    header = rows[0]
+    assert header == list(table)
+    assert "error_pa [Pa]" in header and "header.stamp.sec [s]" in header
+    assert "kp [V/Pa]" in header and "log_time_ns [ns]" in header
+    from rosbags.highlevel import AnyReader
+
+    with AnyReader([path]) as reader:
+        conns = [c for c in reader.connections if c.topic == "/sftb/controller_state"]
+        decoded = [(log, reader.deserialize(raw, c.msgtype))
+                   for c, log, raw in reader.messages(connections=conns)]  # fmt: skip
+    assert len(rows) - 1 == len(decoded) == len(table["error_pa [Pa]"])
+    col = {name: k for k, name in enumerate(header)}
+    for row, (log, msg), k in zip(rows[1:], decoded, range(len(decoded)), strict=True):
+        assert int(row[col["log_time_ns [ns]"]]) == log == table["log_time_ns [ns]"][k]
+        for name, unit in (("error_pa", "Pa"), ("command_v", "V"), ("measurement_pa", "Pa")):
+            want = getattr(msg, name)
+            got_csv, got_pq = float(row[col[f"{name} [{unit}]"]]), table[f"{name} [{unit}]"][k]
+            assert (got_csv == want == got_pq) or (math.isnan(want) and math.isnan(got_csv)
+                                                   and math.isnan(got_pq))  # fmt: skip
+        assert int(row[col["header.stamp.nanosec [ns]"]]) == msg.header.stamp.nanosec
+        assert row[col["saturated"]] == ("true" if msg.saturated else "false")
+        assert table["saturated"][k] == msg.saturated
+
+
+def check_recover_at_60_percent(path, tmp_path) -> None:
+    """A trial cut at 60 % recovers with every channel and schema, ids kept."""
+    from mcap.reader import make_reader
+    from recording_checks import read_all
+
+    data = path.read_bytes()
+    cut = tmp_path / "cut60.mcap"
+    cut.write_bytes(data[: int(0.6 * len(data))])
+    fixed = tmp_path / "fixed60.mcap"
+    done = subprocess.run(["sftb-mcap", "recover", str(cut), str(fixed)], capture_output=True,
+                          text=True, timeout=120)  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    assert "(ids kept)" in done.stdout
+    with open(path, "rb") as f:
+        whole = make_reader(f).get_summary()
+    with open(fixed, "rb") as f:
+        rebuilt = make_reader(f).get_summary()
+    assert {i: (c.topic, c.schema_id, c.metadata) for i, c in rebuilt.channels.items()} == {
+        i: (c.topic, c.schema_id, c.metadata) for i, c in whole.channels.items()}  # fmt: skip
+    assert {i: (s.name, s.data) for i, s in rebuilt.schemas.items()} == {
+        i: (s.name, s.data) for i, s in whole.schemas.items()}  # fmt: skip
+    read_all(fixed)  # every message decodes
 
 
 def known_by_optimizer(node) -> None:
@@ -130,7 +253,26 @@ def test_optimize_pushes_verified_gains(procs, ros_node, tmp_path):
     assert feedback and any(f.phase == "searching" for f in feedback)
     for kind in ("sensitivity", "convergence"):
         assert list(tmp_path.glob(f"optimize-controller-*-{kind}.png")), kind
-    assert list(tmp_path.glob("optimize-controller-*-verify.mcap"))
+    (verify,) = tmp_path.glob("optimize-controller-*-verify.mcap")
+    from recording_checks import check_recording
+
+    n = 10001  # the thesis chirp's samples
+    loop = ("/clock", "/sftb/load_cell", "/sftb/command", "/sftb/controller_state")
+    check_recording(verify, (0, (n - 1) * 100_000), dict.fromkeys(loop, n))
+    # The run as data: its convergence history and final design on topics.
+    from sftb_optimizer.mcap_io import read_metadata
+
+    (run,) = [p for p in tmp_path.glob("optimize-controller-*.mcap") if p != verify]
+    history = json.loads(read_metadata(run)["sftb_optimization"]["history"])
+    messages = check_recording(run, (history[0][0] * 10**9, history[-1][0] * 10**9),
+                               {"/optimization/history": len(history),
+                                "/optimization/result": 1})  # fmt: skip
+    steps = [m for _, m in messages["/optimization/history"]]
+    assert [(s.evaluation, s.best_objective, s.constraint_violation) for s in steps] == [
+        tuple(h) for h in history]  # fmt: skip
+    (final,) = [m for _, m in messages["/optimization/result"]]
+    assert (final.final_gains.kp, final.final_gains.ki) == (res.final_gains.kp, res.final_gains.ki)
+    assert final.final_iae == res.final_iae and final.status == res.status
     got = subprocess.run(["sftb-gains", "get"], capture_output=True, text=True, timeout=60,
                          env=procs.env)  # fmt: skip
     assert f"kp={res.final_gains.kp:g}" in got.stdout and f"ki={res.final_gains.ki:g}" in got.stdout

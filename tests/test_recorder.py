@@ -57,8 +57,8 @@ def test_the_lockstep_loop_is_recorded_on_its_sample_stamps(procs, ros_node, tmp
     for m in read_messages(path):
         by_topic[m.topic].append(m)
     assert wanted <= set(by_topic)
-    for topic, messages in by_topic.items():
-        for m in messages:  # every message here is stamped: logged at its stamp
+    for topic in LOOP_TOPICS:
+        for m in by_topic[topic]:  # the loop's samples: logged at their stamps
             stamp = m.message.clock if topic == "/clock" else m.message.header.stamp
             assert m.log_time_ns == stamp_ns(stamp), topic
             assert abs(m.publish_time_ns - time.time_ns()) < 600e9  # receive time, epoch
@@ -73,7 +73,11 @@ def test_the_lockstep_loop_is_recorded_on_its_sample_stamps(procs, ros_node, tmp
     commands = {m.log_time_ns: m.message.command_v for m in by_topic["/sftb/command"]}
     assert all(s.message.command_v == commands[s.log_time_ns] for s in states
                if s.log_time_ns in commands)  # fmt: skip
+    # The latched model (stamped with the wall clock) on the loop's time: its first sample's.
+    (model,) = by_topic["/sftb/plant_parameters"]
+    assert model.log_time_ns == min(m.log_time_ns for t in LOOP_TOPICS for m in by_topic[t])
     topics = {t.topic: t for t in summarize(path).topics}
+    assert all(t.count == t.samples for t in topics.values())  # each sample once
     assert "reliability: reliable" in topics["/sftb/load_cell"].metadata["offered_qos_profiles"]
     latched = topics["/sftb/plant_parameters"].metadata["offered_qos_profiles"]
     assert "durability: transient_local" in latched
@@ -101,8 +105,9 @@ def test_latched_headerless_and_selected_topics(procs, ros_node, tmp_path):
          ("/sftb/peer_profile", peers["/sftb/peer_profile"]),
          ("/sftb/peer_wrong", "sftb_msgs/msg/Setpoint")],
         clock=False,
+        time_base="wall",
     )  # fmt: skip
-    by_namespace = Recorder(ros_node, ns_writer, namespace="/sftb/")
+    by_namespace = Recorder(ros_node, ns_writer, namespace="/sftb/", time_base="wall")
     before = time.time_ns()
     spin_until(ros_node, chosen.matched, what="the chosen topics subscribed")
     assert set(chosen.stats) == {"/sftb/peer_gains", "/sftb/peer_profile"}  # wrong type: skipped
@@ -122,8 +127,8 @@ def test_latched_headerless_and_selected_topics(procs, ros_node, tmp_path):
                                         "/sftb/peer_wrong"}  # fmt: skip
     recorded = {m.topic: m for m in read_messages(chosen_path)}
     assert set(recorded) == {"/sftb/peer_gains", "/sftb/peer_profile"}
-    gains = recorded["/sftb/peer_gains"]
-    assert gains.log_time_ns == stamp_ns(gains.message.header.stamp)
+    gains = recorded["/sftb/peer_gains"]  # not a sample topic: its stamp is not the loop's
+    assert before - 5e9 < gains.log_time_ns == gains.publish_time_ns < time.time_ns()
     assert gains.message.source.startswith("s")  # ros_peer's deterministic fill
     profile = recorded["/sftb/peer_profile"]
     assert before - 5e9 < profile.log_time_ns == profile.publish_time_ns < time.time_ns()
@@ -146,6 +151,92 @@ def test_recorder_arguments_are_checked(ros_node, tmp_path):
             Recorder(ros_node, writer, namespace="sftb")
         with pytest.raises(ValueError, match="batch must be >= 1"):
             Recorder(ros_node, writer, namespace="/sftb", batch=0)
+        with pytest.raises(ValueError, match="time_base must be one of"):
+            Recorder(ros_node, writer, namespace="/sftb", time_base="sim")
+
+
+PERIOD_NS = 100_000
+
+
+def test_a_trial_is_recorded_once_per_sample_on_its_own_clock(ros_node, tmp_path):
+    """What reaches a trial's file (lockstep, the recorder started before the trial): not
+    the previous episode's tail, not a twin held at sample 0 sending it again, not a
+    retransmission, not a foreign /clock; the latched gains in force at the trial's first
+    sample, logged there; each topic's samples once, in the samples' time base."""
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from rosgraph_msgs.msg import Clock
+    from sensor_msgs.msg import FluidPressure
+
+    from sftb_msgs.msg import PIGains
+
+    reliable = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+    latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)  # fmt: skip
+    samples = ros_node.create_publisher(FluidPressure, "/t16/load_cell", reliable)
+    clock = ros_node.create_publisher(Clock, "/clock", reliable)
+    gains = ros_node.create_publisher(PIGains, "/t16/gains", latched)
+    old = PIGains(kp=1.0)
+    old.header.stamp.sec = 1_797_000_000  # a wall-clock stamp: not the loop's time
+    gains.publish(old)
+    new = PIGains(kp=2.0)
+    new.header.stamp.sec = 1_797_000_001
+    gains.publish(new)  # the one in force
+
+    def sample(k: int, value: float) -> FluidPressure:
+        msg = FluidPressure(fluid_pressure=value)
+        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(k * PERIOD_NS, 10**9)
+        return msg
+
+    def tick(stamp_ns: int) -> Clock:
+        msg = Clock()
+        msg.clock.sec, msg.clock.nanosec = divmod(stamp_ns, 10**9)
+        return msg
+
+    path = tmp_path / "trial.mcap"
+    writer = TrialRecording(path, {"trial_id": "once"})
+    recorder = Recorder(ros_node, writer, namespace="/t16", trial=True)
+    spin_until(ros_node, lambda: recorder.matched(["/clock", "/t16/load_cell", "/t16/gains"]),
+               what="the recorder's subscriptions")  # fmt: skip
+    spin_until(ros_node, lambda: samples.get_subscription_count() > 0, what="a match")
+    for k in (5, 6, 7):  # the previous episode's tail
+        samples.publish(sample(k, -1.0))
+    recorder.begin()
+    samples.publish(sample(0, -2.0))  # a twin held at sample 0
+    n = 200
+    for k in range(n):
+        clock.publish(tick(k * PERIOD_NS))
+        clock.publish(tick(k * PERIOD_NS + 12_345))  # a foreign clock between the samples
+        samples.publish(sample(k, float(k)))
+        if k % 10 == 0:
+            samples.publish(sample(k, float(k)))  # a retransmission
+    clock.publish(tick(10**15))  # a foreign clock far ahead
+    spin_until(ros_node, lambda: recorder.counts.get("/t16/load_cell", 0) >= n
+               and recorder.counts.get("/clock", 0) >= n, what="the samples")  # fmt: skip
+    time.sleep(0.2)
+    spin_for(ros_node, 0.3)
+    recorder.close()
+    writer.close()
+
+    by_topic = defaultdict(list)
+    for m in read_messages(path):
+        by_topic[m.topic].append(m)
+    stamps = [k * PERIOD_NS for k in range(n)]
+    pressure = by_topic["/t16/load_cell"]
+    assert [m.log_time_ns for m in pressure] == stamps
+    assert [m.message.fluid_pressure for m in pressure] == [float(k) for k in range(n)]
+    assert [m.log_time_ns for m in by_topic["/clock"]] == stamps
+    assert [stamp_ns(m.message.clock) for m in by_topic["/clock"]] == stamps
+    (in_force,) = by_topic["/t16/gains"]
+    assert in_force.message.kp == 2.0 and in_force.log_time_ns == 0
+    s = summarize(path)
+    assert (s.start_ns, s.end_ns) == (0, stamps[-1])
+    assert {t.topic: (t.count, t.samples) for t in s.topics} == {
+        "/t16/load_cell": (n, n), "/clock": (n, n), "/t16/gains": (1, 1)}  # fmt: skip
+    stats = recorder.stats
+    # Not written: every 10th sample's retransmission and the held sample 0 (replaced by the
+    # trial's), the previous episode's tail.
+    assert (stats["/t16/load_cell"].repeated, stats["/t16/load_cell"].outside) == (n // 10 + 1, 3)
+    assert stats["/clock"].received == n
 
 
 def test_messages_delivered_after_close_are_dropped(ros_node, tmp_path):

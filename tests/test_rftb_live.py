@@ -140,8 +140,15 @@ def test_disturbance_trial_through_ros_reproduces_the_offline_figures(procs, ros
 
     for channel in CHANNELS:
         states = read_messages(result.mcap_path, [f"/sftb/{channel}/controller_state"])
-        stamps = {m.log_time_ns for m in states}  # with the free-running episode before
-        assert {k * 1_000_000 for k in range(1001)} <= stamps, channel
+        stamps = [m.log_time_ns for m in states]  # the trial's only, each sample once
+        assert stamps == [k * 1_000_000 for k in range(1001)], channel
+    from pathlib import Path
+
+    from recording_checks import check_recording
+
+    loop = ["/clock"] + [f"/sftb/{c}/{t}" for c in CHANNELS
+                         for t in ("load_cell", "command", "controller_state")]  # fmt: skip
+    check_recording(Path(result.mcap_path), (0, 1000 * 1_000_000), dict.fromkeys(loop, 1001))
     meta = read_metadata(result.mcap_path)["sftb_trial"]
     assert json.loads(meta["trial"])["signals"]["roller_runout"]["rpm"] == 80.0
     assert result.plot_path.endswith("rftb1.png")

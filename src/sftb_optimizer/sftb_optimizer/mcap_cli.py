@@ -4,9 +4,13 @@
   records (the trial's configuration and results);
 - ``sftb-mcap recover IN OUT``: rebuild a recording cut short by a crash (all intact chunks;
   at most the last chunk, < 0.1 s of log time, is lost);
-- ``sftb-mcap record --namespace /sftb --out FILE [--duration S]``: record every topic under
-  the namespace and ``/clock`` until the duration is over or SIGINT/SIGTERM arrives (the
-  project's stand-in for ``ros2 bag record``).
+- ``sftb-mcap record --namespace /sftb --out FILE [--duration S] [--time-base stamp|wall]``:
+  record every topic under the namespace and ``/clock`` until the duration is over or
+  SIGINT/SIGTERM arrives (the project's stand-in for ``ros2 bag record``);
+- ``sftb-mcap play FILE [--rate X] [--topics ...] [--loop]``: publish it back with its
+  ``/clock`` (``ros2 bag play --clock``), :mod:`sftb_optimizer.mcap_play`;
+- ``sftb-mcap export FILE --format csv|parquet [--topics ...] [--out DIR]``: one table per
+  topic, :mod:`sftb_optimizer.mcap_export`.
 
 Bad input exits with code 2 and a one-line reason on stderr.
 """
@@ -66,6 +70,41 @@ def build_parser() -> argparse.ArgumentParser:
     record.add_argument(
         "--duration", type=float, metavar="S", help="stop after S seconds of wall time"
     )
+    record.add_argument(
+        "--time-base",
+        choices=("stamp", "wall"),
+        default="stamp",
+        help="log time: the samples' stamps (lockstep, the default) or the receive time "
+        "(a rig, real time)",
+    )
+    play = sub.add_parser(
+        "play",
+        help="publish a recording back with its /clock",
+        description="Publish every message of FILE on its topic (raw CDR, recorded QoS) in "
+        "log-time order, paced by log time / RATE, with /clock at each message's log time "
+        "(as ros2 bag play --clock).",
+    )
+    play.add_argument("file", type=Path, help="a complete MCAP file")
+    play.add_argument("--rate", type=float, default=1.0, help="speed factor (default 1)")
+    play.add_argument("--topics", nargs="+", metavar="TOPIC", help="only these topics")
+    play.add_argument("--loop", action="store_true", help="start over at the end")
+    play.add_argument(
+        "--wait-subscribers",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="wait up to S seconds for a subscriber on every topic first",
+    )
+    export = sub.add_parser(
+        "export",
+        help="one CSV/Parquet table per topic",
+        description="Write one table per topic: a row per message, a column per field "
+        "(nested fields with dots, array elements indexed), units in the header.",
+    )
+    export.add_argument("file", type=Path, help="a complete MCAP file")
+    export.add_argument("--format", choices=("csv", "parquet"), default="csv")
+    export.add_argument("--topics", nargs="+", metavar="TOPIC", help="only these topics")
+    export.add_argument("--out", type=Path, metavar="DIR", help="folder (default: the file's)")
     return parser
 
 
@@ -152,10 +191,14 @@ def _record(args: argparse.Namespace) -> int:
                     "command": "sftb-mcap record",
                     "namespace": args.namespace,
                     "clock": "/clock",
+                    "time_base": args.time_base,
                     "started_unix_ns": time.time_ns(),
                 },
             )
-            recorder = Recorder(node, writer, namespace=args.namespace, batch=1000, count_lost=True)
+            recorder = Recorder(
+                node, writer, namespace=args.namespace, batch=1000, count_lost=True,
+                time_base=args.time_base, message_info=True,
+            )  # fmt: skip
             print(f"recording {args.namespace} and /clock to {args.out}", flush=True)
             end = None if args.duration is None else time.monotonic() + args.duration
             shown = 0
@@ -171,6 +214,7 @@ def _record(args: argparse.Namespace) -> int:
                     "stopped_unix_ns": time.time_ns(),
                     "counts": recorder.counts,
                     "lost": {t: s.lost for t, s in recorder.stats.items()},
+                    "recording": recorder.report(),
                 },
             )
     finally:
@@ -182,6 +226,37 @@ def _record(args: argparse.Namespace) -> int:
         f"recorded {total} messages on {len(recorder.stats)} topics to {args.out} "
         f"({recorder.lost} lost)"
     )
+    return 0
+
+
+def _play(args: argparse.Namespace) -> int:
+    if not args.rate > 0:
+        raise UsageError(f"--rate {args.rate:g}: must be > 0")
+    summarize(args.file)  # a complete, readable file before any ROS work
+
+    from sftb_sim.rosutil import apply_network_defaults
+
+    apply_network_defaults()
+    import rclpy
+    from rclpy.signals import SignalHandlerOptions
+
+    from sftb_optimizer.mcap_play import play
+
+    stop: list[int] = []
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda signum, _frame: stop.append(signum))
+    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
+    node = rclpy.create_node("sftb_mcap_play")
+    try:
+        sent = play(
+            node, args.file, rate=args.rate, topics=args.topics, loop=args.loop,
+            stop=lambda: bool(stop), wait_subscribers_s=args.wait_subscribers,
+            progress=lambda line: print(line, flush=True),
+        )  # fmt: skip
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+    print(f"published {sent} messages from {args.file}", flush=True)
     return 0
 
 
@@ -202,6 +277,13 @@ def main(argv: list[str] | None = None) -> int:
                 f"{args.input} ({state}; {report.discarded_bytes} bytes discarded) into "
                 f"{args.output}; last log time " + ("-" if last is None else f"{last} ns")
             )
+        elif args.command == "export":
+            from sftb_optimizer.mcap_export import export
+
+            for target in export(args.file, args.format, args.topics, args.out):
+                print(f"wrote {target}")
+        elif args.command == "play":
+            return _play(args)
         else:
             return _record(args)
     except (UsageError, McapFormatError, OSError) as exc:

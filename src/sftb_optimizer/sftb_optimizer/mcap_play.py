@@ -19,11 +19,16 @@ import yaml
 
 from sftb_optimizer.mcap_io import McapFormatError, _check_file
 
-__all__ = ["play"]
+__all__ = ["ACK_TIMEOUT_S", "play"]
+
+ACK_TIMEOUT_S = 30.0
+"""How long the end of playback waits for each topic's readers to acknowledge it [s]."""
 
 
 def _qos(metadata: dict[str, str]):
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    from sftb_sim.rosutil import SAMPLE_DEPTH
 
     try:
         offered = yaml.safe_load(metadata.get("offered_qos_profiles", "[]")) or []
@@ -34,7 +39,8 @@ def _qos(metadata: dict[str, str]):
     best_effort = first.get("reliability") == "best_effort"
     return QoSProfile(
         history=HistoryPolicy.KEEP_LAST,
-        depth=max(int(first.get("depth") or 0), 1000),
+        # Deep enough for a reader that falls behind a trial's burst (the loop's own depth).
+        depth=max(int(first.get("depth") or 0), SAMPLE_DEPTH),
         reliability=ReliabilityPolicy.BEST_EFFORT if best_effort else ReliabilityPolicy.RELIABLE,
         durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE,
     )
@@ -87,6 +93,7 @@ def play(
     from rosgraph_msgs.msg import Clock
 
     from sftb_optimizer.recorder import _message_class
+    from sftb_sim.rosutil import SAMPLE_DEPTH
 
     if not rate > 0:
         raise McapFormatError(f"--rate {rate:g}: must be > 0")
@@ -111,7 +118,7 @@ def play(
                 raise McapFormatError(f"{ch.topic}: type {schema.name} not installed") from exc
             publishers[cid] = node.create_publisher(msg_class, ch.topic, _qos(ch.metadata))
     clock_pub = node.create_publisher(
-        Clock, "/clock", QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+        Clock, "/clock", QoSProfile(depth=SAMPLE_DEPTH, reliability=ReliabilityPolicy.RELIABLE)
     )
     deadline = time.monotonic() + wait_subscribers_s
     while (
@@ -130,7 +137,7 @@ def play(
             start_log = last_log = None
             for _, channel, message in reader.iter_messages(log_time_order=True):
                 if stop():
-                    return sent
+                    break
                 pub = publishers.get(channel.id)
                 if pub is None:
                     continue
@@ -148,4 +155,12 @@ def play(
                 sent += 1
         progress(f"played {sent} messages")
         if not loop or stop():
-            return sent
+            break
+    # As ros2 bag play --wait-for-all-acked: a reliable reader that fell behind gets the rest
+    # from the writers' history, which ends with this process.
+    from rclpy.duration import Duration
+
+    for pub in (*publishers.values(), clock_pub):
+        if not stop():
+            pub.wait_for_all_acked(Duration(seconds=ACK_TIMEOUT_S))
+    return sent

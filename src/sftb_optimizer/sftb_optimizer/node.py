@@ -907,8 +907,8 @@ class OptimizerNode:
         }
         with TrialRecording(
             path, {k: json.dumps(v) for k, v in summary.items()}, name="sftb_optimization"
-        ):
-            pass
+        ) as rec:
+            _write_run_messages(rec, history, out)
         plots.convergence_figure(self.out_dir / f"{run_id}-convergence.png", history)
         band = config.band
         omega = band_omega(band)
@@ -921,6 +921,42 @@ class OptimizerNode:
             band,
             title=f"Final design's sensitivities ({config.ceilings} ceilings, band {band})",
         )
+
+
+#: Topics of an optimize-*.mcap file: one OptimizationStep per history entry, then the
+#: final design (the action's OptimizationResult).
+RUN_HISTORY_TOPIC = "/optimization/history"
+RUN_RESULT_TOPIC = "/optimization/result"
+
+
+def _write_run_messages(rec, history, out) -> None:
+    """The run as data (so Foxglove plots it): its convergence history and final design.
+
+    The file's time base is the evaluation count, one second per objective evaluation (the
+    history has no clock of its own): each step is logged (and stamped) at its evaluation,
+    the final design (``out``, as sent to the client) at the last one.
+    """
+    from rclpy.serialization import serialize_message
+
+    from sftb_msgs.msg import OptimizationStep
+    from sftb_optimizer.mcap_io import channel_metadata
+
+    rec.add_channel(RUN_HISTORY_TOPIC, "sftb_msgs/msg/OptimizationStep", channel_metadata())
+    rec.add_channel(RUN_RESULT_TOPIC, "sftb_msgs/msg/OptimizationResult", channel_metadata())
+    last_ns = 0
+    for k, (evaluation, best, violation) in enumerate(history):
+        step = OptimizationStep(
+            evaluation=int(evaluation),
+            best_objective=float(best),
+            constraint_violation=float(violation),
+        )
+        t_ns = int(evaluation) * 1_000_000_000
+        step.header.stamp.sec = int(evaluation)
+        rec.write(RUN_HISTORY_TOPIC, "sftb_msgs/msg/OptimizationStep", serialize_message(step),
+                  t_ns, t_ns, k)  # fmt: skip
+        last_ns = max(last_ns, t_ns)
+    rec.write(RUN_RESULT_TOPIC, "sftb_msgs/msg/OptimizationResult", serialize_message(out),
+              last_ns, last_ns)  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -9,17 +9,18 @@ once a publisher has been discovered, with a QoS compatible with what the publis
 ``gains`` and ``plant_parameters`` deliver their last sample), and the offered profiles are
 stored as the channel's ``offered_qos_profiles``.
 
-One time base per file (``time_base``), as rosbag2 records: ``"stamp"`` (lockstep,
-simulated time; rosbag2 with ``--use-sim-time`` logs at the ``/clock`` time of reception): a
-sample is logged at its stamp; ``"wall"`` (a rig, real time): every message at its receive
-time (system clock, ns since the Unix epoch). A message without a stamp (``gains``,
-``plant_parameters``) is logged at the loop's current time (the latest sample's stamp, or its
-receive time); latched ones in force when the recording's first sample arrives are logged at
-that sample's time. With ``trial=True`` nothing is recorded before :meth:`Recorder.begin`
-(and in lockstep each stamped topic starts at its episode's stamp-0 sample), so a trial's
-file spans the trial. Publish time = the send time (DDS source timestamp) when the callbacks
-take the message info (``message_info=True``, wait-set executors only: rclpy's
-EventsExecutor fails on such callbacks, measured), else the receive time.
+One time base per file (``time_base``), as rosbag2 records: ``"stamp"`` (lockstep, simulated
+time; rosbag2 with ``--use-sim-time`` logs at the ``/clock`` time of reception): a sample is
+logged at its stamp; ``"wall"`` (a rig, real time): every message at its receive time
+(system clock, ns since the Unix epoch). A message of another topic (``gains``,
+``plant_parameters``: their stamps are wall-clock times) is logged at the loop's current
+time (the latest sample's stamp, or its receive time); latched ones in force when the
+recording's first sample arrives are logged at that sample's time. With ``trial=True``
+nothing is recorded before :meth:`Recorder.begin` (and in lockstep each stamped topic starts
+at its episode's stamp-0 sample), so a trial's file spans the trial. Publish time = the send
+time (DDS source timestamp) when the callbacks take the message info (``message_info=True``,
+wait-set executors only: rclpy's EventsExecutor fails on such callbacks, measured), else the
+receive time.
 
 Each sample once: a stamped sample whose stamp is not after the topic's last recorded one (a
 retransmission, a held twin's repeated sample) is counted (:attr:`TopicStats.repeated`), not
@@ -63,7 +64,15 @@ from sftb_optimizer.mcap_io import (
     message_definition,
 )
 
-__all__ = ["CLOCK_PENDING", "DEFAULT_DEPTH", "LOOP_STAMPS", "TIME_BASES", "Recorder", "TopicStats"]
+__all__ = [
+    "CLOCK_PENDING",
+    "DEFAULT_DEPTH",
+    "LOOP_STAMPS",
+    "SAMPLE_TOPICS",
+    "TIME_BASES",
+    "Recorder",
+    "TopicStats",
+]
 
 DEFAULT_DEPTH = 10_000
 """Depth of each subscription's queue [messages] (about 3 s of a lockstep sample topic)."""
@@ -73,6 +82,10 @@ clock at reception (a rig, real time)."""
 LOOP_STAMPS = 65_536
 """Recent loop-sample stamps a ``/clock`` message is matched against [count] (6.5 s of the
 lockstep loop at 1e-4 s; a /clock message arrives within milliseconds of its sample)."""
+SAMPLE_TOPICS = ("load_cell", "command", "controller_state")
+"""Last name parts of the loop's sample topics: their stamps are the loop's time (a lockstep
+sample's). Other stamped topics (``gains``, ``plant_parameters`` ...) carry the wall-clock
+time they were published and are logged like topics without a stamp."""
 CLOCK_PENDING = 4096
 """``/clock`` messages waiting for their loop sample, at most [count]."""
 
@@ -165,7 +178,9 @@ class Recorder:
         Take each message's info (send and receive time); wait-set executors only.
     clock_follows
         Record ``/clock`` only at the stamps of the samples of topics with this last name
-        part (None: ``/clock`` like any stamped topic).
+        part (None: ``/clock`` like a sample topic).
+    sample_topics
+        Last name parts of the sample topics (:data:`SAMPLE_TOPICS`).
 
     Raises
     ------
@@ -189,6 +204,7 @@ class Recorder:
         trial: bool = False,
         message_info: bool = False,
         clock_follows: str | None = "load_cell",
+        sample_topics: Sequence[str] = SAMPLE_TOPICS,
     ) -> None:
         from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 
@@ -220,6 +236,7 @@ class Recorder:
         self._stamp_base = time_base == "stamp"
         self.message_info = bool(message_info)
         self._clock_follows = clock_follows
+        self._sample_names = frozenset(sample_topics)
         self._write = writer.write
         self._armed = bool(trial)  # a trial's recording: wait for begin()
         self._open = not trial
@@ -320,7 +337,7 @@ class Recorder:
         stamped = has_leading_stamp(type_name)
         if topic == "/clock" and self._clock_follows is not None:
             take = self._clock_taker(stats)
-        elif stamped:
+        elif stamped and (topic == "/clock" or topic.rsplit("/", 1)[-1] in self._sample_names):
             take = self._sample_taker(stats, topic.endswith(f"/{self._clock_follows}"))
         else:
             take = self._unstamped_taker(stats, latched)
@@ -511,7 +528,7 @@ class Recorder:
         return take
 
     def _unstamped_taker(self, stats: TopicStats, latched: bool):
-        """Callback body of a topic without a stamp (``gains``, ``plant_parameters`` ...).
+        """Callback body of a topic that is not a sample topic (``gains``, ``plant_parameters``).
 
         Logged at the loop's current time: the latest sample's stamp (lockstep) or the
         receive time (wall clock). Before the recording's first sample, a latched topic's
@@ -522,7 +539,7 @@ class Recorder:
         def take(data: bytes, info: dict | None) -> None:
             recv, publish_ns = self._times(info)
             if not self._started:
-                if self._open and (latched or not self._armed):
+                if latched or not self._armed:  # the one in force, or no trial
                     if stats.topic in self._pending:
                         stats.repeated += 1
                     self._pending[stats.topic] = (stats, data, publish_ns)
@@ -636,6 +653,8 @@ class Recorder:
         """
         for flush in self._flushers:
             flush()
+        if not self._started and not self._armed and self._pending:
+            self._start_at(0)  # no sample at all: the loop's time before its first
         self._closed = True
         for sub in self._subscriptions:
             self.node.destroy_subscription(sub)
