@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 import pytest
+from recording_checks import check_recording
 from rosbags.highlevel import AnyReader
 from test_mcap_io import CLOCK, FLUID, chunk_indexes, clock_cdr, fluid_cdr
 
@@ -56,6 +57,20 @@ def test_summary_lists_topics_counts_time_range_and_metadata(trial_file, capsys)
     assert "  trial_id = cli" in out and "  kp = 1e-07" in out and "  iae = 1418.5" in out
 
 
+def test_summary_tells_messages_from_samples(tmp_path, capsys):
+    """A sample recorded twice (a file from before each-sample-once, or another writer) shows
+    as one more message than samples."""
+    path = tmp_path / "twice.mcap"
+    with TrialRecording(path) as rec:
+        for k in (0, 1, 1, 2):
+            rec.write("/sftb/load_cell", FLUID, fluid_cdr(k * PERIOD_NS, k), k * PERIOD_NS)
+    assert main(["summary", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert (
+        "/sftb/load_cell  sensor_msgs/msg/FluidPressure          4          3  0 .. 200000" in out
+    )
+
+
 def test_recover_rebuilds_a_file_cut_short(trial_file, tmp_path):
     cut = tmp_path / "cut.mcap"
     last = chunk_indexes(trial_file)[-1]
@@ -68,6 +83,7 @@ def test_recover_rebuilds_a_file_cut_short(trial_file, tmp_path):
     )
     assert "cut short" in out and out.rstrip().endswith("last log time 199900000 ns")
     assert len(read_messages(fixed)) == 4000
+    check_recording(fixed, (0, 1999 * 100_000), {"/sftb/load_cell": 2000, "/clock": 2000})
     with AnyReader([fixed]) as reader:
         assert reader.message_count == 4000
     meta = read_metadata(fixed)
@@ -126,6 +142,7 @@ def check_loop_recording(path: Path) -> dict[str, int]:
     loop's publishers keep only 100 samples, about 30 ms, for a reliable reader to repair a
     dropped packet; DDS may report a few less than it lost).
     """
+    check_recording(path)  # rosbags decodes every message, each sample once, rosbag2 record
     topics = {t.topic: t.count for t in summarize(path).topics}
     assert {"/clock", "/sftb/load_cell", "/sftb/command", "/sftb/controller_state",
             "/sftb/plant_parameters"} <= set(topics)  # fmt: skip

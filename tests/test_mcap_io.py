@@ -492,3 +492,57 @@ def test_sigkill_mid_write_loses_at_most_the_last_tenth_of_a_second(tmp_path):
         # Samples are 1e-4 s apart: everything logged 0.1 s or more before the last written
         # sample is there (the open chunk spans < 0.1 s: at most 1000 samples).
         assert last_written - last_recovered <= 1000, (run, last_written, last_recovered)
+
+
+# --- rosbag2 conventions -------------------------------------------------------------------
+
+
+def test_the_rosbag2_metadata_record_is_the_one_rosbag2_writes(tmp_path):
+    """The ``rosbag2`` record (serialized BagMetadata, version 9) holds what rosbags' own
+    rosbag2 writer (version 9, MCAP storage) puts there for the same topics and messages, in
+    the key order of Jazzy's encoder; and rosbag2's first record (at open) comes first."""
+    import yaml
+    from recording_checks import BAG_METADATA_KEYS
+    from rosbags.rosbag2 import StoragePlugin, Writer
+
+    latched = QosProfile(history="keep_last", depth=1, durability="transient_local")
+    ours = tmp_path / "ours.mcap"
+    with McapWriter(ours) as w:
+        w.add_channel(
+            "/sftb/load_cell", FLUID, mcap_io.channel_metadata([QosProfile()], "RIHS01_a")
+        )
+        w.add_channel("/sftb/gains", "sftb_msgs/msg/PIGains",
+                      mcap_io.channel_metadata([latched], "RIHS01_b"))  # fmt: skip
+        for k in range(5):
+            w.write("/sftb/load_cell", FLUID, fluid_cdr(k * 100_000, k), k * 100_000 + 7)
+    theirs_dir = tmp_path / "theirs"
+    writer = Writer(theirs_dir, version=9, storage_plugin=StoragePlugin.MCAP)
+    writer.open()
+    conns = {
+        topic: writer.add_connection(topic, kind, msgdef=message_definition(kind), rihs01=hsh,
+                                     offered_qos_profiles=parse_qos(qos_yaml([q])))
+        for topic, kind, hsh, q in (("/sftb/load_cell", FLUID, "RIHS01_a", QosProfile()),
+                                    ("/sftb/gains", "sftb_msgs/msg/PIGains", "RIHS01_b", latched))
+    }  # fmt: skip
+    for k in range(5):
+        writer.write(conns["/sftb/load_cell"], k * 100_000 + 7, fluid_cdr(k * 100_000, k))
+    writer.close()
+    (theirs,) = theirs_dir.glob("*.mcap")
+
+    def records(path: Path) -> list[dict]:
+        with open(path, "rb") as f:
+            return [yaml.safe_load(m.metadata["serialized_metadata"])
+                    for m in make_reader(f).iter_metadata() if m.name == "rosbag2"]  # fmt: skip
+
+    first, last = records(ours)
+    (want,) = records(theirs)
+    assert list(last) == BAG_METADATA_KEYS
+    for meta in (last, want):
+        meta["ros_distro"] = "-"
+        meta["relative_file_paths"] = ["-"]
+        meta["files"][0]["path"] = "-"
+        meta["topics_with_message_count"].sort(key=lambda t: t["topic_metadata"]["name"])
+    assert last == want
+    # At open: nothing yet, starting_time the largest time point (rosbag2's init_metadata).
+    assert first["message_count"] == 0 and first["topics_with_message_count"] == []
+    assert first["starting_time"]["nanoseconds_since_epoch"] == 2**63 - 1

@@ -3,6 +3,7 @@ sftb-controller) logged on its sample stamps, latched and headerless topics, sel
 
 from __future__ import annotations
 
+import itertools
 import time
 from collections import defaultdict
 
@@ -73,11 +74,17 @@ def test_the_lockstep_loop_is_recorded_on_its_sample_stamps(procs, ros_node, tmp
     commands = {m.log_time_ns: m.message.command_v for m in by_topic["/sftb/command"]}
     assert all(s.message.command_v == commands[s.log_time_ns] for s in states
                if s.log_time_ns in commands)  # fmt: skip
-    # The latched model (stamped with the wall clock) on the loop's time: its first sample's.
+    # The latched model (stamped with the wall clock) on the loop's time: the first sample's,
+    # or the latest sample's when its topic was subscribed later (one time base per file).
     (model,) = by_topic["/sftb/plant_parameters"]
-    assert model.log_time_ns == min(m.log_time_ns for t in LOOP_TOPICS for m in by_topic[t])
+    loop_times = [m.log_time_ns for t in LOOP_TOPICS for m in by_topic[t]]
+    assert min(loop_times) <= model.log_time_ns <= max(loop_times)
     topics = {t.topic: t for t in summarize(path).topics}
-    assert all(t.count == t.samples for t in topics.values())  # each sample once
+    # Each sample once per episode (a twin starting up restarts at stamp 0 a few times):
+    # in file order each stamp follows its predecessor or starts an episode at 0.
+    for topic in LOOP_TOPICS - {"/clock"}:
+        stamps = [m.log_time_ns for m in sorted(by_topic[topic], key=lambda m: m.publish_time_ns)]
+        assert all(b > a or b == 0 for a, b in itertools.pairwise(stamps)), topic
     assert "reliability: reliable" in topics["/sftb/load_cell"].metadata["offered_qos_profiles"]
     latched = topics["/sftb/plant_parameters"].metadata["offered_qos_profiles"]
     assert "durability: transient_local" in latched

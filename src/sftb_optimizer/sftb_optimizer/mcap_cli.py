@@ -158,6 +158,22 @@ def format_summary(s: RecordingSummary) -> str:
     return "\n".join(lines)
 
 
+def _ros_node(name: str):
+    """rclpy started with the project's network defaults and a node ``name``; SIGINT and
+    SIGTERM append to the returned list (the command stops when it is not empty)."""
+    from sftb_sim.rosutil import apply_network_defaults
+
+    apply_network_defaults()
+    import rclpy
+    from rclpy.signals import SignalHandlerOptions
+
+    stop: list[int] = []
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda signum, _frame: stop.append(signum))
+    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
+    return rclpy.create_node(name), stop
+
+
 def _record(args: argparse.Namespace) -> int:
     if not args.namespace.startswith("/"):
         raise UsageError(f"--namespace {args.namespace!r}: must start with '/'")
@@ -166,21 +182,13 @@ def _record(args: argparse.Namespace) -> int:
     if not args.out.parent.is_dir():
         raise UsageError(f"--out {args.out}: folder {args.out.parent} does not exist")
 
-    from sftb_sim.rosutil import apply_network_defaults
-
-    apply_network_defaults()
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
-    from rclpy.signals import SignalHandlerOptions
 
     from sftb_optimizer.mcap_io import McapWriter
     from sftb_optimizer.recorder import Recorder
 
-    stop: list[int] = []
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda signum, _frame: stop.append(signum))
-    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
-    node = rclpy.create_node("sftb_mcap_record")
+    node, stop = _ros_node("sftb_mcap_record")
     executor = SingleThreadedExecutor()
     executor.add_node(node)
     try:
@@ -234,19 +242,11 @@ def _play(args: argparse.Namespace) -> int:
         raise UsageError(f"--rate {args.rate:g}: must be > 0")
     summarize(args.file)  # a complete, readable file before any ROS work
 
-    from sftb_sim.rosutil import apply_network_defaults
-
-    apply_network_defaults()
     import rclpy
-    from rclpy.signals import SignalHandlerOptions
 
     from sftb_optimizer.mcap_play import play
 
-    stop: list[int] = []
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda signum, _frame: stop.append(signum))
-    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
-    node = rclpy.create_node("sftb_mcap_play")
+    node, stop = _ros_node("sftb_mcap_play")
     try:
         sent = play(
             node, args.file, rate=args.rate, topics=args.topics, loop=args.loop,
