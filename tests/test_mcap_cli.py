@@ -109,11 +109,18 @@ def test_recover_rebuilds_a_file_cut_short(trial_file, tmp_path):
         (["record", "--out", "{tmp}/no/r.mcap"], "does not exist"),
         (["record", "--duration", "1"], "the following arguments are required: --out"),
         (["record", "--out", "{tmp}/r.mcap", "--duration", "x"], "invalid float value: 'x'"),
+        (["record", "--out", "{tmp}/r.mcap", "--time-base", "sim"], "invalid choice: 'sim'"),
+        (["play", "{tmp}/cut.mcap"], "cut short (no footer); use sftb-mcap recover"),
+        (["play", "{tmp}/junk.mcap", "--rate", "0"], "--rate 0: must be > 0"),
+        (["export", "{tmp}/junk.mcap"], "junk.mcap: not an MCAP file"),
+        (["export", "{tmp}/ok.mcap", "--format", "xls"], "invalid choice: 'xls'"),
+        (["export", "{tmp}/ok.mcap", "--topics", "/nope"], "no topic /nope (it has /clock, /sftb"),
     ],
 )
 def test_bad_input_exits_2_with_one_line(trial_file, tmp_path, capsys, args, reason):
     (tmp_path / "junk.mcap").write_bytes(b"this is not mcap data")
     (tmp_path / "cut.mcap").write_bytes(trial_file.read_bytes()[:-100])
+    (tmp_path / "ok.mcap").write_bytes(trial_file.read_bytes())
     args = [a.format(tmp=tmp_path) for a in args]
     assert main(args) == 2
     captured = capsys.readouterr()

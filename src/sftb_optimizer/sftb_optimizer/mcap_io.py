@@ -14,7 +14,11 @@ One file per trial (and per optimisation run), in the layout ``ros2 bag record``
   once, so a process killed mid-trial loses at most the chunk it was filling (< 0.1 s of log
   time) and :func:`recover` rebuilds a valid file from the rest;
 - metadata records (``sftb_trial``: the trial's configuration, then its results), string
-  values (anything else JSON-encoded).
+  values (anything else JSON-encoded), and the ``rosbag2`` record rosbag2's MCAP storage
+  plugin writes (the bag's metadata, :func:`rosbag2_metadata_yaml`) when the file opens and
+  when it closes;
+- one time base per file (the recorder's: the samples' stamps or the wall clock), message
+  ``sequence`` 0 as rosbag2 writes it unless a caller gives one.
 
 Files open with the ``mcap`` reader and ``mcap_ros2.decoder.DecoderFactory``
 (:func:`read_messages`), with ``rosbags`` (``rosbags.rosbag2.Reader(path)`` or
