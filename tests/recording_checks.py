@@ -73,15 +73,22 @@ def check_recording(
         assert meta["duration"]["nanoseconds"] == stats.message_end_time - stats.message_start_time
     if span_ns is not None:
         assert (stats.message_start_time, stats.message_end_time) == span_ns
+    with open(path, "rb") as f:
+        raw: dict[str, list[bytes]] = defaultdict(list)
+        for _, channel, message in make_reader(f).iter_messages(log_time_order=False):
+            raw[channel.topic].append(message.data)
+    distinct = {}
     for topic, items in messages.items():
         if not is_sample_topic(topic):
             continue
         stamps = [stamp_of(m) for _, m in items]
         if stamp_base:
             assert all(log == s for (log, _), s in zip(items, stamps, strict=True)), topic
-        if stamps:  # each sample once
-            repeated = [s for s, n in Counter(stamps).items() if n > 1]
-            assert not repeated, (topic, repeated[:5])
+        # Each sample once: no message twice (a retransmission); another message at a
+        # sample's stamp (the controller's safe answer to a silent twin) is not a sample.
+        again = [n for n in Counter(raw[topic]).values() if n > 1]
+        assert not again, (topic, len(again))
+        distinct[topic] = len(set(stamps))
     if samples is not None:
-        assert {t: len(messages.get(t, [])) for t in samples} == samples
+        assert {t: distinct.get(t, len(messages.get(t, []))) for t in samples} == samples
     return messages

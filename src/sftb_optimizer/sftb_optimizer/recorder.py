@@ -22,12 +22,13 @@ time (DDS source timestamp) when the callbacks take the message info (``message_
 wait-set executors only: rclpy's EventsExecutor fails on such callbacks, measured), else the
 receive time.
 
-Each sample once: a stamped sample whose stamp is not after the topic's last recorded one (a
-retransmission, a held twin's repeated sample) is counted (:attr:`TopicStats.repeated`), not
-written. ``/clock`` is recorded only at the stamps of recorded ``load_cell`` samples (the
-loop's clock source, the lockstep twin, publishes it with each), each stamp once: a foreign
-``/clock`` publisher's messages are not recorded (rclpy does not say which writer sent a
-message, so the content decides).
+Each sample once: a sample stamped before the topic's last recorded one, or again at that
+stamp with the same bytes (a retransmission, a held twin's repeated sample), is counted
+(:attr:`TopicStats.repeated`), not written; a different message at the last stamp (the
+controller's safe answer to a silent twin) is. ``/clock`` is recorded only at the stamps of
+recorded ``load_cell`` samples (the loop's clock source, the lockstep twin, publishes it
+with each), each stamp once: a foreign ``/clock`` publisher's messages are not recorded
+(rclpy does not say which writer sent a message, so the content decides).
 
 Throughput, measured on the lab PC (2 cores; bench/bench_recorder.py). With a wait-set
 executor (``SingleThreadedExecutor``, ``MultiThreadedExecutor``) rclpy takes one message per
@@ -86,6 +87,10 @@ SAMPLE_TOPICS = ("load_cell", "command", "controller_state")
 """Last name parts of the loop's sample topics: their stamps are the loop's time (a lockstep
 sample's). Other stamped topics (``gains``, ``plant_parameters`` ...) carry the wall-clock
 time they were published and are logged like topics without a stamp."""
+RETRANSMIT_WINDOW_NS = 1_000_000_000
+"""A sample 0 identical to its episode's and received this soon after it is a retransmission
+[ns] (the twin resends an unanswered sample after ``retransmit_s``, 0.05 s by default; a new
+episode identical to the last, e.g. the same trial again, comes a trial's length later)."""
 CLOCK_PENDING = 4096
 """``/clock`` messages waiting for their loop sample, at most [count]."""
 
@@ -419,14 +424,19 @@ class Recorder:
     def _sample_taker(self, stats: TopicStats, clock_follows: bool):
         """Callback body of a stamped topic: each sample once, from the trial's start.
 
-        A sample whose stamp is not after the topic's latest recorded one is a
-        retransmission (or an earlier episode's) and is counted in ``stats.repeated``, not
-        written. In lockstep (``time_base="stamp"``) a stamp-0 sample starts an episode;
-        after :meth:`begin` a topic waits for it and keeps the latest stamp-0 sample until
-        one stamped later follows (a twin held at sample 0 sends it again and again; the
-        trial's sample 0 is the last before sample 1).
+        A sample stamped before the topic's latest recorded one (an earlier episode's), or
+        at its stamp with the same bytes (a retransmission), is counted in
+        ``stats.repeated``, not written; another message at the latest stamp is (the
+        controller's safe answer to a silent twin carries the last sample's stamp). In
+        lockstep (``time_base="stamp"``) a stamp-0 sample starts an episode (unless it is
+        the episode's sample 0 again, see :data:`RETRANSMIT_WINDOW_NS`); after
+        :meth:`begin` a topic waits for it and keeps the latest stamp-0 sample until one
+        stamped later follows (a twin held at sample 0 sends it again and again; the trial's
+        sample 0 is the last before sample 1).
         """
         pending: list = []  # the topic's last stamp-0 sample, waiting for its successor
+        last_data = [b""]  # the latest message written: a retransmission repeats it
+        zero_data = [b"", 0]  # the episode's sample 0 as written, and when it came [ns]
         stamp_base = self._stamp_base
 
         def take(data: bytes, info: dict | None) -> None:
@@ -436,6 +446,9 @@ class Recorder:
                 stats.outside += 1
                 return
             last = stats.last_stamp_ns
+            if stamp == 0 and data == zero_data[0] and recv - zero_data[1] < RETRANSMIT_WINDOW_NS:
+                stats.repeated += 1  # the episode's sample 0 again (a late retransmission)
+                return
             if stamp_base and stamp == 0 and (last is None or last > 0):
                 if self._armed:  # wait for its successor (see above)
                     if pending:
@@ -451,16 +464,20 @@ class Recorder:
                     if clock_follows:
                         self._new_episode()
                     self._write_sample(stats, pending[0][0], 0, pending[0][1], pending[0][2])
+                    zero_data[:] = [pending[0][0], pending[0][1]]
                     pending.clear()
                     if clock_follows:
                         self._sample_seen(0)
                 elif self._armed and stamp_base:
                     stats.outside += 1  # the previous episode's
                     return
-            elif stamp <= last:
+            elif stamp < last or (stamp == last and data == last_data[0]):
                 stats.repeated += 1
                 return
             self._write_sample(stats, data, stamp, recv, publish_ns)
+            last_data[0] = data
+            if stamp == 0:
+                zero_data[:] = [data, recv]
             if clock_follows:
                 self._sample_seen(stamp)
 
