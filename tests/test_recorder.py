@@ -167,9 +167,9 @@ PERIOD_NS = 100_000
 
 def test_a_trial_is_recorded_once_per_sample_on_its_own_clock(ros_node, tmp_path):
     """What reaches a trial's file (lockstep, the recorder started before the trial): not
-    the previous episode's tail, not a twin held at sample 0 sending it again, not a
-    retransmission, not a foreign /clock; the latched gains in force at the trial's first
-    sample, logged there; each topic's samples once, in the samples' time base."""
+    the previous episode's tail, not a retransmission, not a foreign /clock; the latched
+    gains in force at the trial's first sample, logged there; each topic's samples once, in
+    the samples' time base."""
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
     from rosgraph_msgs.msg import Clock
     from sensor_msgs.msg import FluidPressure
@@ -229,8 +229,10 @@ def test_a_trial_is_recorded_once_per_sample_on_its_own_clock(ros_node, tmp_path
         by_topic[m.topic].append(m)
     stamps = [k * PERIOD_NS for k in range(n)]
     pressure = by_topic["/t16/load_cell"]
-    assert [m.log_time_ns for m in pressure] == stamps
-    assert [m.message.fluid_pressure for m in pressure] == [float(k) for k in range(n)]
+    assert [m.log_time_ns for m in pressure] == [0, *stamps]
+    # Both messages stamped 0 after begin(): the held twin's and the trial's (its reader
+    # tells them apart), each once; every later sample once.
+    assert [m.message.fluid_pressure for m in pressure] == [-2.0] + [float(k) for k in range(n)]
     assert [m.log_time_ns for m in by_topic["/clock"]] == stamps
     assert [stamp_ns(m.message.clock) for m in by_topic["/clock"]] == stamps
     (in_force,) = by_topic["/t16/gains"]
@@ -238,11 +240,10 @@ def test_a_trial_is_recorded_once_per_sample_on_its_own_clock(ros_node, tmp_path
     s = summarize(path)
     assert (s.start_ns, s.end_ns) == (0, stamps[-1])
     assert {t.topic: (t.count, t.samples) for t in s.topics} == {
-        "/t16/load_cell": (n, n), "/clock": (n, n), "/t16/gains": (1, 1)}  # fmt: skip
+        "/t16/load_cell": (n + 1, n), "/clock": (n, n), "/t16/gains": (1, 1)}  # fmt: skip
     stats = recorder.stats
-    # Not written: every 10th sample's retransmission and the held sample 0 (replaced by the
-    # trial's), the previous episode's tail.
-    assert (stats["/t16/load_cell"].repeated, stats["/t16/load_cell"].outside) == (n // 10 + 1, 3)
+    # Not written: every 10th sample's retransmission, the previous episode's tail.
+    assert (stats["/t16/load_cell"].repeated, stats["/t16/load_cell"].outside) == (n // 10, 3)
     assert stats["/clock"].received == n
 
 

@@ -91,6 +91,8 @@ RETRANSMIT_WINDOW_NS = 1_000_000_000
 """A sample 0 identical to its episode's and received this soon after it is a retransmission
 [ns] (the twin resends an unanswered sample after ``retransmit_s``, 0.05 s by default; a new
 episode identical to the last, e.g. the same trial again, comes a trial's length later)."""
+PENDING_ZEROS = 16
+"""Distinct stamp-0 messages a topic keeps while it waits for its episode's sample 1 [count]."""
 CLOCK_PENDING = 4096
 """``/clock`` messages waiting for their loop sample, at most [count]."""
 
@@ -430,11 +432,12 @@ class Recorder:
         controller's safe answer to a silent twin carries the last sample's stamp). In
         lockstep (``time_base="stamp"``) a stamp-0 sample starts an episode (unless it is
         the episode's sample 0 again, see :data:`RETRANSMIT_WINDOW_NS`); after
-        :meth:`begin` a topic waits for it and keeps the latest stamp-0 sample until one
-        stamped later follows (a twin held at sample 0 sends it again and again; the trial's
-        sample 0 is the last before sample 1).
+        :meth:`begin` a topic waits for it and keeps its distinct stamp-0 messages (at most
+        :data:`PENDING_ZEROS`) until one stamped later follows, then writes them all: a twin
+        held at sample 0 before the trial and the trial's own sample 0 are both stamped 0, and
+        which is the trial's is for its reader to tell (the last before sample 1).
         """
-        pending: list = []  # the topic's last stamp-0 sample, waiting for its successor
+        pending: list = []  # the topic's distinct stamp-0 messages, waiting for a successor
         last_data = [b""]  # the latest message written: a retransmission repeats it
         zero_data = [b"", 0]  # the episode's sample 0 as written, and when it came [ns]
         stamp_base = self._stamp_base
@@ -451,9 +454,15 @@ class Recorder:
                 return
             if stamp_base and stamp == 0 and (last is None or last > 0):
                 if self._armed:  # wait for its successor (see above)
-                    if pending:
+                    if last is not None:
+                        pending.clear()  # a restart: the episode begins again
+                    if any(data == p[0] for p in pending):
                         stats.repeated += 1
-                    pending[:] = [(data, recv, publish_ns)]
+                    else:
+                        if len(pending) == PENDING_ZEROS:
+                            pending.pop(0)
+                            stats.outside += 1
+                        pending.append((data, recv, publish_ns))
                     stats.last_stamp_ns = None
                     return
                 last = None  # a new episode: record it
@@ -463,8 +472,9 @@ class Recorder:
                 if pending:  # the episode's sample 0, then this one
                     if clock_follows:
                         self._new_episode()
-                    self._write_sample(stats, pending[0][0], 0, pending[0][1], pending[0][2])
-                    zero_data[:] = [pending[0][0], pending[0][1]]
+                    for zero in pending:
+                        self._write_sample(stats, zero[0], 0, zero[1], zero[2])
+                    zero_data[:] = [pending[-1][0], pending[-1][1]]
                     pending.clear()
                     if clock_follows:
                         self._sample_seen(0)
@@ -483,7 +493,8 @@ class Recorder:
 
         def flush() -> None:  # at close: a stamp-0 sample nothing followed
             if pending and stats.last_stamp_ns is None and self._open:
-                self._write_sample(stats, pending[0][0], 0, pending[0][1], pending[0][2])
+                for zero in pending:
+                    self._write_sample(stats, zero[0], 0, zero[1], zero[2])
                 pending.clear()
 
         self._flushers.append(flush)
