@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 import pytest
+from recording_checks import check_recording
 from rosbags.highlevel import AnyReader
 from test_mcap_io import CLOCK, FLUID, chunk_indexes, clock_cdr, fluid_cdr
 
@@ -42,11 +43,32 @@ def test_summary_lists_topics_counts_time_range_and_metadata(trial_file, capsys)
     assert main(["summary", str(trial_file)]) == 0
     out = capsys.readouterr().out
     assert "profile ros2" in out and "messages: 6000 in 3 chunks" in out
-    assert "log time: 0.000000000 .. 0.299900000 s" in out
-    assert "/sftb/load_cell  sensor_msgs/msg/FluidPressure       3000" in out
-    assert "/clock           rosgraph_msgs/msg/Clock             3000" in out
+    assert "log time: 0 .. 299900000 ns (span 299900000 ns = 0.299900000 s" in out
+    assert (
+        "/sftb/load_cell  sensor_msgs/msg/FluidPressure       3000       3000  0 .. 299900000"
+        in out
+    )
+    assert (
+        "/clock           rosgraph_msgs/msg/Clock             3000       3000  0 .. 299900000"
+        in out
+    )
+    assert "metadata rosbag2: rosbag2 bag metadata, version 9" in out
     assert "metadata sftb_trial:" in out
     assert "  trial_id = cli" in out and "  kp = 1e-07" in out and "  iae = 1418.5" in out
+
+
+def test_summary_tells_messages_from_samples(tmp_path, capsys):
+    """A sample recorded twice (a file from before each-sample-once, or another writer) shows
+    as one more message than samples."""
+    path = tmp_path / "twice.mcap"
+    with TrialRecording(path) as rec:
+        for k in (0, 1, 1, 2):
+            rec.write("/sftb/load_cell", FLUID, fluid_cdr(k * PERIOD_NS, k), k * PERIOD_NS)
+    assert main(["summary", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert (
+        "/sftb/load_cell  sensor_msgs/msg/FluidPressure          4          3  0 .. 200000" in out
+    )
 
 
 def test_recover_rebuilds_a_file_cut_short(trial_file, tmp_path):
@@ -56,8 +78,12 @@ def test_recover_rebuilds_a_file_cut_short(trial_file, tmp_path):
     fixed = tmp_path / "fixed.mcap"
     code, out, err = run("recover", str(cut), str(fixed))
     assert code == 0, err
-    assert "recovered 4000 messages from 2 intact chunks" in out and "cut short" in out
+    assert (
+        "recovered 4000 messages, 2 schemas and 2 channels (ids kept) from 2 intact chunks" in out
+    )
+    assert "cut short" in out and out.rstrip().endswith("last log time 199900000 ns")
     assert len(read_messages(fixed)) == 4000
+    check_recording(fixed, (0, 1999 * 100_000), {"/sftb/load_cell": 2000, "/clock": 2000})
     with AnyReader([fixed]) as reader:
         assert reader.message_count == 4000
     meta = read_metadata(fixed)
@@ -83,11 +109,18 @@ def test_recover_rebuilds_a_file_cut_short(trial_file, tmp_path):
         (["record", "--out", "{tmp}/no/r.mcap"], "does not exist"),
         (["record", "--duration", "1"], "the following arguments are required: --out"),
         (["record", "--out", "{tmp}/r.mcap", "--duration", "x"], "invalid float value: 'x'"),
+        (["record", "--out", "{tmp}/r.mcap", "--time-base", "sim"], "invalid choice: 'sim'"),
+        (["play", "{tmp}/cut.mcap"], "cut short (no footer); use sftb-mcap recover"),
+        (["play", "{tmp}/junk.mcap", "--rate", "0"], "--rate 0: must be > 0"),
+        (["export", "{tmp}/junk.mcap"], "junk.mcap: not an MCAP file"),
+        (["export", "{tmp}/ok.mcap", "--format", "xls"], "invalid choice: 'xls'"),
+        (["export", "{tmp}/ok.mcap", "--topics", "/nope"], "no topic /nope (it has /clock, /sftb"),
     ],
 )
 def test_bad_input_exits_2_with_one_line(trial_file, tmp_path, capsys, args, reason):
     (tmp_path / "junk.mcap").write_bytes(b"this is not mcap data")
     (tmp_path / "cut.mcap").write_bytes(trial_file.read_bytes()[:-100])
+    (tmp_path / "ok.mcap").write_bytes(trial_file.read_bytes())
     args = [a.format(tmp=tmp_path) for a in args]
     assert main(args) == 2
     captured = capsys.readouterr()
@@ -116,6 +149,7 @@ def check_loop_recording(path: Path) -> dict[str, int]:
     loop's publishers keep only 100 samples, about 30 ms, for a reliable reader to repair a
     dropped packet; DDS may report a few less than it lost).
     """
+    check_recording(path)  # rosbags decodes every message, each sample once, rosbag2 record
     topics = {t.topic: t.count for t in summarize(path).topics}
     assert {"/clock", "/sftb/load_cell", "/sftb/command", "/sftb/controller_state",
             "/sftb/plant_parameters"} <= set(topics)  # fmt: skip

@@ -4,9 +4,13 @@
   records (the trial's configuration and results);
 - ``sftb-mcap recover IN OUT``: rebuild a recording cut short by a crash (all intact chunks;
   at most the last chunk, < 0.1 s of log time, is lost);
-- ``sftb-mcap record --namespace /sftb --out FILE [--duration S]``: record every topic under
-  the namespace and ``/clock`` until the duration is over or SIGINT/SIGTERM arrives (the
-  project's stand-in for ``ros2 bag record``).
+- ``sftb-mcap record --namespace /sftb --out FILE [--duration S] [--time-base stamp|wall]``:
+  record every topic under the namespace and ``/clock`` until the duration is over or
+  SIGINT/SIGTERM arrives (the project's stand-in for ``ros2 bag record``);
+- ``sftb-mcap play FILE [--rate X] [--topics ...] [--loop]``: publish it back with its
+  ``/clock`` (``ros2 bag play --clock``), :mod:`sftb_optimizer.mcap_play`;
+- ``sftb-mcap export FILE --format csv|parquet [--topics ...] [--out DIR]``: one table per
+  topic, :mod:`sftb_optimizer.mcap_export`.
 
 Bad input exits with code 2 and a one-line reason on stderr.
 """
@@ -20,7 +24,13 @@ import time
 from pathlib import Path
 from typing import NoReturn
 
-from sftb_optimizer.mcap_io import McapFormatError, RecordingSummary, recover, summarize
+from sftb_optimizer.mcap_io import (
+    ROSBAG2_METADATA,
+    McapFormatError,
+    RecordingSummary,
+    recover,
+    summarize,
+)
 
 RECORDING_METADATA = "sftb_recording"
 """Metadata record of ``sftb-mcap record``: what was recorded, when, counts and losses."""
@@ -60,6 +70,41 @@ def build_parser() -> argparse.ArgumentParser:
     record.add_argument(
         "--duration", type=float, metavar="S", help="stop after S seconds of wall time"
     )
+    record.add_argument(
+        "--time-base",
+        choices=("stamp", "wall"),
+        default="stamp",
+        help="log time: the samples' stamps (lockstep, the default) or the receive time "
+        "(a rig, real time)",
+    )
+    play = sub.add_parser(
+        "play",
+        help="publish a recording back with its /clock",
+        description="Publish every message of FILE on its topic (raw CDR, recorded QoS) in "
+        "log-time order, paced by log time / RATE, with /clock at each message's log time "
+        "(as ros2 bag play --clock).",
+    )
+    play.add_argument("file", type=Path, help="a complete MCAP file")
+    play.add_argument("--rate", type=float, default=1.0, help="speed factor (default 1)")
+    play.add_argument("--topics", nargs="+", metavar="TOPIC", help="only these topics")
+    play.add_argument("--loop", action="store_true", help="start over at the end")
+    play.add_argument(
+        "--wait-subscribers",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="wait up to S seconds for a subscriber on every topic first",
+    )
+    export = sub.add_parser(
+        "export",
+        help="one CSV/Parquet table per topic",
+        description="Write one table per topic: a row per message, a column per field "
+        "(nested fields with dots, array elements indexed), units in the header.",
+    )
+    export.add_argument("file", type=Path, help="a complete MCAP file")
+    export.add_argument("--format", choices=("csv", "parquet"), default="csv")
+    export.add_argument("--topics", nargs="+", metavar="TOPIC", help="only these topics")
+    export.add_argument("--out", type=Path, metavar="DIR", help="folder (default: the file's)")
     return parser
 
 
@@ -87,20 +132,46 @@ def format_summary(s: RecordingSummary) -> str:
     ]
     if s.message_count:
         lines.append(
-            f"log time: {_seconds(s.start_ns)} .. {_seconds(s.end_ns)} s "
-            f"(span {(s.end_ns - s.start_ns) / 1e9:.6f} s; log time = the message's stamp, "
-            "else its receive time)"
+            f"log time: {s.start_ns} .. {s.end_ns} ns (span {s.end_ns - s.start_ns} ns = "
+            f"{_seconds(s.end_ns - s.start_ns)} s, one time base: see the recording's "
+            "metadata)"
         )
     width = max((len(t.topic) for t in s.topics), default=5)
     type_width = max((len(t.type_name) for t in s.topics), default=4)
-    lines.append(f"topics: {len(s.topics)} (topic, type, messages, log time range)")
+    lines.append(
+        f"topics: {len(s.topics)} (topic, type, messages, samples, log time range [ns]; "
+        "samples: distinct stamps of a stamped type)"
+    )
     for t in s.topics:
-        span = "" if t.first_ns is None else f"  {_seconds(t.first_ns)} .. {_seconds(t.last_ns)} s"
-        lines.append(f"  {t.topic:<{width}}  {t.type_name:<{type_width}}  {t.count:>9}{span}")
+        span = "" if t.first_ns is None else f"  {t.first_ns} .. {t.last_ns}"
+        lines.append(
+            f"  {t.topic:<{width}}  {t.type_name:<{type_width}}  {t.count:>9}  {t.samples:>9}{span}"
+        )
     for name, values in s.metadata.items():
+        if name == ROSBAG2_METADATA and set(values) == {"serialized_metadata"}:
+            text = values["serialized_metadata"]
+            version = text.split("\n", 1)[0].removeprefix("version: ")
+            lines.append(f"metadata {name}: rosbag2 bag metadata, version {version}")
+            continue
         lines.append(f"metadata {name}:")
         lines.extend(f"  {key} = {value}" for key, value in values.items())
     return "\n".join(lines)
+
+
+def _ros_node(name: str):
+    """rclpy started with the project's network defaults and a node ``name``; SIGINT and
+    SIGTERM append to the returned list (the command stops when it is not empty)."""
+    from sftb_sim.rosutil import apply_network_defaults
+
+    apply_network_defaults()
+    import rclpy
+    from rclpy.signals import SignalHandlerOptions
+
+    stop: list[int] = []
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda signum, _frame: stop.append(signum))
+    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
+    return rclpy.create_node(name), stop
 
 
 def _record(args: argparse.Namespace) -> int:
@@ -111,21 +182,13 @@ def _record(args: argparse.Namespace) -> int:
     if not args.out.parent.is_dir():
         raise UsageError(f"--out {args.out}: folder {args.out.parent} does not exist")
 
-    from sftb_sim.rosutil import apply_network_defaults
-
-    apply_network_defaults()
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
-    from rclpy.signals import SignalHandlerOptions
 
     from sftb_optimizer.mcap_io import McapWriter
     from sftb_optimizer.recorder import Recorder
 
-    stop: list[int] = []
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda signum, _frame: stop.append(signum))
-    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
-    node = rclpy.create_node("sftb_mcap_record")
+    node, stop = _ros_node("sftb_mcap_record")
     executor = SingleThreadedExecutor()
     executor.add_node(node)
     try:
@@ -136,10 +199,14 @@ def _record(args: argparse.Namespace) -> int:
                     "command": "sftb-mcap record",
                     "namespace": args.namespace,
                     "clock": "/clock",
+                    "time_base": args.time_base,
                     "started_unix_ns": time.time_ns(),
                 },
             )
-            recorder = Recorder(node, writer, namespace=args.namespace, batch=1000, count_lost=True)
+            recorder = Recorder(
+                node, writer, namespace=args.namespace, batch=1000, count_lost=True,
+                time_base=args.time_base, message_info=True,
+            )  # fmt: skip
             print(f"recording {args.namespace} and /clock to {args.out}", flush=True)
             end = None if args.duration is None else time.monotonic() + args.duration
             shown = 0
@@ -155,6 +222,7 @@ def _record(args: argparse.Namespace) -> int:
                     "stopped_unix_ns": time.time_ns(),
                     "counts": recorder.counts,
                     "lost": {t: s.lost for t, s in recorder.stats.items()},
+                    "recording": recorder.report(),
                 },
             )
     finally:
@@ -169,6 +237,29 @@ def _record(args: argparse.Namespace) -> int:
     return 0
 
 
+def _play(args: argparse.Namespace) -> int:
+    if not args.rate > 0:
+        raise UsageError(f"--rate {args.rate:g}: must be > 0")
+    summarize(args.file)  # a complete, readable file before any ROS work
+
+    import rclpy
+
+    from sftb_optimizer.mcap_play import play
+
+    node, stop = _ros_node("sftb_mcap_play")
+    try:
+        sent = play(
+            node, args.file, rate=args.rate, topics=args.topics, loop=args.loop,
+            stop=lambda: bool(stop), wait_subscribers_s=args.wait_subscribers,
+            progress=lambda line: print(line, flush=True),
+        )  # fmt: skip
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+    print(f"published {sent} messages from {args.file}", flush=True)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``sftb-mcap``; exit 0 on success, 2 on bad input."""
     try:
@@ -179,11 +270,20 @@ def main(argv: list[str] | None = None) -> int:
             report = recover(args.input, args.output)
             state = "complete file" if report.complete else f"cut short ({report.reason})"
             last = report.last_log_time_ns
+            ids = "ids kept" if report.ids_kept else "ids renumbered: the source's had gaps"
             print(
-                f"recovered {report.messages} messages from {report.chunks} intact chunks of "
+                f"recovered {report.messages} messages, {report.schemas} schemas and "
+                f"{report.channels} channels ({ids}) from {report.chunks} intact chunks of "
                 f"{args.input} ({state}; {report.discarded_bytes} bytes discarded) into "
-                f"{args.output}; last log time " + ("-" if last is None else f"{_seconds(last)} s")
+                f"{args.output}; last log time " + ("-" if last is None else f"{last} ns")
             )
+        elif args.command == "export":
+            from sftb_optimizer.mcap_export import export
+
+            for target in export(args.file, args.format, args.topics, args.out):
+                print(f"wrote {target}")
+        elif args.command == "play":
+            return _play(args)
         else:
             return _record(args)
     except (UsageError, McapFormatError, OSError) as exc:
