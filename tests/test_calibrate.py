@@ -286,7 +286,101 @@ def test_report_says_what_the_data_do_not_determine_and_a_fit_that_stopped(
     printed = capsys.readouterr()
     assert status == 1 and not out.exists()
     assert "NOT converged" in printed.out and "warning: the fit did not converge" in printed.out
-    assert f"the fit did not converge: {out} not written" in printed.err
+    assert "sftb-calibrate: the fit did not converge" in printed.err
+    assert f"{out} not written" in printed.err
+
+
+# ----------------------------------------------------------------------------------------------
+# No quiet wrong answers (issue 17): a fit that does not explain the data, or a recording of
+# another model, exits 1 and writes nothing.
+
+
+def test_noise_level_is_the_std_of_white_noise_on_a_smooth_response():
+    from sftb_optimizer.calibrate import RecordedTrial, noise_level
+
+    t = np.arange(20001) * 1e-4
+    rng = np.random.default_rng(3)
+    for sigma in (0.5, 1.7, 40.0):
+        y = 5e4 * np.sin(2 * np.pi * 20 * t) + sigma * rng.standard_normal(t.size)
+        trial = RecordedTrial("x", t, y, np.zeros_like(t), np.zeros_like(t), 1e-4, 1)
+        assert noise_level([trial]) == pytest.approx(sigma, rel=0.05)
+        declared = RecordedTrial("x", t, y, t * 0, t * 0, 1e-4, 1, (3 * sigma) ** 2)
+        assert noise_level([declared]) == pytest.approx(3 * sigma)  # the larger one
+
+
+def test_undetermined_parameters_or_a_residual_far_above_the_noise_write_nothing(
+    recordings, tmp_path, capsys
+):
+    out = tmp_path / "bad.yaml"
+    # The issue's fit: nothing determined, the residual ~1500 x the 1.73-Pa noise.
+    assert main([str(recordings[0]), "--fit", "kt,bt,b1", "--out", str(out)]) == 1
+    printed = capsys.readouterr()
+    assert not out.exists() and "verdict: NOT USABLE" in printed.out
+    assert "the data do not determine kt, bt, b1" in printed.err
+    level = float(printed.out.split("noise level of the data ")[1].split(" Pa")[0])
+    assert level == pytest.approx(math.sqrt(3.0), rel=0.05)  # the twin's noise
+    ratio = float(printed.err.split(" x the noise level")[0].rsplit(" ", 1)[1])
+    assert ratio > 100 and f"{out} not written" in printed.err
+    # Every parameter determined, the residual still far above the noise: the sensor gain
+    # alone cannot explain a recording of another mechanism (b1, k12, b2 differ).
+    assert main([str(recordings[0]), "--fit", "sensor_gain", "--out", str(out), "--json"]) == 1
+    printed = capsys.readouterr()
+    verdict = json.loads(printed.out)
+    assert verdict["fitted"][0]["determined"] and not verdict["usable"] and not out.exists()
+    assert verdict["residual_rms_pa"] > 3 * verdict["noise_level_pa"]
+    assert "the model does not explain the recording" in printed.err
+    # The rule is stated and can be moved by the user, not silently.
+    assert main([str(recordings[0]), "--fit", "sensor_gain", "--out", str(out),
+                 "--max-residual-ratio", "1e4"]) == 0  # fmt: skip
+    assert out.exists() and "verdict: usable" in capsys.readouterr().out
+
+
+def _rftb_recording(path: Path, metadata: dict[str, str], chain: bool) -> None:
+    """An RFTB channel's loop topics under /sftb/left (and its latched chain_parameters)."""
+    from rclpy.serialization import serialize_message
+    from sensor_msgs.msg import FluidPressure
+
+    from sftb_msgs.msg import ActuatorCommand, ChainParameters, ControllerState
+
+    with TrialRecording(path, metadata) as rec:
+        if chain:
+            cdr = serialize_message(ChainParameters(model="rftb", channel="left"))
+            rec.write("/sftb/left/chain_parameters", "sftb_msgs/msg/ChainParameters", cdr, 0, 0)
+        loop = {
+            "load_cell": FluidPressure(fluid_pressure=1e5),
+            "command": ActuatorCommand(command_v=3.2),
+            "controller_state": ControllerState(reference_pa=1e5),
+        }
+        for k in range(50):
+            stamp = k * 1_000_000
+            for topic, msg in loop.items():
+                msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp, 10**9)
+                rec.write(f"/sftb/left/{topic}", TYPES[topic], serialize_message(msg), stamp,
+                          stamp + 1000)  # fmt: skip
+
+
+def test_recordings_of_another_model_are_refused(tmp_path, capsys):
+    meta = {"kind": json.dumps("disturbance"), "model": json.dumps("rftb"), "period_s": "0.001"}
+    tagged, untagged = tmp_path / "rftb.mcap", tmp_path / "rftb-bare.mcap"
+    _rftb_recording(tagged, meta, chain=True)
+    _rftb_recording(untagged, {}, chain=True)
+    with pytest.raises(CalibrationError, match=r"a disturbance trial of the rftb model"):
+        read_trial(tagged, "/sftb/left")
+    with pytest.raises(CalibrationError, match=r"/sftb/left/chain_parameters\) of the rftb"):
+        read_trial(untagged, "/sftb/left")
+    out = tmp_path / "x.yaml"
+    assert main([str(tagged), "--namespace", "/sftb/left", "--fit", "b1", "--out", str(out)]) == 1
+    assert "fits the SFTB twin's model only" in capsys.readouterr().err and not out.exists()
+    plain = tmp_path / "plain.mcap"  # the same topics without a chain twin: read as usual
+    _rftb_recording(plain, {}, chain=False)
+    assert read_trial(plain, "/sftb/left").samples == 50
+
+
+def test_help_is_plain_text(capsys):
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    text = capsys.readouterr().out
+    assert "%%" not in text and "~95 % confidence" in text and "--max-residual-ratio" in text
 
 
 @pytest.mark.ros

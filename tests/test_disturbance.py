@@ -135,3 +135,70 @@ def test_divergence_and_gain_errors():
         simulate_disturbance_trial(RFTB, kp={"left": 5e-6}, trial=trial)
     with pytest.raises(ValueError, match=r"ki: not given and sftb has no controller gains"):
         simulate_disturbance_trial(load_description("sftb"), kp=1e-7, trial=trial)
+
+
+# ----------------------------------------------------------------------------------------------
+# A trial from its message: every field given is applied, bad signals are refused (issue 17)
+
+
+def profile(duration_s=0.0, reference_pa=0.0, signals=(), **fields):
+    """An sftb_msgs/DisturbanceProfile-like object (the message's defaults)."""
+    from types import SimpleNamespace
+
+    values = {"noise_seed": 0, "band_fraction": 0.0, "settle_window_s": 0.0, **fields}
+    return SimpleNamespace(
+        duration_s=duration_s, reference_pa=reference_pa, signals=list(signals), **values
+    )
+
+
+def signal(name, kind, **values):
+    from types import SimpleNamespace
+
+    numbers = {"time_s": 0.0, "height": 0.0, "rpm": 0.0, "amplitude": 0.0, "phase_rad": 0.0}
+    return SimpleNamespace(name=name, kind=kind, **(numbers | values))
+
+
+def test_options_apply_without_a_duration():
+    from sftb_sim.chain import PeriodicDisturbance
+
+    # The issue's command: --reference-pa 5e4 --periodic roller_runout=40:1e-4, no --duration.
+    runout = signal("roller_runout", "periodic", rpm=40.0, amplitude=1e-4)
+    trial = DisturbanceTrial.from_msg(profile(reference_pa=5e4, signals=[runout]), RFTB)
+    assert trial.reference_pa == 5e4 and trial.duration_s == 2.5  # the nominal duration
+    assert trial.signals["roller_runout"] == PeriodicDisturbance(40.0, 1e-4)
+    assert trial.signals["sample_entry"] == RFTB.nominal_disturbances()["sample_entry"]
+    assert trial.window_s == pytest.approx(60 / 40)  # one revolution at the rpm given
+    banded = DisturbanceTrial.from_msg(profile(band_fraction=0.05, noise_seed=4), RFTB)
+    assert banded == DisturbanceTrial.nominal(RFTB, band_fraction=0.05, noise_seed=4)
+    # With a duration only the listed signals act; no reference is the nominal one.
+    step = signal("sample_entry", "step", time_s=0.5, height=2e-4)
+    explicit = DisturbanceTrial.from_msg(profile(duration_s=2.0, signals=[step]), RFTB)
+    assert explicit.reference_pa == 1e5 and explicit.duration_s == 2.0
+    assert explicit.signals == {"sample_entry": StepDisturbance(0.5, 2e-4)}
+
+
+@pytest.mark.parametrize("duration_s", [0.0, 2.5])
+def test_signals_the_rig_does_not_have_are_refused(duration_s):
+    typo = signal("sample_entri", "step", time_s=1.0, height=1e-4)
+    with pytest.raises(DescriptionError, match=r"unknown disturbance sample_entri \(inputs: "):
+        DisturbanceTrial.from_msg(profile(duration_s, 1e5, [typo]), RFTB)
+    fast = signal("roller_runout", "periodic", rpm=120.0, amplitude=2e-5)
+    with pytest.raises(DescriptionError, match=r"roller_runout.*rpm must be <= max_rpm = 80"):
+        DisturbanceTrial.from_msg(profile(duration_s, 1e5, [fast]), RFTB)
+    wrong_kind = signal("roller_runout", "step", time_s=1.0, height=1e-4)
+    with pytest.raises(DescriptionError, match=r"roller_runout.*takes a periodic signal"):
+        DisturbanceTrial.from_msg(profile(duration_s, 1e5, [wrong_kind]), RFTB)
+
+
+def test_cli_refuses_malformed_signals_before_contacting_anything(capsys):
+    from sftb_optimizer.disturbance_cli import main
+
+    for argv, reason in (
+        (["--periodic", "roller_runout=-5:2e-5"], "--periodic roller_runout: rpm: must be >= 0"),
+        (["--step", "sample_entry=1.0"], "--step: expected NAME=TIME_S:HEIGHT"),
+        (["--reference-pa", "-1"], "--reference-pa: must be finite and > 0"),
+    ):
+        with pytest.raises(SystemExit) as stop:
+            main(argv)
+        assert stop.value.code == 2
+        assert reason in capsys.readouterr().err, argv

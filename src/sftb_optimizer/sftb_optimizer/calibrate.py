@@ -38,8 +38,23 @@ the parameter correlations; strongly correlated pairs (``|rho| > 0.99``) are poi
 data then constrain a combination of the two better than each alone). The report warns, rather
 than print an interval as if it meant something, when the data do not determine a parameter
 (``sigma > 1``: the interval spans a factor of more than 50; a singular Jacobian: unbounded),
-when one sits on its bound, and when the fit stopped before converging (``--max-evaluations``);
-a fit that did not converge writes no parameter file and exits with status 1.
+when one sits on its bound, and when the fit stopped before converging (``--max-evaluations``).
+
+Verdict. A fit is not usable, writes no parameter file and exits with status 1 when it did not
+converge, when any fitted parameter is not determined (above), or when its residual stays far
+above the noise: residual RMS > ``RESIDUAL_RATIO`` (3, ``--max-residual-ratio``) x the noise
+level ``sigma_n``. ``sigma_n`` is the larger of the noise the recording declares (the
+``variance`` of its ``load_cell`` messages, the twin's or the bridge's ``noise_variance``) and
+the noise the data show, ``median|D4 y| / (0.6745 sqrt(70))`` with ``D4`` the fourth difference
+of the recorded load cell (white noise of std ``sigma`` gives ``D4`` a std of ``sqrt(70)
+sigma``; the loop's response is smooth at the sample rate and adds little). With the right
+model the residual is the noise itself (ratio 1); a model that does not explain the recording
+leaves a multiple of it.
+
+Recordings of another model are refused: the SFTB model fits only SFTB trials, so a recording
+whose ``sftb_trial`` metadata names another ``model`` (the optimizer writes it for chain
+twins, e.g. ``rftb``) or that holds a ``sftb_msgs/msg/ChainParameters`` topic of another model
+(a chain twin's latched description) is an error naming the model.
 
 Output. A ROS 2 parameter file the twin loads (``sftb-twin --ros-args --params-file FILE``):
 every plant field under node ``/**`` (``--node`` to choose), plus the twin settings of the
@@ -93,6 +108,7 @@ __all__ = [
     "CONFIDENCE_Z",
     "CORRELATION_FLAG",
     "FITTABLE",
+    "RESIDUAL_RATIO",
     "SINGULAR_RATIO",
     "TWIN_SETTINGS",
     "UNDETERMINED_STD",
@@ -104,6 +120,7 @@ __all__ = [
     "calibrate",
     "calibration_figure",
     "main",
+    "noise_level",
     "predict_load_cell",
     "read_trial",
 ]
@@ -129,6 +146,16 @@ CORRELATION_FLAG = 0.99
 UNDETERMINED_STD = 1.0
 """A log-parameter standard deviation beyond this (a 95 % interval wider than a factor of
 ``exp(2 * 1.96)``, about 50) means the data do not determine the parameter."""
+
+RESIDUAL_RATIO = 3.0
+"""A fit whose residual RMS exceeds this many times the noise level is not usable."""
+
+SFTB_MODEL = "sftb"
+"""The model this tool fits (the name chain descriptions and the optimizer's metadata use)."""
+
+_CHAIN_SCHEMA = "sftb_msgs/msg/ChainParameters"
+_D4 = np.array([1.0, -4.0, 6.0, -4.0, 1.0])  # fourth difference: white noise var x 70
+_MAD_NORMAL = 0.6744897501960817  # median |x| of a standard normal x
 
 _JITTER = 0.1  # accepted deviation of a sample spacing from the period [fraction of a period]
 
@@ -158,6 +185,8 @@ class RecordedTrial:
     """Controller period [s]."""
     delay: int
     """Command delay [samples]."""
+    declared_noise_variance_pa2: float = 0.0
+    """Noise variance the load-cell messages declare (their ``variance``, largest) [Pa^2]."""
 
     @property
     def samples(self) -> int:
@@ -239,6 +268,7 @@ def read_trial(
         metadata = read_metadata(path).get(TRIAL_METADATA, {})
     except McapFormatError as exc:
         raise CalibrationError(str(exc)) from None
+    _check_model(path, metadata)
     grouped: dict[str, list] = {name: [] for name in topics}
     for m in messages:
         grouped[next(n for n, t in topics.items() if t == m.topic)].append(m)
@@ -296,7 +326,32 @@ def read_trial(
         ),
         period_s=period_s_from_ns(period_ns),
         delay=int(delay),
+        declared_noise_variance_pa2=max(
+            (float(samples[int(s)].variance) for s in stamps), default=0.0
+        ),
     )
+
+
+def _check_model(path: str | Path, metadata: dict[str, str]) -> None:
+    """Refuse a recording of another model than the SFTB (see the module docstring)."""
+    try:
+        model = json.loads(metadata.get("model", "null"))
+    except ValueError:
+        model = metadata["model"]
+    what = f"{json.loads(metadata['kind'])} trial" if "kind" in metadata else "trial"
+    if model is None:
+        try:
+            chains = [t.topic for t in summarize(path).topics if t.type_name == _CHAIN_SCHEMA]
+            models = sorted({m.message.model for m in read_messages(path, chains)})
+        except McapFormatError:
+            models = []
+        model = next((m for m in models if m != SFTB_MODEL), None)
+        what = f"trial of a chain twin ({', '.join(chains)})" if model else what
+    if model is not None and model != SFTB_MODEL:
+        raise CalibrationError(
+            f"{path}: a {what} of the {model} model; sftb-calibrate fits the SFTB twin's model "
+            "only (PlantParameters), not this recording's"
+        )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -383,6 +438,30 @@ class CalibrationResult:
     message: str
     evaluations: int
     """Residual evaluations of the optimiser [count]."""
+    noise_level_pa: float = 0.0
+    """The noise level ``sigma_n`` the residual is judged against [Pa] (:func:`noise_level`)."""
+    max_residual_ratio: float = RESIDUAL_RATIO
+    """Largest accepted ``residual_rms_pa / noise_level_pa``."""
+
+    @property
+    def problems(self) -> list[str]:
+        """Why the fit is not usable (empty when it is): see the module docstring."""
+        out = []
+        if not self.success:
+            out.append("the fit did not converge")
+        undetermined = [f.name for f in self.fitted if not f.determined]
+        if undetermined:
+            out.append(f"the data do not determine {', '.join(undetermined)}")
+        if not self.residual_rms_pa <= self.max_residual_ratio * self.noise_level_pa:
+            out.append(
+                f"the residual RMS {self.residual_rms_pa:.4g} Pa is "
+                f"{self.residual_rms_pa / self.noise_level_pa:.3g} x the noise level "
+                f"{self.noise_level_pa:.4g} Pa (at most {self.max_residual_ratio:g} x): the "
+                "model does not explain the recording"
+                if self.noise_level_pa > 0.0
+                else f"the residual RMS {self.residual_rms_pa:.4g} Pa on noise-free data"
+            )
+        return out
 
     @property
     def correlated_pairs(self) -> list[tuple[str, str, float]]:
@@ -399,6 +478,10 @@ class CalibrationResult:
         """JSON-ready summary."""
         return {
             "success": self.success,
+            "usable": not self.problems,
+            "problems": self.problems,
+            "noise_level_pa": self.noise_level_pa,
+            "max_residual_ratio": self.max_residual_ratio,
             "message": self.message,
             "evaluations": self.evaluations,
             "trials": list(self.trials),
@@ -420,7 +503,8 @@ class CalibrationResult:
             f"({self.message}; {self.evaluations} evaluations)",
             f"residual RMS {self.start_rms_pa:.6g} Pa at the start -> "
             f"{self.residual_rms_pa:.6g} Pa fitted; noise estimate "
-            f"{math.sqrt(self.noise_variance_pa2):.6g} Pa std ({self.noise_variance_pa2:.6g} Pa^2)",
+            f"{math.sqrt(self.noise_variance_pa2):.6g} Pa std ({self.noise_variance_pa2:.6g} "
+            f"Pa^2); noise level of the data {self.noise_level_pa:.4g} Pa",
             f"{'parameter':<14}{'start':>14}{'fitted':>14}{'95% CI low':>14}{'95% CI high':>14}"
             f"{'rel. std':>10}",
         ]
@@ -462,7 +546,32 @@ class CalibrationResult:
                 f"note: {a} and {b} are strongly correlated (rho = {rho:+.4f}): the data constrain "
                 "a combination of them better than each alone"
             )
+        problems = self.problems
+        lines.append(
+            f"verdict: NOT USABLE ({'; '.join(problems)})" if problems else "verdict: usable"
+        )
         return "\n".join(lines)
+
+
+def noise_level(trials: Sequence[RecordedTrial]) -> float:
+    """The noise level ``sigma_n`` [Pa] a fit is judged against (see the module docstring).
+
+    Parameters
+    ----------
+    trials
+        The recordings.
+
+    Returns
+    -------
+    float
+        The larger of the declared noise std and the fourth-difference estimate [Pa].
+    """
+    declared = max((t.declared_noise_variance_pa2 for t in trials), default=0.0)
+    d4 = np.concatenate(
+        [np.convolve(t.load_cell_pa, _D4, mode="valid") for t in trials] or [np.zeros(1)]
+    )
+    shown = float(np.median(np.abs(d4))) / (_MAD_NORMAL * math.sqrt(float(_D4 @ _D4)))
+    return max(math.sqrt(max(declared, 0.0)), shown)
 
 
 def _check_names(names: Sequence[str], start: PlantParameters) -> tuple[str, ...]:
@@ -489,6 +598,7 @@ def calibrate(
     start: PlantParameters | None = None,
     keep_noise: bool = False,
     max_evaluations: int | None = None,
+    max_residual_ratio: float = RESIDUAL_RATIO,
 ) -> CalibrationResult:
     """Fit parameters of the twin to recorded trials (see the module docstring).
 
@@ -505,6 +615,8 @@ def calibrate(
     max_evaluations
         Most residual evaluations of the optimiser (None: scipy's default, 100 per parameter
         and the Jacobian's); a fit stopped there is reported as not converged.
+    max_residual_ratio
+        Largest residual RMS, in multiples of the noise level, of a usable fit (> 0).
 
     Returns
     -------
@@ -514,9 +626,13 @@ def calibrate(
     ------
     CalibrationError
         On no trial, an unknown name, a start value <= 0, fewer samples than parameters, or
-        ``max_evaluations < 1``.
+        ``max_evaluations < 1`` or ``max_residual_ratio <= 0``.
     """
     start = PlantParameters() if start is None else start
+    if not (math.isfinite(max_residual_ratio) and max_residual_ratio > 0.0):
+        raise CalibrationError(
+            f"max_residual_ratio: must be finite and > 0 (got {max_residual_ratio!r})"
+        )
     names = _check_names(names, start)
     if max_evaluations is not None and max_evaluations < 1:
         raise CalibrationError(f"max_evaluations: must be >= 1 (got {max_evaluations})")
@@ -591,6 +707,8 @@ def calibrate(
         success=bool(fit.success),
         message=str(fit.message),
         evaluations=int(fit.nfev),
+        noise_level_pa=noise_level(trials),
+        max_residual_ratio=float(max_residual_ratio),
     )
 
 
@@ -660,8 +778,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="sftb-calibrate",
         description="Fit parameters of the SFTB twin to recorded trials (MCAP) by least squares "
-        "on the twin's sampled plant driven by the recorded commands; report the fit with ~95 %% "
-        "confidence intervals and write a parameter file the twin loads.",
+        "on the twin's sampled plant driven by the recorded commands; report the fit with ~95 % "
+        "confidence intervals and write a parameter file the twin loads. Exit 1, nothing "
+        "written, when a recording cannot be used (or is of another model, e.g. an RFTB "
+        "trial), or the fit is not usable: not converged, a parameter not determined, or the "
+        "residual RMS above --max-residual-ratio x the noise level.",
     )
     parser.add_argument("trials", nargs="+", type=Path, help="MCAP recordings of trials")
     parser.add_argument(
@@ -692,13 +813,19 @@ def build_parser() -> argparse.ArgumentParser:
         "--max-evaluations", type=int, metavar="N",
         help="most residual evaluations of the fit (default: scipy's, 100 per parameter)",
     )  # fmt: skip
+    parser.add_argument(
+        "--max-residual-ratio", type=float, default=RESIDUAL_RATIO, metavar="K",
+        help="largest residual RMS of a usable fit, in multiples of the noise level (default "
+        f"{RESIDUAL_RATIO:g}; 1 is the noise itself)",
+    )  # fmt: skip
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``sftb-calibrate``; returns the exit status (1 on a data or fit error,
-    or a fit that did not converge: then no parameter file is written)."""
+    or a fit that is not usable, :attr:`CalibrationResult.problems`: then no parameter file is
+    written)."""
     args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
     names = [n.strip() for item in args.fit for n in item.split(",") if n.strip()]
     try:
@@ -712,9 +839,10 @@ def main(argv: list[str] | None = None) -> int:
         if args.plot is not None and not args.plot.parent.is_dir():
             raise CalibrationError(f"--plot: folder {args.plot.parent} does not exist")
         result = calibrate(
-            trials, names, start, keep_noise=args.keep_noise, max_evaluations=args.max_evaluations
-        )
-        if args.out is not None and result.success:
+            trials, names, start, keep_noise=args.keep_noise,
+            max_evaluations=args.max_evaluations, max_residual_ratio=args.max_residual_ratio,
+        )  # fmt: skip
+        if args.out is not None and not result.problems:
             write_params_file(args.out, result.params, node=args.node, extra=extra)
         if args.plot is not None:
             calibration_figure(args.plot, trials, result)
@@ -722,13 +850,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"sftb-calibrate: {exc}", file=sys.stderr)
         return 1
     print(json.dumps(result.to_json()) if args.json else result.report())
-    if not result.success:
-        if args.out is not None:
-            print(f"sftb-calibrate: the fit did not converge: {args.out} not written",
-                  file=sys.stderr)  # fmt: skip
+    if result.problems:
+        written = f": {args.out.resolve()} not written" if args.out is not None else ""
+        print(f"sftb-calibrate: {'; '.join(result.problems)}{written}", file=sys.stderr)
         return 1
     if args.out is not None and not args.json:
-        print(f"wrote {args.out} (load with: sftb-twin --ros-args --params-file {args.out})")
+        out = args.out.resolve()
+        print(f"wrote {out} (load with: sftb-twin --ros-args --params-file {out})")
     return 0
 
 

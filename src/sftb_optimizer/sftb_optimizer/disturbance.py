@@ -43,7 +43,7 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
@@ -57,6 +57,7 @@ from sftb_sim.chain import (
     DisturbanceSignal,
     PeriodicDisturbance,
     StepDisturbance,
+    _signals_for,  # the twin's own check of a trial's signals against the rig
     channel_noise_seed,
     fill_signal_msg,
     signals_from_msgs,
@@ -185,17 +186,26 @@ class DisturbanceTrial:
 
     @classmethod
     def from_msg(cls, msg: Any, description: ChainDescription) -> DisturbanceTrial:
-        """A trial from an ``sftb_msgs/DisturbanceProfile``-like object.
+        """A trial from an ``sftb_msgs/DisturbanceProfile``-like object, checked against the rig.
+
+        Every field that is given is applied, whatever else is given: ``duration_s`` 0 means
+        the description's nominal trial (its ``trial`` section and nominal signals) with the
+        given parts replacing its own (a non-zero ``reference_pa``, ``band_fraction`` or
+        ``settle_window_s``; each listed signal replaces the nominal signal of its input, the
+        other inputs keep theirs). A non-zero ``duration_s`` gives an explicit trial: only the
+        listed signals act (the other inputs stay at zero); ``reference_pa`` 0 is then the
+        nominal reference. Signals are checked against the description's inputs (name, kind,
+        ``max_rpm``) before anything is built.
 
         Parameters
         ----------
         msg
-            Anything with ``reference_pa`` [Pa], ``duration_s`` [s] (0: the description's
-            nominal trial, only ``noise_seed`` then taken from ``msg``), ``noise_seed``,
-            ``band_fraction`` and ``settle_window_s`` [s] (0: the defaults) and ``signals``
-            (``sftb_msgs/DisturbanceSignal``-like, see :func:`sftb_sim.chain.signal_from_msg`).
+            Anything with ``reference_pa`` [Pa], ``duration_s`` [s], ``noise_seed``,
+            ``band_fraction`` and ``settle_window_s`` [s] (0: the nominal value or the
+            default) and ``signals`` (``sftb_msgs/DisturbanceSignal``-like, see
+            :func:`sftb_sim.chain.signal_from_msg`).
         description
-            The rig's description (for the nominal trial).
+            The rig's description (its inputs and its nominal trial).
 
         Returns
         -------
@@ -204,19 +214,26 @@ class DisturbanceTrial:
         Raises
         ------
         ValueError
-            If a value breaks its rule (:class:`sftb_sim.chain.DescriptionError` for signals).
+            If a value breaks its rule (:class:`sftb_sim.chain.DescriptionError` for signals:
+            an input the description does not have, the wrong kind, an rpm above ``max_rpm``).
         """
+        signals = _signals_for(description, signals_from_msgs(msg.signals))
+        changes: dict[str, Any] = {"noise_seed": int(msg.noise_seed)}
+        for name in ("reference_pa", "band_fraction", "settle_window_s"):
+            if getattr(msg, name) != 0.0:
+                changes[name] = getattr(msg, name)
         if msg.duration_s == 0.0:
-            return cls.nominal(description, noise_seed=int(msg.noise_seed))
-        defaults = {f.name: f.default for f in fields(cls)}
-        return cls(
-            reference_pa=msg.reference_pa,
-            duration_s=msg.duration_s,
-            signals=signals_from_msgs(msg.signals),
-            noise_seed=int(msg.noise_seed),
-            band_fraction=msg.band_fraction or defaults["band_fraction"],
-            settle_window_s=msg.settle_window_s or defaults["settle_window_s"],
-        )
+            signals = {**description.nominal_disturbances(), **signals}
+        else:
+            changes["duration_s"] = msg.duration_s
+            if "reference_pa" not in changes:
+                if "reference_pa" not in description.trial:
+                    raise ValueError(
+                        f"reference_pa: give one > 0 ({description.name} has no nominal trial)"
+                    )
+                changes["reference_pa"] = description.trial["reference_pa"]
+            return cls(**changes, signals=signals)
+        return cls.nominal(description, signals=signals, **changes)
 
     def fill_msg(self, msg: Any, signal_type: type) -> Any:
         """Write the trial into an ``sftb_msgs/DisturbanceProfile``-like object.

@@ -4,7 +4,10 @@ Against a chain twin (``sftb-twin --ros-args -p model:=rftb``) with one ``sftb-c
 per channel (``--namespace /sftb/<channel>``): calls the optimizer's
 ``~/run_disturbance_trial`` and prints each channel's figures, the MCAP recording and the
 plot (each channel's pressure against the reference, the disturbances marked). Without
-``--duration`` it runs the description's nominal trial.
+``--duration`` it runs the description's nominal trial with the options given replacing its
+parts (:meth:`sftb_optimizer.disturbance.DisturbanceTrial.from_msg`); a signal the twin's
+description does not allow (an unknown input, an rpm above its ``max_rpm``) is refused before
+anything runs, exit 2.
 """
 
 from __future__ import annotations
@@ -14,8 +17,10 @@ import sys
 
 from sftb_optimizer.optimizer_client import (
     DEFAULT_NODE,
+    Parser,
     client_node,
     node_path,
+    number,
     print_json,
     wait_for_optimizer,
 )
@@ -36,7 +41,10 @@ COLUMNS = {
 
 
 def _signal(text: str, kind: str) -> dict:
-    """``NAME=A:B[:C]`` -> the fields of one sftb_msgs/DisturbanceSignal."""
+    """``NAME=A:B[:C]`` -> the fields of one sftb_msgs/DisturbanceSignal, checked by the rules
+    every input has (finite values, rpm >= 0); the twin's inputs are checked by the optimizer."""
+    from sftb_sim.chain import DescriptionError, signal_from_msg
+
     name, sep, values = text.partition("=")
     keys = ("time_s", "height") if kind == "step" else ("rpm", "amplitude", "phase_rad")
     try:
@@ -46,48 +54,71 @@ def _signal(text: str, kind: str) -> dict:
     if not (sep and name and len(keys) - (kind == "periodic") <= len(numbers) <= len(keys)):
         form = "NAME=TIME_S:HEIGHT" if kind == "step" else "NAME=RPM:AMPLITUDE[:PHASE_RAD]"
         raise argparse.ArgumentTypeError(f"--{kind}: expected {form} (got {text!r})")
-    return {"name": name, "kind": kind, **dict(zip(keys, numbers, strict=False))}
+    fields = {"name": name, "kind": kind, **dict(zip(keys, numbers, strict=False))}
+    try:
+        signal_from_msg(argparse.Namespace(**(dict.fromkeys(_SIGNAL_FIELDS, 0.0) | fields)))
+    except DescriptionError as exc:
+        raise argparse.ArgumentTypeError(f"--{kind} {name}: {exc}") from None
+    return fields
+
+
+#: Numeric fields of sftb_msgs/DisturbanceSignal.
+_SIGNAL_FIELDS = ("time_s", "height", "rpm", "amplitude", "phase_rad")
 
 
 def build_parser() -> argparse.ArgumentParser:
     """Command-line interface of ``sftb-disturbance``."""
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="sftb-disturbance",
         description="Run a disturbance-rejection trial (constant reference, a step when the "
         "sample enters the nip, a periodic disturbance at the roller's rotation rate) on every "
         "channel of a chain twin through a running sftb-optimizer, and print each channel's "
-        "steady-state error, peak deviation and recovery time. Example (RFTB): "
+        "steady-state error, peak deviation and recovery time. Every option given is applied; "
+        "what is not given comes from the twin's description (its nominal trial). Exit 0: the "
+        "trial ran ok; 1: it ran and failed or was aborted; 2: bad input (refused before "
+        "anything ran), no optimizer or no result within --timeout. Example (RFTB): "
         "sftb-disturbance --reference-pa 1e5 --duration 2.5 --step sample_entry=1.0:1e-4 "
         "--periodic roller_runout=80:2e-5",
     )
     parser.add_argument(
         "--node", default=DEFAULT_NODE, help=f"optimizer node (default {DEFAULT_NODE})"
     )
-    parser.add_argument("--reference-pa", type=float, default=0.0, help="constant reference [Pa]")
     parser.add_argument(
-        "--duration", type=float, default=0.0,
-        help="trial duration [s] (default: the description's nominal trial, signals included)",
+        "--reference-pa", type=number(0.0, strict=True), default=0.0, metavar="PA",
+        help="constant reference [Pa] (default: the description's nominal reference)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--duration", type=number(0.0, strict=True), default=0.0, metavar="S",
+        help="trial duration [s]; given, only the --step/--periodic signals act (default: the "
+        "description's nominal trial, its signals replaced by the ones given)",
     )  # fmt: skip
     parser.add_argument(
         "--step", action="append", default=[], type=lambda t: _signal(t, "step"),
         metavar="NAME=TIME_S:HEIGHT",
-        help="a step input, e.g. sample_entry=1.0:1e-4 (the sample enters at 1 s, 0.1 mm)",
+        help="a step input [s, m or N], e.g. sample_entry=1.0:1e-4 (the sample enters at 1 s, "
+        "0.1 mm); NAME an input of the twin's description (repeatable)",
     )  # fmt: skip
     parser.add_argument(
         "--periodic", action="append", default=[], type=lambda t: _signal(t, "periodic"),
         metavar="NAME=RPM:AMPLITUDE[:PHASE_RAD]",
-        help="a periodic input, e.g. roller_runout=80:2e-5 (80 RPM at most, 20 um)",
+        help="a periodic input [1/min, m or N, rad], e.g. roller_runout=80:2e-5 (20 um at "
+        "80 RPM, the RFTB's max_rpm); NAME an input of the twin's description (repeatable)",
     )  # fmt: skip
-    parser.add_argument("--seed", type=int, default=0, help="noise seed (channel i: seed + i)")
     parser.add_argument(
-        "--band-fraction", type=float, default=0.0,
-        help="recovery band as a fraction of the reference (default 0.02)",
+        "--seed", type=int, default=0, help="noise seed (channel i: seed + i; default 0)"
+    )
+    parser.add_argument(
+        "--band-fraction", type=number(0.0, strict=True), default=0.0, metavar="F",
+        help="recovery band as a fraction of the reference, < 1 (default 0.02)",
     )  # fmt: skip
-    parser.add_argument("--trial-id", default="", help="name of the trial and its files")
+    parser.add_argument(
+        "--trial-id", default="", help="name of the trial and its files (default: generated)"
+    )
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
     parser.add_argument(
-        "--timeout", type=float, default=300.0, help="seconds to wait for the result"
-    )
+        "--timeout", type=number(0.0, strict=True), default=300.0, metavar="S",
+        help="seconds to wait for the result (default 300)",
+    )  # fmt: skip
     return parser
 
 
@@ -104,13 +135,23 @@ def _table(result) -> str:
     for ch in result.channels:
         row = "".join(f"{getattr(ch, name):>24.6g}" for name in COLUMNS)
         lines.append(f"  {ch.channel:<10}{row}")
-    lines += [f"  recording: {result.mcap_path}", f"  plot: {result.plot_path}"]
+    lines += [
+        f"  recording: {result.mcap_path}",
+        f"  plot: {result.plot_path}",
+    ]
     return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of ``sftb-disturbance``; exit 0 when the trial ran, 1 when it failed, 2 when
-    there is no optimizer."""
+    """Entry point of ``sftb-disturbance``.
+
+    Returns
+    -------
+    int
+        0 when the trial ran ok, 1 when it ran and failed or was aborted, 2 on bad input
+        (refused by the optimizer before anything ran), without an optimizer or without a
+        result within ``--timeout``.
+    """
     args = build_parser().parse_args(argv)
     node_name = node_path(args.node)
     import rclpy
@@ -135,6 +176,10 @@ def main(argv: list[str] | None = None) -> int:
             print(f"sftb-disturbance: no result within {args.timeout:g} s", file=sys.stderr)
             return 2
         result = future.result().result
+        if not result.mcap_path:  # refused before anything ran: nothing recorded
+            print(f"sftb-disturbance: {node_name} refused the trial: {result.message}",
+                  file=sys.stderr)  # fmt: skip
+            return 2
         if args.json:
             print_json(result)
         else:
