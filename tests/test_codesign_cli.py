@@ -97,3 +97,75 @@ def test_bad_input_exits_2_with_one_line(args, message):
     assert out.returncode == 2, out.stdout
     lines = out.stderr.strip().splitlines()
     assert len(lines) == 1 and message in lines[0], out.stderr
+
+
+# ----------------------------------------------------------------------------------------------
+# Loop views and export (issue 17)
+
+
+def test_plot_and_export_the_deployed_loop(tmp_path):
+    import math
+    from pathlib import Path
+
+    import numpy as np
+    import scipy.io
+
+    control = pytest.importorskip("control")
+    mat, views = tmp_path / "loop.mat", tmp_path / "views"
+    gains = ["--set", "kp=2e-7", "--set", "ki=2e-6"]
+    out = evaluate(*gains, "--plot", str(views), "--export", str(mat), "--json")
+    assert out.returncode == 0, out.stderr
+    doc = json.loads(out.stdout)
+    files = doc["files"]
+    assert files["export"] == str(mat.resolve())
+    for name in ("bode", "nyquist", "sensitivity-st", "step"):
+        path = Path(files[f"{name} view"])
+        assert path == views.resolve() / f"{name}.png" and path.read_bytes()[:4] == b"\x89PNG"
+
+    # MATLAB's file, read back and rebuilt with python-control: L = PI * delay * (H G)_zoh.
+    m = scipy.io.loadmat(mat)
+    ts = float(m["Ts"][0, 0])
+    assert ts == 1e-4 and float(m["delay"][0, 0]) == 1 and float(m["kp"][0, 0]) == 2e-7
+
+    def block(name: str):
+        return control.ss(*(m[f"{name}_{part}"] for part in "ABCD"), ts)
+
+    L = control.series(block("pi"), block("delay"), block("plant_sensor_zoh"))
+    margins = doc["margins"]
+    w = np.geomspace(1e-3, 0.999 * math.pi / ts, 4000)
+    gm, pm, _, wpc, wgc, _ = control.stability_margins(control.frd(L(np.exp(1j * w * ts)), w))
+    assert 20 * math.log10(gm) == pytest.approx(margins["gain_db"], abs=1e-6)
+    assert pm == pytest.approx(margins["phase_deg"], abs=1e-5)
+    assert wgc / (2 * math.pi) == pytest.approx(margins["gain_crossover_hz"], rel=1e-6)
+    assert wpc / (2 * math.pi) == pytest.approx(margins["phase_crossover_hz"], rel=1e-6)
+    # Closed loop: the pole at z = 1 the sensor's zero cancels, then the project's radius.
+    radii = np.sort(np.abs(control.feedback(L, 1).poles()))[::-1]
+    assert radii[0] == pytest.approx(1.0, abs=1e-9)
+    assert radii[1] == pytest.approx(doc["poles"]["spectral_radius"], abs=1e-9)
+    assert float(m["gain_margin_db"][0, 0]) == pytest.approx(margins["gain_db"], rel=1e-12)
+    # The continuous plant and sensor, held and sampled, are the discrete block.
+    both = control.series(block_c := control.ss(*(m[f"plant_{p}"] for p in "ABCD")),
+                          control.ss(*(m[f"sensor_{p}"] for p in "ABCD")))  # fmt: skip
+    assert block_c.nstates == 6
+    held = control.c2d(both, ts, method="zoh")
+    z = np.exp(1j * 2 * math.pi * np.array([1.0, 50.0, 300.0]) * ts)
+    np.testing.assert_allclose(held(z), block("plant_sensor_zoh")(z), rtol=1e-6)
+
+
+def test_export_python_control_objects_and_refusals(tmp_path):
+    control = pytest.importorskip("control")
+    from sftb_optimizer.loop_export import deployed_loop_systems
+    from sftb_sim.plant import PlantParameters
+
+    systems = deployed_loop_systems(PlantParameters(), 1e-7, 1e-6, 1e-4, 2)
+    assert isinstance(systems["open_loop"], control.StateSpace)
+    assert systems["delay"].nstates == 2 and systems["closed_loop"].dt == 1e-4
+    mat = tmp_path / "loop.mat"
+    for args, message in (
+        (["--export", str(tmp_path / "loop.txt")], "the suffix must be one of .mat"),
+        (["--export", str(tmp_path / "none" / "l.mat")], "does not exist"),
+        (["--loop", "continuous", "--export", str(mat)], "only the deployed loop"),
+    ):
+        out = evaluate(*args)
+        assert out.returncode == 2 and message in out.stderr, (args, out.stderr)
+    assert not mat.exists()

@@ -23,8 +23,9 @@ def optimize(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
 @pytest.fixture(scope="module")
 def controller_run(tmp_path_factory):
     """One controller-only co-design through the CLI, its JSON and its output."""
-    path = tmp_path_factory.mktemp("optimize") / "result.json"
-    out = optimize(*FAST, "--json", str(path))
+    folder = tmp_path_factory.mktemp("optimize")
+    path = folder / "result.json"
+    out = optimize(*FAST, "--out", str(path), "--plot", str(folder / "views"))
     return out, json.loads(path.read_text())
 
 
@@ -63,8 +64,23 @@ def test_summary_and_progress_output(controller_run):
     assert "\r" not in out.stderr and "100%" in lines[-1]
 
 
+def test_result_file_and_loop_views_of_the_given_start_and_final_designs(controller_run):
+    from pathlib import Path
+
+    out, doc = controller_run
+    printed = dict(
+        line.strip().split(": ", 1) for line in out.stdout.splitlines() if " view: " in line
+    )
+    assert set(printed) == {"bode view", "nyquist view", "sensitivity-st view", "step view"}
+    for path in printed.values():
+        assert Path(path).is_absolute() and Path(path).read_bytes()[:4] == b"\x89PNG"
+    result = next(line for line in out.stdout.splitlines() if line.strip().startswith("result:"))
+    assert Path(result.split(": ", 1)[1]).is_absolute()
+    assert doc["status"] == "optimal"
+
+
 def test_json_to_stdout():
-    out = optimize(*FAST, "--json", "-", "--objective", "ise", "--min-pm", "50")
+    out = optimize(*FAST, "--json", "--objective", "ise", "--min-pm", "50")
     assert out.returncode == 0, out.stderr
     doc = json.loads(out.stdout)
     assert doc["objective"] == "ise"
@@ -73,7 +89,7 @@ def test_json_to_stdout():
 
 def test_infeasible_exits_1_with_the_least_violating_design(tmp_path):
     path = tmp_path / "r.json"
-    out = optimize(*FAST, "--ceilings", "table5", "--band", "hz", "--json", str(path))
+    out = optimize(*FAST, "--ceilings", "table5", "--band", "hz", "--out", str(path))
     assert out.returncode == 1, out.stderr
     doc = json.loads(path.read_text())
     assert doc["status"] == "infeasible"
@@ -94,7 +110,8 @@ def test_infeasible_exits_1_with_the_least_violating_design(tmp_path):
         (["--set", "m9=1"], "--set m9: unknown name"),
         (["--set", "m1=-1"], "m1"),
         (["--ceilings", "table4"], "invalid choice"),
-        (["--json", "/nonexistent/dir/r.json"], "--json /nonexistent/dir/r.json"),
+        (["--out", "/nonexistent/dir/r.json"], "--out /nonexistent/dir/r.json"),
+        (["--json", "r.json"], "unrecognized arguments: r.json"),  # --json is a flag
         (["--set", "kp=nan", "--mode", "controller"], "kp"),
     ],
 )

@@ -2,10 +2,15 @@
 
 ``sftb-codesign evaluate`` simulates the chirp trial of one design on a loop model and
 prints its indices, sensitivity maxima (both bands), margins and stability, as a table or
-(``--json``) as one JSON object. ``sftb-codesign optimize`` co-designs the PI gains alone or
-with the mechanism (:func:`sftb_optimizer.codesign.optimize_design`) from the same start
-design, shows its progress on stderr and prints a summary (``--json PATH``: the full
-result). Bad input exits with code 2 and a one-line reason.
+(``--json``) as one JSON object; ``--plot DIR`` draws its loop views
+(:func:`sftb_optimizer.loop_views.write_loop_views`: Bode, Nyquist, |S| and |T|, step
+response) and ``--export FILE`` writes the deployed loop for MATLAB or python-control
+(:mod:`sftb_optimizer.loop_export`). ``sftb-codesign optimize`` co-designs the PI gains alone
+or with the mechanism (:func:`sftb_optimizer.codesign.optimize_design`) from the same start
+design, shows its progress on stderr and prints a summary (``--json``: the full result on
+stdout instead; ``--out FILE``: the full result to a file; ``--plot DIR``: the loop views of
+the start and the final design side by side). Paths in the output are absolute. Bad input
+exits with code 2 and a one-line reason.
 """
 
 from __future__ import annotations
@@ -73,16 +78,22 @@ def _add_start_options(parser: argparse.ArgumentParser, set_prefix: str, params_
         help=f"{set_prefix}override a parameter or gain (repeatable): {', '.join(SETTABLE)}",
     )  # fmt: skip
     parser.add_argument("--params", metavar="FILE", help=params_help)
-    parser.add_argument("--loop", choices=("deployed", "continuous"), default="deployed")
     parser.add_argument(
-        "--period", type=float, default=1e-4, metavar="S", help="controller period [s]"
+        "--loop", choices=("deployed", "continuous"), default="deployed",
+        help="loop model (default deployed: the sampled PI with hold and delay the nodes run)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--period", type=float, default=1e-4, metavar="S",
+        help="controller period [s] (default 1e-4)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--delay", type=int, default=1, metavar="N", help="command delay [samples] (default 1)"
     )
-    parser.add_argument("--delay", type=int, default=1, metavar="N", help="command delay [samples]")
     parser.add_argument(
         "--amplitude", type=float, default=THESIS_AMPLITUDE_PA, metavar="PA",
-        help="chirp amplitude [Pa]",
+        help=f"chirp amplitude [Pa] (default {THESIS_AMPLITUDE_PA:g}, the thesis calibration)",
     )  # fmt: skip
-    parser.add_argument("--seed", type=int, default=0, metavar="N", help="noise seed")
+    parser.add_argument("--seed", type=int, default=0, metavar="N", help="noise seed (default 0)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -104,6 +115,16 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_start_options(ev, set_prefix="", params_help="ROS-style YAML params file (plant, kp, ki)")
     ev.add_argument("--json", action="store_true", help="print one JSON object")
+    ev.add_argument(
+        "--plot", metavar="DIR",
+        help="write the loop views (bode.png, nyquist.png, sensitivity-st.png, step.png) to DIR "
+        "(created if missing)",
+    )  # fmt: skip
+    ev.add_argument(
+        "--export", metavar="FILE",
+        help="write the deployed loop (plant, sensor, PI, delay as state-space blocks, and its "
+        "figures) to FILE.mat for MATLAB or python-control (scipy.io; see README)",
+    )  # fmt: skip
     _add_optimize_parser(sub)
     return parser
 
@@ -122,21 +143,28 @@ def _add_optimize_parser(sub: argparse._SubParsersAction) -> None:
         "stderr, summary on stdout. Exit 0: every constraint verified; 1: infeasible "
         "(least-violating design), failed or interrupted (best design so far); 2: bad input.",
     )
-    op.add_argument("--mode", choices=MODES, default="integrated")
+    op.add_argument(
+        "--mode", choices=MODES, default="integrated",
+        help="design variables: the PI gains (controller) or gains and mechanism (integrated, "
+        "the default)",
+    )  # fmt: skip
     _add_start_options(
         op, set_prefix="start design: ", params_help="start design: ROS-style YAML params file"
     )
-    op.add_argument("--objective", choices=OBJECTIVES, default="iae", help="index to minimise")
+    op.add_argument(
+        "--objective", choices=OBJECTIVES, default="iae", help="index to minimise (default iae)"
+    )
     op.add_argument(
         "--ceilings", choices=CEILING_SCHEMES, default="relative",
-        help="sensitivity ceilings: factor x the Table 1 design's maxima (relative) or the "
-        "thesis's Table 5 (table5)",
+        help="sensitivity ceilings: factor x the Table 1 design's maxima (relative, the "
+        "default) or the thesis's Table 5 (table5)",
     )  # fmt: skip
     op.add_argument(
         "--band", choices=("hz", "thesis"), default="hz",
-        help="band of the sensitivity maxima: true 1-50 Hz (hz) or the thesis's MATLAB grid",
+        help="band of the sensitivity maxima: true 1-50 Hz (hz, the default) or the thesis's "
+        "MATLAB grid (thesis)",
     )  # fmt: skip
-    op.add_argument("--starts", type=int, default=8, metavar="N", help="local searches")
+    op.add_argument("--starts", type=int, default=8, metavar="N", help="local searches (default 8)")
     op.add_argument(
         "--global", dest="global_search", action="store_true",
         help="run differential evolution before the local searches",
@@ -147,13 +175,20 @@ def _add_optimize_parser(sub: argparse._SubParsersAction) -> None:
         "deployed loops with a period >= 5e-4 s)",
     )  # fmt: skip
     op.add_argument(
-        "--min-gm", type=float, default=MIN_GAIN_MARGIN_DB, metavar="DB", help="gain-margin floor"
-    )
+        "--min-gm", type=float, default=MIN_GAIN_MARGIN_DB, metavar="DB",
+        help=f"gain-margin floor [dB] (default {MIN_GAIN_MARGIN_DB:g})",
+    )  # fmt: skip
     op.add_argument(
         "--min-pm", type=float, default=MIN_PHASE_MARGIN_DEG, metavar="DEG",
-        help="phase-margin floor",
+        help=f"phase-margin floor [deg] (default {MIN_PHASE_MARGIN_DEG:g})",
     )  # fmt: skip
-    op.add_argument("--json", metavar="PATH", help="write the full result as JSON ('-': stdout)")
+    op.add_argument("--json", action="store_true", help="print the full result as one JSON object")
+    op.add_argument("--out", metavar="FILE", help="write the full result as JSON to FILE")
+    op.add_argument(
+        "--plot", metavar="DIR",
+        help="write the loop views of the start and the final design to DIR (created if "
+        "missing)",
+    )  # fmt: skip
 
 
 @dataclasses.dataclass(frozen=True)
@@ -261,6 +296,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "optimize":
             config = _optimize_config(args, start)
         else:
+            _check_evaluate_files(args, start)  # before the (slow) evaluation
             result = evaluate_design(
                 start.params, start.kp, start.ki, start.profile,
                 start.loop, start.period_s, start.delay,
@@ -270,8 +306,58 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if args.command == "optimize":
         return _optimize(args, start, config)
-    print(json.dumps(_json_safe(result)) if args.json else _table(result))
+    try:
+        files = _evaluate_files(args, start)
+    except (UsageError, ValueError, OSError) as exc:
+        print(f"sftb-codesign: error: {exc}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(_json_safe({**result, "files": files})))
+    else:
+        print(_table(result))
+        for name, path in files.items():
+            print(f"  {name}: {path}")
     return 0
+
+
+def _plot_folder(text: str) -> Path:
+    """``--plot DIR`` made absolute and created."""
+    folder = Path(text).resolve()
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UsageError(f"--plot {text}: {exc.strerror or exc}") from None
+    return folder
+
+
+def _check_evaluate_files(args: argparse.Namespace, start: _Start) -> None:
+    """Refuse an ``--export`` that cannot be written, before any work."""
+    if args.export:
+        from sftb_optimizer.loop_export import check_export_path
+
+        if start.loop != "deployed":
+            raise UsageError("--export: only the deployed loop (the loop the nodes run)")
+        check_export_path(args.export)
+
+
+def _evaluate_files(args: argparse.Namespace, start: _Start) -> dict[str, str]:
+    """The files of ``evaluate --plot/--export``: name -> absolute path."""
+    from sftb_optimizer.loop_views import LoopDesign, write_loop_views
+
+    files: dict[str, str] = {}
+    if args.export:
+        from sftb_optimizer.loop_export import export_loop
+
+        files["export"] = str(
+            export_loop(args.export, start.params, start.kp, start.ki, start.period_s, start.delay)
+        )
+    if args.plot:
+        design = LoopDesign("design", start.params, start.kp, start.ki)
+        paths, _ = write_loop_views(
+            _plot_folder(args.plot), [design], start.loop, start.period_s, start.delay
+        )
+        files.update({f"{name} view": str(path) for name, path in paths.items()})
+    return files
 
 
 # ----------------------------------------------------------------------------------------------
@@ -282,8 +368,8 @@ def _optimize_config(args: argparse.Namespace, start: _Start) -> Any:
     """The :class:`~sftb_optimizer.codesign.CodesignConfig` of the command line."""
     from sftb_optimizer.codesign import CodesignConfig
 
-    if args.json not in (None, "-") and not Path(args.json).resolve().parent.is_dir():
-        raise UsageError(f"--json {args.json}: no such directory")
+    if args.out is not None and not Path(args.out).resolve().parent.is_dir():
+        raise UsageError(f"--out {args.out}: no such directory")
     return CodesignConfig(
         mode=args.mode,
         objective=args.objective,
@@ -380,12 +466,24 @@ def _optimize(args: argparse.Namespace, start: _Start, config: Any) -> int:
         signal.signal(signal.SIGINT, previous)
     bar.close()
     document = json.dumps(_json_safe(result.to_json()))
-    if args.json == "-":
+    files = {}
+    if args.out:
+        out = Path(args.out).resolve()
+        out.write_text(document + "\n", encoding="utf-8")
+        files["result"] = str(out)
+    if args.plot:
+        from sftb_optimizer.loop_views import codesign_designs, write_loop_views
+
+        cfg = result.config
+        paths, _ = write_loop_views(_plot_folder(args.plot), codesign_designs(result),
+                                    cfg.loop, cfg.period_s, cfg.margin_delay)  # fmt: skip
+        files.update({f"{name} view": str(path) for name, path in paths.items()})
+    if args.json:
         print(document)
     else:
-        if args.json:
-            Path(args.json).write_text(document + "\n", encoding="utf-8")
         print(_optimize_summary(result))
+        for name, path in files.items():
+            print(f"  {name}: {path}")
     return 0 if result.status == "optimal" else 1
 
 

@@ -911,6 +911,11 @@ class OptimizerNode:
             band,
             title=f"Final design's sensitivities ({config.ceilings} ceilings, band {band})",
         )
+        # The loop views of the run's start and final designs (issue 17).
+        from sftb_optimizer.loop_views import codesign_designs, write_loop_views
+
+        write_loop_views(self.out_dir, codesign_designs(design), config.loop, config.period_s,
+                         config.margin_delay, prefix=f"{run_id}-")  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:
