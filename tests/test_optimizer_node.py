@@ -128,7 +128,7 @@ def test_optimize_pushes_verified_gains(procs, ros_node, tmp_path):
     assert res.live_iae == pytest.approx(res.final_iae, rel=1e-6)
     assert res.gain_margin_db >= 6 - 1e-6 and res.phase_margin_deg >= 45 - 1e-6
     assert feedback and any(f.phase == "searching" for f in feedback)
-    for kind in ("sensitivity", "convergence"):
+    for kind in ("sensitivity", "convergence", "bode", "nyquist", "sensitivity-st", "step"):
         assert list(tmp_path.glob(f"optimize-controller-*-{kind}.png")), kind
     assert list(tmp_path.glob("optimize-controller-*-verify.mcap"))
     got = subprocess.run(["sftb-gains", "get"], capture_output=True, text=True, timeout=60,

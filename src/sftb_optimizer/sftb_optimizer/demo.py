@@ -210,8 +210,17 @@ def result_row(label: str, res, thesis: float | None) -> str:
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``sftb-demo``."""
     parser = argparse.ArgumentParser(prog="sftb-demo", description=__doc__.splitlines()[0])
-    parser.add_argument("--out", default="out/demo", help="folder for MCAPs, PNGs, summary")
+    parser.add_argument(
+        "--out", default="out/demo", help="folder for MCAPs, PNGs, summary (default out/demo)"
+    )
+    parser.add_argument(
+        "--starts", type=int, default=0, metavar="N",
+        help="local searches of each co-design (default 0: the optimizer's default, 8); fewer "
+        "is a short run with the same steps",
+    )  # fmt: skip
     args = parser.parse_args(argv)
+    if args.starts < 0:
+        parser.error(f"--starts: must be >= 0 (got {args.starts})")
     out = Path(args.out).resolve()
     out.mkdir(parents=True, exist_ok=True)
     started = time.monotonic()
@@ -253,7 +262,7 @@ def main(argv: list[str] | None = None) -> int:
                     f"ceilings on band {options['band']}), deployed loop"
                     f"{', push' if push else ''}"
                 )
-                res = demo.optimize(mode, push, **options)
+                res = demo.optimize(mode, push, starts=args.starts, **options)
                 say(
                     f"   {res.status}: IAE {_fmt(res.initial_iae, '.1f')} -> "
                     f"{_fmt(res.final_iae, '.1f')}, GM {_fmt(res.gain_margin_db, '.2f')} dB, "
@@ -268,6 +277,7 @@ def main(argv: list[str] | None = None) -> int:
                     "gain_margin_db": res.gain_margin_db,
                     "phase_margin_deg": res.phase_margin_deg,
                     "pushed": res.pushed,
+                    "improvement": None if math.isnan(res.improvement) else res.improvement,
                     "binding": list(res.binding),
                     "message": res.message,
                     "mcap": res.mcap_path,
@@ -299,6 +309,9 @@ def main(argv: list[str] | None = None) -> int:
             table.append(result_row(label, res, THESIS_IAE[mode]))
         ctl, integ = results[(config_name, "controller")], results[(config_name, "integrated")]
         if ctl.final_iae > 0 and math.isfinite(integ.final_iae):
+            summary.setdefault("integrated_vs_controller", {})[config_name] = (
+                1 - integ.final_iae / ctl.final_iae
+            )
             table.append(
                 f"    integrated vs controller-only ({config_name}): "
                 f"{1 - integ.final_iae / ctl.final_iae:.1%} lower IAE "

@@ -911,11 +911,14 @@ class OptimizerNode:
             band,
             title=f"Final design's sensitivities ({config.ceilings} ceilings, band {band})",
         )
-        # The loop views of the run's start and final designs (issue 17).
-        from sftb_optimizer.loop_views import codesign_designs, write_loop_views
+        # The loop views of the given, start and final designs and the run's report (issue 17).
+        from sftb_optimizer.report import write_run_views_and_report
 
-        write_loop_views(self.out_dir, codesign_designs(design), config.loop, config.period_s,
-                         config.margin_delay, prefix=f"{run_id}-")  # fmt: skip
+        report = write_run_views_and_report(self.out_dir, run_id, design, out, {
+            "convergence": self.out_dir / f"{run_id}-convergence.png",
+            "parametric sensitivities": self.out_dir / f"{run_id}-sensitivity.png",
+        })  # fmt: skip
+        self.node.get_logger().info(f"optimize run {run_id}: report {report}")
 
 
 def main(argv: list[str] | None = None) -> int:
