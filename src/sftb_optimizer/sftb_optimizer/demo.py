@@ -326,9 +326,26 @@ def main(argv: list[str] | None = None) -> int:
     _plots(out, summary)
     summary["table"] = table
     summary["wall_s"] = time.monotonic() - started
+    report = _report(out, summary, table)
+    summary["report"] = str(report)
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
     say(f"demo done in {summary['wall_s']:.0f} s; summary in {out / 'summary.json'}")
+    say(f"report: {report}")
     return 0
+
+
+def _report(out: Path, summary: dict[str, Any], table: list[str]) -> Path:
+    """One HTML file: the table, the comparison and each run's loop views (issue 17)."""
+    from sftb_optimizer.report import demo_report
+
+    images = {"live trials compared": out / "comparison.png"}
+    for name, run in summary["runs"].items():
+        run_id = Path(run["mcap"] or "").name.removesuffix("-verify.mcap")
+        for view in ("bode", "step") if run_id else ():
+            images[f"{name}: {view} (given, start, final)"] = out / f"{run_id}-{view}.png"
+        if run_id:
+            run["report"] = str(out / f"{run_id}-report.html")
+    return demo_report(out / "report.html", table, images, [f"Outputs in {out}."])
 
 
 def _plots(out: Path, summary: dict[str, Any]) -> None:

@@ -303,6 +303,12 @@ def _colour(i: int) -> str:
     return _COLOURS[i % len(_COLOURS)]
 
 
+def _titled(fig: Figure, heading: str, lines) -> Figure:
+    """``fig`` with its title: the heading, then one line per design."""
+    fig.suptitle("\n".join([heading, *lines]), fontsize=10)
+    return fig
+
+
 def _check(views: Sequence[LoopView]) -> None:
     if not views:
         raise PlotError("views: no design to draw")
@@ -365,11 +371,7 @@ def bode_figure(views: Sequence[LoopView]) -> Figure:
     for ax in (mag_ax, phase_ax):
         ax.grid(True, which="both", alpha=0.3)
     mag_ax.legend(loc="lower left", fontsize=8)
-    fig.suptitle(
-        f"Bode of the {_where(views[0])}\n" + "\n".join(_margin_text(v) for v in views),
-        fontsize=10,
-    )
-    return fig
+    return _titled(fig, f"Bode of the {_where(views[0])}", map(_margin_text, views))
 
 
 def nyquist_figure(views: Sequence[LoopView]) -> Figure:
@@ -411,11 +413,7 @@ def nyquist_figure(views: Sequence[LoopView]) -> Figure:
     near.set_title("near the critical point", fontsize=9)
     whole.set_title("whole curve (dashed: w < 0)", fontsize=9)
     near.legend(loc="upper right", fontsize=7)
-    fig.suptitle(
-        f"Nyquist of the {_where(views[0])}\n" + "\n".join(_margin_text(v) for v in views),
-        fontsize=10,
-    )
-    return fig
+    return _titled(fig, f"Nyquist of the {_where(views[0])}", map(_margin_text, views))
 
 
 def sensitivity_figure(views: Sequence[LoopView]) -> Figure:
@@ -457,12 +455,8 @@ def sensitivity_figure(views: Sequence[LoopView]) -> Figure:
     ax.set_ylabel("magnitude [dB]")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(loc="lower right", fontsize=8)
-    fig.suptitle(
-        f"Sensitivity |S| = |1/(1+L)| and complementary |T| = |L/(1+L)|, {_where(views[0])}\n"
-        + "\n".join(lines),
-        fontsize=10,
-    )
-    return fig
+    heading = f"Sensitivity |S| = |1/(1+L)| and complementary |T| = |L/(1+L)|, {_where(views[0])}"
+    return _titled(fig, heading, lines)
 
 
 def step_figure(views: Sequence[LoopView]) -> Figure:
@@ -527,12 +521,8 @@ def step_figure(views: Sequence[LoopView]) -> Figure:
         ax.legend(loc="lower right", fontsize=7)
     whole.set_title("whole response (2 % band of the final value shaded)", fontsize=9)
     first.set_title("first part: rise and peak", fontsize=9)
-    fig.suptitle(
-        f"Closed-loop step response, reference -> sensed pressure, {_where(views[0])}\n"
-        + "\n".join(lines),
-        fontsize=10,
-    )
-    return fig
+    heading = f"Closed-loop step response, reference -> sensed pressure, {_where(views[0])}"
+    return _titled(fig, heading, lines)
 
 
 def views_table(views: Sequence[LoopView]) -> list[dict[str, Any]]:
