@@ -363,6 +363,8 @@ def _plots(out: Path, summary: dict[str, Any]) -> None:
         if not path or not Path(path).exists():
             continue
         states = [m.message for m in read_messages(path, ["/sftb/controller_state"])]
+        # A watchdog's safe state (a stalled sample under load) has no measurement: not a sample.
+        states = [s for s in states if math.isfinite(s.measurement_pa)]
         trials[label] = {
             "t_s": [s.header.stamp.sec + s.header.stamp.nanosec * 1e-9 for s in states],
             "r_pa": [s.reference_pa for s in states],
