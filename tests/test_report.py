@@ -51,6 +51,8 @@ def test_report_compares_designs_and_states_constraints_verification_and_push(ru
     for check in design.checks:
         assert f"<td>{check['constraint']}</td>" in text
     assert "Verification through the live loop" in text and "run-1-verify.mcap" in text
+    verified = re.search(r"Verification through the live loop.*?</tr>\s*<tr>(.*?)</tr>", text, re.S)
+    assert "<td>0</td>" in verified.group(1)  # live / predicted - 1: the live index as predicted
     assert "Pushed to the controller: yes" in text
 
 

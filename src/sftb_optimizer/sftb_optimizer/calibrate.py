@@ -850,6 +850,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"sftb-calibrate: {exc}", file=sys.stderr)
         return 1
     print(json.dumps(result.to_json()) if args.json else result.report())
+    if args.plot is not None and not args.json:
+        print(f"plot: {args.plot.resolve()}")
     if result.problems:
         written = f": {args.out.resolve()} not written" if args.out is not None else ""
         print(f"sftb-calibrate: {'; '.join(result.problems)}{written}", file=sys.stderr)

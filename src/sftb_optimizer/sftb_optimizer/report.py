@@ -48,6 +48,12 @@ def _cell(value: Any) -> str:
     return html.escape(str(value))
 
 
+def _relative(live: float | None, predicted: float | None) -> float | None:
+    if live is None or not predicted or not math.isfinite(live):
+        return None
+    return live / predicted - 1.0
+
+
 def _image(path: Path) -> str:
     data = base64.b64encode(Path(path).read_bytes()).decode("ascii")
     return f'<img alt="{html.escape(Path(path).name)}" src="data:image/png;base64,{data}">'
@@ -154,7 +160,7 @@ def codesign_report(
     images
         Caption -> PNG (the loop views, convergence, sensitivities).
     verification
-        ``{"predicted", "live", "matches", "mcap"}`` of the live trial (None: none ran).
+        ``{"predicted", "live", "mcap"}`` of the live trial (None: none ran).
     pushed
         Whether the final gains were pushed (None: not asked).
     message
@@ -210,12 +216,12 @@ def codesign_report(
         tables.append(
             (
                 "Verification through the live loop",
-                ["predicted", "live", "matches", "recording"],
+                ["predicted", "live", "live / predicted - 1", "recording"],
                 [
                     [
                         verification.get("predicted"),
                         verification.get("live"),
-                        verification.get("matches"),
+                        _relative(verification.get("live"), verification.get("predicted")),
                         verification.get("mcap"),
                     ]
                 ],
