@@ -921,6 +921,14 @@ class OptimizerNode:
             band,
             title=f"Final design's sensitivities ({config.ceilings} ceilings, band {band})",
         )
+        # The loop views of the given, start and final designs and the run's report (issue 17).
+        from sftb_optimizer.report import write_run_views_and_report
+
+        report = write_run_views_and_report(self.out_dir, run_id, design, out, {
+            "convergence": self.out_dir / f"{run_id}-convergence.png",
+            "parametric sensitivities": self.out_dir / f"{run_id}-sensitivity.png",
+        })  # fmt: skip
+        self.node.get_logger().info(f"optimize run {run_id}: report {report}")
 
 
 #: Topics of an optimize-*.mcap file: one OptimizationStep per history entry, then the
