@@ -121,6 +121,31 @@ def test_commands_are_converted_clipped_rejected():
     assert stats["commands_rejected"] == 2
 
 
+def test_commands_outside_the_actuator_envelope_are_clipped_into_it_and_counted():
+    # A raw range far wider than the envelope: only the envelope can stop 50 V. Expected
+    # values from the documented envelope (the SFTB amplifier's input: +-10 V).
+    cal = Calibration(command_raw_min=-1e3, command_raw_max=1e3)
+    core = BridgeCore(cal, PERIOD_S)
+    assert core.on_command(50.0, 0.0) == Outgoing(10.0, False)
+    assert core.on_command(-1e9, 0.0) == Outgoing(-10.0, False)
+    assert core.on_command(10.0, 0.0) == Outgoing(10.0, False)  # on the edge: inside
+    assert core.on_command(-3.0, 0.0) == Outgoing(-3.0, False)
+    stats = core.stats()
+    assert stats["commands_outside_envelope"] == 2
+    assert stats["commands_clipped"] == 0
+    assert stats["commands_forwarded"] == 4
+
+
+def test_the_safe_value_defaults_to_the_contract_and_stays_in_the_envelope():
+    from sftb_sim.contracts import ACTUATOR_LIMITS_V, SAFE_COMMAND_V
+
+    cal = Calibration(command_raw_min=-1e3, command_raw_max=1e3)
+    assert BridgeCore(cal, PERIOD_S).safe == Outgoing(SAFE_COMMAND_V, True)
+    for outside in (ACTUATOR_LIMITS_V[1] + 1.0, ACTUATOR_LIMITS_V[0] - 1.0, 50.0):
+        with pytest.raises(ValueError, match=r"safe_command_v: .* outside the actuator envelope"):
+            BridgeCore(cal, PERIOD_S, safe_command_v=outside)
+
+
 def test_the_controllers_safe_flag_is_kept():
     core = make_core()
     assert core.on_command(0.0, 0.0, safe=True) == Outgoing(0.0, True)

@@ -516,6 +516,23 @@ def test_real_controller_cannot_tell_the_rig_from_the_twin(procs, peer):
     wait_for(lambda: "rig_silent" in loop.bridge_err.text(), 10.0, "the bridge's fault log")
 
 
+def test_a_second_bridge_in_the_namespace_refuses_to_start_naming_the_first(procs, peer):
+    ns = peer.node.get_namespace()
+    loop = UdpLoop(procs, ns)
+    peer.wait_matched()
+    wait_for(lambda: "bridge up" in loop.bridge_err.text(), 20.0, "the first bridge up")
+    for name in ("bridge2", "bridge"):  # another node name, or the same
+        second = procs.start(
+            bridge_exe(), "--namespace", ns, "--name", name, "--ros-args", "-p", "adapter:=udp",
+            "-p", f"udp_bind_port:={free_udp_port()}", "-p", f"udp_peer_port:={free_udp_port()}",
+        )  # fmt: skip
+        _, err = second.communicate(timeout=30)
+        assert second.returncode == 1, err
+        assert f"load_cell: {ns}/load_cell already has a publisher ({ns}/bridge)" in err
+        assert "bridge up" not in err and "Traceback" not in err
+    assert loop.bridge.poll() is None  # the first keeps running
+
+
 @pytest.mark.parametrize(
     ("adapter", "module", "pip_name"),
     [("nidaqmx", "nidaqmx", "nidaqmx"), ("labjack", "labjack", "labjack-ljm")],
@@ -540,6 +557,7 @@ def test_missing_driver_exits_2_naming_the_pip_package(procs, adapter, module, p
         (["-p", "dbc_file:=/nonexistent.dbc", "-p", "load_message:=LoadCell", "-p",
           "load_signal:=X"], "cannot load"),
         (["-p", "adapter:=udp", "-p", "udp_bind_address:=256.1.1.1"], "UDP"),
+        (["-p", "safe_command_v:=50.0"], "safe_command_v: 50 V is outside the actuator envelope"),
     ],
 )  # fmt: skip
 def test_bad_configuration_exits_1_with_the_reason(procs, args, message):

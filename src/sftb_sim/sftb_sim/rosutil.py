@@ -225,6 +225,63 @@ def sample_writer_qos(realtime: bool) -> Any:
     return sample_qos(REALTIME_WRITER_DEPTH if realtime else SAMPLE_DEPTH)
 
 
+#: How long a node that must be alone on a topic watches discovery before it starts [s]
+#: (measured on the loaded 2-core lab machine: a running bridge's publisher appeared to a
+#: new participant after 1.5 to 2.5 s, twice that as margin; its node's name can come later
+#: than the endpoint).
+PUBLISHER_DISCOVERY_S = 5.0
+#: Unnamed publisher (node name not yet discovered): wait this much longer for its name [s].
+NODE_NAME_DISCOVERY_S = 2.0
+_UNKNOWN_NODE = "_NODE_NAME_UNKNOWN_"
+
+
+def other_publishers(
+    node: Any, topic: str, discovery_s: float = PUBLISHER_DISCOVERY_S, own: int = 1
+) -> list[str]:
+    """Other publishers of ``topic`` than ``node``'s own, watched for ``discovery_s`` [s].
+
+    Returns as soon as one is seen with its node's name (an endpoint can be discovered
+    before its node's name: then up to :data:`NODE_NAME_DISCOVERY_S` more for the name);
+    the graph cache fills from DDS discovery in the background, so the node need not be
+    spun. A second node of the same name counts.
+
+    Parameters
+    ----------
+    node
+        The rclpy node.
+    topic
+        Topic name, relative to the node's namespace or absolute.
+    discovery_s
+        Longest time to watch [s].
+    own
+        Publishers of ``topic`` that ``node`` itself has created [count].
+
+    Returns
+    -------
+    list of str
+        Absolute names of the nodes of the other publishers (sorted), empty when none.
+    """
+    import time
+
+    name = node.resolve_topic_name(topic)
+    me = f"{node.get_namespace().rstrip('/')}/{node.get_name()}"
+    deadline = time.monotonic() + discovery_s
+    named_by = None
+    while True:
+        infos = node.get_publishers_info_by_topic(name)
+        names = [f"{i.node_namespace.rstrip('/')}/{i.node_name}" for i in infos]
+        for _ in range(own):
+            if me in names:
+                names.remove(me)
+        now = time.monotonic()
+        if names and named_by is None:
+            named_by = now + NODE_NAME_DISCOVERY_S
+        unnamed = any(_UNKNOWN_NODE in n for n in names)
+        if (names and (not unnamed or now >= named_by)) or (not names and now >= deadline):
+            return sorted({"(a node not yet named)" if _UNKNOWN_NODE in n else n for n in names})
+        time.sleep(0.05)
+
+
 def parameter_type_reason(exc: Exception) -> str:
     """One-line reason for rclpy's ``InvalidParameterTypeException``, naming the parameter.
 

@@ -23,6 +23,7 @@ import math
 from dataclasses import dataclass
 
 from sftb_sim.bridge.codec import Calibration, Reading, Status
+from sftb_sim.contracts import ACTUATOR_LIMITS_V, SAFE_COMMAND_V
 
 __all__ = ["COUNTERS", "BridgeCore", "Fault", "FaultChange", "Outgoing", "SequenceTracker"]
 
@@ -39,6 +40,7 @@ COUNTERS = (
     "read_errors",  # the transport failed to read
     "commands",  # commands received from the controller
     "commands_rejected",  # non-finite command
+    "commands_outside_envelope",  # command outside ACTUATOR_LIMITS_V, clipped into it
     "commands_clipped",  # command clipped to the raw range
     "commands_forwarded",  # controller commands sent to the rig
     "commands_overridden",  # replaced by the safe value (rig silent)
@@ -142,7 +144,8 @@ class BridgeCore:
     rig_watchdog_periods, command_watchdog_periods : int
         Watchdog times [periods], >= 1.
     safe_command_v : float
-        The actuator's safe value [V]; must map into the raw range without clipping.
+        The actuator's safe value [V]: inside :data:`~sftb_sim.contracts.ACTUATOR_LIMITS_V`
+        and mapping into the raw range without clipping.
     start_s : float
         Monotonic time at start [s]: both watchdogs count from here.
 
@@ -158,7 +161,7 @@ class BridgeCore:
         period_s: float,
         rig_watchdog_periods: int = 20,
         command_watchdog_periods: int = 20,
-        safe_command_v: float = 0.0,
+        safe_command_v: float = SAFE_COMMAND_V,
         start_s: float = 0.0,
     ) -> None:
         period_s = float(period_s)
@@ -172,6 +175,12 @@ class BridgeCore:
                 raise ValueError(f"{name}: must be an integer >= 1 (got {n!r})")
         if not math.isfinite(safe_command_v):
             raise ValueError(f"safe_command_v: must be finite (got {safe_command_v!r})")
+        lo_v, hi_v = ACTUATOR_LIMITS_V
+        if not lo_v <= safe_command_v <= hi_v:
+            raise ValueError(
+                f"safe_command_v: {safe_command_v:g} V is outside the actuator envelope "
+                f"[{lo_v:g}, {hi_v:g}] V"
+            )
         safe_raw, clipped = calibration.command_raw(float(safe_command_v))
         if clipped:
             raise ValueError(
@@ -317,7 +326,9 @@ class BridgeCore:
         -------
         Outgoing or None
             What to send to the rig (the safe value while the rig is silent), or None
-            when the command is not finite (counted, not sent).
+            when the command is not finite (counted, not sent). A command outside the
+            actuator envelope (:data:`~sftb_sim.contracts.ACTUATOR_LIMITS_V`) is clipped into
+            it and counted, whatever limits the controller was given.
         """
         self._counts["commands"] += 1
         if latency_s is not None and math.isfinite(latency_s):
@@ -334,6 +345,10 @@ class BridgeCore:
         if Fault.RIG_SILENT in self._active:
             self._counts["commands_overridden"] += 1
             return self.safe_command(now_s)
+        lo_v, hi_v = ACTUATOR_LIMITS_V
+        if not lo_v <= command_v <= hi_v:
+            self._counts["commands_outside_envelope"] += 1
+            command_v = min(max(float(command_v), lo_v), hi_v)
         raw, clipped = self.calibration.command_raw(float(command_v))
         if clipped:
             self._counts["commands_clipped"] += 1

@@ -48,12 +48,15 @@ from sftb_sim.bridge.daq import (
     UdpAdapter,
     can_bus_factory,
 )
+from sftb_sim.contracts import ACTUATOR_LIMITS_V, SAFE_COMMAND_V
 from sftb_sim.rosutil import (
+    PUBLISHER_DISCOVERY_S,
     UnknownParameterError,
     add_rt_priority_argument,
     apply_network_defaults,
     apply_rt_priority,
     freeze_startup_heap,
+    other_publishers,
     parameter_type_reason,
     reject_unknown_parameters,
     sample_qos,
@@ -76,7 +79,11 @@ PARAMETERS: tuple[tuple[str, Any, str], ...] = (
     ("period", 1e-4, "nominal sample period of the rig = controller period [s]"),
     ("watchdog_periods", 20, "no valid sample for this many periods -> safe command [periods]"),
     ("command_watchdog_periods", 20, "no command for this many periods -> safe command [periods]"),
-    ("safe_command_v", 0.0, "safe actuator command [V]"),
+    (
+        "safe_command_v",
+        SAFE_COMMAND_V,
+        f"safe actuator command, inside the actuator envelope {list(ACTUATOR_LIMITS_V)} [V]",
+    ),
     ("noise_variance", 0.0, "variance published with every sample [Pa^2]"),
     ("header_frame_id", "load_cell", "frame_id of the published samples"),
     ("stats_period_s", 10.0, "log the counters every this many seconds, 0 = only at exit [s]"),
@@ -339,6 +346,21 @@ class BridgeNode:
 
     # --- life cycle -------------------------------------------------------------------------
 
+    def check_alone(self, discovery_s: float) -> None:
+        """Refuse to run next to another publisher of ``load_cell`` (one loop per namespace).
+
+        Raises
+        ------
+        BridgeConfigError
+            Naming the other publishing node(s).
+        """
+        if others := other_publishers(self.node, "load_cell", discovery_s):
+            raise BridgeConfigError(
+                f"load_cell: {self.node.resolve_topic_name('load_cell')} already has a "
+                f"publisher ({', '.join(others)}); one loop per namespace: stop it or start "
+                "the bridge in another namespace (--namespace)"
+            )
+
     def start(self) -> None:
         """Open the rig, arm the watchdogs and start the reader thread.
 
@@ -498,6 +520,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         bridge = BridgeNode(args.name, args.namespace)
         reject_unknown_parameters(bridge.node)
+        bridge.check_alone(PUBLISHER_DISCOVERY_S)
         bridge.start()
         freeze_startup_heap()
         spin(bridge.node, stop)
