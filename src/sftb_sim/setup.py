@@ -24,6 +24,7 @@ setup(
         "console_scripts": [
             "sftb-twin = sftb_sim.twin_node:main",
             "sftb-bridge = sftb_sim.bridge.node:main",
+            "sftb-fake-rig = sftb_sim.fake_rig:main",
         ]
     },
 )

@@ -225,7 +225,7 @@ class ControllerNode:
             response.success, response.message = False, f"profile rejected: {exc}"
             self.node.get_logger().warning(response.message)
             return response
-        self.sup.profile = profile
+        self.sup.profile, self.sup.profile_origin_ns = profile, None
         self.sup.reset()
         response.success = True
         response.message = f"profile {profile.kind if profile else 'cleared'}; loop at rest"

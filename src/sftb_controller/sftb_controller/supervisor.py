@@ -164,6 +164,8 @@ class LoopSupervisor:
         self.lockstep = lockstep
         self._newest_ns: int | None = None  # newest stamp answered in order (faults included)
         self.profile = None  # a ChirpProfile (sftb_controller.chirp) or None
+        # Real time: stamp [ns] of the profile's t = 0, the first sample after it was set.
+        self.profile_origin_ns: int | None = None
         self.setpoint_pa = 0.0
         # The answers to the latest stamps (retransmissions; cleared when the law is reset).
         self._recent: dict[int, Outcome] = {}
@@ -175,10 +177,23 @@ class LoopSupervisor:
         return min(max(0.0, cfg.u_min_v), cfg.u_max_v)
 
     def reference_at(self, stamp_ns: int) -> float:
-        """Reference [Pa] for a sample: the trial profile at the stamp, else the setpoint."""
-        if self.profile is not None:
+        """Reference [Pa] for a sample: the trial profile at the stamp, else the setpoint.
+
+        In lockstep the stamp is the trial time. In real time (stamps are wall times) the
+        profile's t = 0 is the first sample after it was set (:attr:`profile_origin_ns`) and
+        it ends after its duration: later samples get the setpoint again.
+        """
+        if self.profile is None:
+            return self.setpoint_pa
+        if self.lockstep:
             return float(self.profile.evaluate(stamp_ns * 1e-9))
-        return self.setpoint_pa
+        if self.profile_origin_ns is None:
+            self.profile_origin_ns = stamp_ns
+        t_s = (stamp_ns - self.profile_origin_ns) * 1e-9
+        if t_s > self.profile.duration_s:
+            self.profile, self.profile_origin_ns = None, None
+            return self.setpoint_pa
+        return float(self.profile.evaluate(t_s))
 
     def reconfigure(self, config: PIConfig) -> None:
         """Apply a validated configuration (gain changes bumpless).

@@ -158,6 +158,100 @@ def _nothing() -> None:
     pass
 
 
+def rig_stall_s(period_s: float) -> float:
+    """How long a rig trial waits for the next controller state before it aborts [s].
+
+    The controller's watchdog reports a silent rig after its ``watchdog_periods`` (20 by
+    default) periods; a loop that publishes nothing at all for 1 s (or 100 periods) is gone.
+    """
+    return max(1.0, 100.0 * period_s)
+
+
+def _stamp_ns(msg) -> int:
+    return msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+
+
+def _origins(states: list, profile: ChirpProfile) -> list[int]:
+    """Indices of the states that can be a rig trial's first sample: answered without a
+    fault, with the profile's reference at t = 0."""
+    r0 = float(profile.evaluate(0.0))
+    return [i for i, m in enumerate(states) if m.fault_code == 0 and m.reference_pa == r0]
+
+
+class _RigProgress:
+    """Whether a rig trial has ended, looking at each new controller state once: a state
+    after ``duration_s`` past the first possible first sample, or a fault after it."""
+
+    def __init__(self, profile: ChirpProfile) -> None:
+        self.r0 = float(profile.evaluate(0.0))
+        self.duration_ns = round(profile.duration_s * 1e9)
+        self.end_ns: int | None = None
+        self.seen = 0
+        self.complete = False
+
+    def update(self, states: list) -> bool:
+        """Look at the states not seen yet; True if there were any."""
+        new = states[self.seen :]
+        self.seen = len(states)
+        for m in new:
+            if self.end_ns is None:
+                if m.fault_code == 0 and m.reference_pa == self.r0:
+                    self.end_ns = _stamp_ns(m) + self.duration_ns
+            elif m.fault_code or _stamp_ns(m) > self.end_ns:
+                self.complete = True
+        return bool(new)
+
+
+def rig_trial_from_states(states: list, profile: ChirpProfile) -> LiveTrial:
+    """The rig trial in the controller states received since ``set_profile`` was called.
+
+    The trial starts at the controller's first sample after the profile was set (its
+    profile origin ``t0``); states that arrive after the answer but were published before
+    it (another DDS writer) are skipped: the origin is the first state from which every
+    state answered without a fault has exactly the profile's reference at ``stamp - t0``
+    (the controller evaluates the same expression). The trial holds every state with
+    ``0 <= stamp - t0 <= duration_s``; times are ``(stamp - t0) * 1e-9`` [s] and
+    :attr:`LiveTrial.stamps_ns` the wall stamps.
+
+    Raises
+    ------
+    LiveLoopError
+        If no origin fits, or the controller reported a fault within the trial (the reason
+        is its ``fault_text``).
+    """
+    duration_ns = round(profile.duration_s * 1e9)
+    for i in _origins(states, profile):
+        t0 = _stamp_ns(states[i])
+        window = [m for m in states[i:] if 0 <= _stamp_ns(m) - t0 <= duration_ns]
+        stamps = np.array([_stamp_ns(m) for m in window], dtype=np.int64)
+        if np.any(np.diff(stamps) <= 0):
+            continue
+        t = time_from_stamp_ns(stamps - t0)
+        r = np.array([m.reference_pa for m in window])
+        answered = np.array([m.fault_code == 0 for m in window])
+        if np.any(answered & (r != profile.evaluate(t))):
+            continue
+        if not answered.all():
+            bad = window[int(np.flatnonzero(~answered)[0])]
+            raise LiveLoopError(
+                f"the controller reported a fault {(_stamp_ns(bad) - t0) * 1e-9:.3f} s into the "
+                f"rig trial (code {bad.fault_code}): {bad.fault_text}"
+            )
+        return LiveTrial(
+            stamps_ns=stamps,
+            t=t,
+            r=r,
+            y=np.array([m.measurement_pa for m in window]),
+            e=np.array([m.error_pa for m in window]),
+            u=np.array([m.command_v for m in window]),
+            faults=0,
+        )
+    raise LiveLoopError(
+        f"none of the {len(states)} controller states since the profile was set starts this "
+        "trial's profile (is the controller in mode realtime, and was it restarted?)"
+    )
+
+
 class _StateCollector:
     """The ``controller_state`` samples of one controller during a trial."""
 
@@ -405,6 +499,92 @@ class LoopClient:
         loops = {"": (self._profile, self._collector, profile)}
         trials = self._run(loops, profile.duration_s, profile.noise_seed, [], period_s, timeout_s)
         return trials[""]
+
+    def drop_state_stream(self) -> None:
+        """Destroy the controller_state subscription that lockstep trials share.
+
+        For a rig: its controller publishes without pause, and an unread reliable reader
+        whose history has filled makes Fast DDS's event thread scan that history at every
+        heartbeat (measured: the optimizer stopped answering its services 40 s after a rig
+        trial). Rig trials subscribe for their own duration instead.
+        """
+        self.destroy_subscriptions([self._collector.sub])
+
+    def destroy_subscriptions(self, subs: list) -> None:
+        """Destroy subscriptions of the node and spin it briefly: the EventsExecutor keeps a
+        destroyed subscription's reader (and its history) alive until it is spun again,
+        which between rig trials can be never."""
+        for sub in subs:
+            self.node.destroy_subscription(sub)
+        self.drain(0.1)
+
+    def _rig_state_subscription(self, callback):
+        from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+        from sftb_msgs.msg import ControllerState
+
+        qos = QoSProfile(depth=STATE_QUEUE_DEPTH, reliability=ReliabilityPolicy.RELIABLE)
+        return self.node.create_subscription(
+            ControllerState, f"{self._ns}/controller_state", callback, qos
+        )
+
+    def run_rig_trial(
+        self, profile: ChirpProfile, period_s: float, timeout_s: float = 120.0
+    ) -> LiveTrial:
+        """Run one chirp trial on a rig (real time, wall-clock stamps) and return its samples.
+
+        No twin to reset: the controller's ``set_profile`` starts the chirp at its next
+        sample (its t = 0) and ends it after ``profile.duration_s``. The trial is every
+        controller state from that sample to the last one within the duration, found by
+        :func:`rig_trial_from_states`. A fault state in the trial (the controller's watchdog:
+        the rig went silent) or a silence of :func:`rig_stall_s` aborts it.
+
+        Parameters
+        ----------
+        profile
+            The chirp.
+        period_s
+            The rig loop's period [s].
+        timeout_s
+            Wall-time limit for the whole trial [s].
+
+        Raises
+        ------
+        LiveLoopError
+            If the controller refuses the profile, faults or goes silent during the trial,
+            or the trial does not end within ``timeout_s``.
+        """
+        from sftb_msgs.msg import ChirpProfile as ProfileMsg
+        from sftb_msgs.srv import SetProfile
+
+        states: list = []
+        sub = self._rig_state_subscription(states.append)
+        stall_s = rig_stall_s(period_s)
+        try:
+            self.spin_until(
+                lambda: sub.get_publisher_count() > 0, timeout_s, "the controller's state"
+            )
+            req = SetProfile.Request(profile=profile.fill_msg(ProfileMsg()))
+            answer = self._call(self._profile, req, timeout_s)
+            if not answer.success:
+                raise LiveLoopError(f"controller refused the profile: {answer.message}")
+            progress = _RigProgress(profile)
+            last = [time.monotonic()]
+
+            def done() -> bool:
+                if progress.update(states):
+                    last[0] = time.monotonic()
+                elif time.monotonic() - last[0] > stall_s:
+                    raise LiveLoopError(
+                        f"the rig loop stalled: no controller state for {stall_s:g} s "
+                        f"({len(states)} states since the profile was set)"
+                    )
+                return progress.complete
+
+            self.spin_until(done, timeout_s, "the end of the rig trial")
+        finally:
+            self.destroy_subscriptions([sub])
+        return rig_trial_from_states(states, profile)
 
     def run_disturbance_trial(
         self,

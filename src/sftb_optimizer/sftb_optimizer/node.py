@@ -129,6 +129,8 @@ class OptimizerNode:
         # that runs a trial, while this node keeps serving goals, cancels and feedback.
         self.loop_node = rclpy.node.Node(f"{name}_loop", namespace=namespace)
         self.client = LoopClient(self.loop_node, namespace, cfg["twin"], cfg["controller"])
+        if self.source == "rig":
+            self.client.drop_state_stream()  # rig trials subscribe for their duration
         self.busy = threading.Lock()
         self.plant: PlantParameters | None = None
         self._trial_count = 0
@@ -240,7 +242,8 @@ class OptimizerNode:
             **(context or {}),
         }
         with TrialRecording(path, {k: json.dumps(v) for k, v in meta.items()}) as rec:
-            recorder = Recorder(self.loop_node, rec, namespace=self.namespace)
+            rig = self.source == "rig"  # wall clock: no /clock, no twin to reset
+            recorder = Recorder(self.loop_node, rec, namespace=self.namespace, clock=not rig)
             try:
                 if gains is not None:
                     ok, reason = self.client.set_gains(
@@ -253,10 +256,13 @@ class OptimizerNode:
                 if self.plant is not None:
                     self.plant.fill_msg(result.parameters)
                 loop = self._loop_topics([""])
+                if rig:
+                    loop.remove("/clock")
                 self.client.spin_until(
                     lambda: recorder.matched(loop), 10.0, "the recorder's subscriptions"
                 )
-                trial = self.client.run_trial(profile, self.period_s)
+                run = self.client.run_rig_trial if rig else self.client.run_trial
+                trial = run(profile, self.period_s)
                 result.message = self._await_recording(recorder, loop, int(trial.stamps_ns[-1]))
                 result.status = (
                     TrialResult.STATUS_FAILED if result.message else TrialResult.STATUS_OK
@@ -267,6 +273,8 @@ class OptimizerNode:
                 self.node.get_logger().error(f"trial {trial_id} aborted: {exc}")
             finally:
                 recorder.close()
+                if rig:  # the rig streams on: let the executor drop the recorder's readers
+                    self.client.destroy_subscriptions([])
             if trial is not None:
                 m = error_metrics(trial.t, trial.e)
                 result.iae, result.ise, result.itae, result.itse = m.iae, m.ise, m.itae, m.itse
@@ -284,7 +292,8 @@ class OptimizerNode:
                 },
             )
         if trial is not None:
-            self._check_recording(result, trial, path)
+            check = self._check_rig_recording if self.source == "rig" else self._check_recording
+            check(result, trial, path)
             self._plot_trial(trial_id, trial, result)
         result.header.stamp = self.node.get_clock().now().to_msg()
         self.pub_trial.publish(result)
@@ -358,11 +367,32 @@ class OptimizerNode:
                 f"{trial.stamps_ns.size} controller states on {topic}"
             )
 
+    def _check_rig_recording(self, result, trial: LiveTrial, path: Path) -> None:
+        """Fail ``result`` unless the closed recording holds every controller state of the
+        rig trial (logged at its wall-clock stamp) with the error the indices used."""
+        from sftb_msgs.msg import TrialResult
+        from sftb_optimizer.mcap_io import read_messages
+
+        topic = f"{self.namespace.rstrip('/')}/controller_state"
+        recorded: dict[int, float] = {}
+        for m in read_messages(path, [topic]):
+            recorded.setdefault(m.log_time_ns, m.message.error_pa)
+        missing = [int(s) for s in trial.stamps_ns if int(s) not in recorded]
+        differ = [int(s) for s, e in zip(trial.stamps_ns, trial.e, strict=True)
+                  if int(s) in recorded and recorded[int(s)] != e]  # fmt: skip
+        if missing or differ:
+            result.status = TrialResult.STATUS_FAILED
+            result.message = (
+                f"the recording lacks {len(missing)} and differs in {len(differ)} of "
+                f"{trial.stamps_ns.size} controller states on {topic}"
+            )
+
     def _plot_trial(self, trial_id: str, trial: LiveTrial, result) -> None:
         """The trial in the thesis's Fig. 7 layout, next to its MCAP."""
         from sftb_optimizer import plots
 
-        loop = f"deployed lockstep, Ts = {self.period_s:g} s, delay {self.delay}"
+        how = "rig, real time" if self.source == "rig" else "deployed lockstep"
+        loop = f"{how}, Ts = {self.period_s:g} s, delay {self.delay}"
         plots.trial_figure(
             self.out_dir / f"{trial_id}.png",
             trial.t,

@@ -1,0 +1,264 @@
+"""Trials next to a rig: ``sftb-fake-rig`` (not the twin) on UDP and on the virtual CAN bus,
+the real ``sftb-bridge``, ``sftb-controller`` (real time), ``sftb-optimizer -p source:=rig``
+and ``sftb-trial``, all on the wall clock (no ``/clock``).
+
+Oracles: the chirp the test computes itself from the thesis's Eq. 7 (linear sweep), the
+trapezoid rule written out with numpy, rosbags as an independent MCAP reader.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import spin_until
+from rosbags.highlevel import AnyReader
+
+pytestmark = pytest.mark.ros
+
+PERIOD_S = 0.002  # a rate the loaded 2-core CI machine holds in real time
+WATCHDOG_PERIODS = 100  # 0.2 s: no false trips under load
+KP, KI = 3e-8, 3e-7  # stable with margin at 2e-3 s (the README's bridge example)
+CHIRP = {"f0": 1.0, "f1": 5.0, "amplitude": 1000.0, "offset": 5000.0}
+GAIN_PA, OFFSET_PA = 1.0e4, -50.0  # the UDP calibration: Pa = raw * 1e4 - 50
+
+
+def chirp_args(duration_s: float) -> list[str]:
+    return ["--duration", str(duration_s), *(f"--{k}={v}" for k, v in CHIRP.items())]
+
+
+def reference(t: np.ndarray, duration_s: float) -> np.ndarray:
+    """Thesis Eq. 7, linear sweep f0 -> f1 over the duration [Pa]."""
+    f0, f1 = CHIRP["f0"], CHIRP["f1"]
+    phase = 2 * np.pi * (f0 * t + 0.5 * (f1 - f0) / duration_s * t**2)
+    return CHIRP["offset"] + CHIRP["amplitude"] * np.sin(phase)
+
+
+class Lines:
+    """A process stream read line by line in a thread."""
+
+    def __init__(self, stream) -> None:
+        self.lines: list[str] = []
+        self._lock = threading.Lock()
+        threading.Thread(target=self._read, args=(stream,), daemon=True).start()
+
+    def _read(self, stream) -> None:
+        for line in stream:
+            with self._lock:
+                self.lines.append(line.rstrip("\n"))
+
+    def text(self) -> str:
+        with self._lock:
+            return "\n".join(self.lines)
+
+
+def wait_for(predicate, timeout_s: float, what: str) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+        time.sleep(0.02)
+
+
+def free_udp_port() -> int:
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def start_controller_and_optimizer(procs, ros_node, out_dir: Path):
+    from sftb_msgs.srv import RunTrial
+
+    controller = procs.start(
+        "sftb-controller", "--ros-args", "-p", "mode:=realtime", "-p", f"period:={PERIOD_S}",
+        "-p", f"kp:={KP}", "-p", f"ki:={KI}", "-p", f"watchdog_periods:={WATCHDOG_PERIODS}",
+    )  # fmt: skip
+    procs.start(
+        "sftb-optimizer", "--ros-args", "-p", "source:=rig", "-p", f"period:={PERIOD_S}",
+        "-p", f"out_dir:={out_dir}",
+    )  # fmt: skip
+    service = ros_node.create_client(RunTrial, "/sftb/optimizer/run_trial")
+    spin_until(ros_node, service.service_is_ready, 90, what="the optimizer")
+    return Lines(controller.stderr)
+
+
+def run(procs, *args: str, timeout: float = 120.0) -> subprocess.CompletedProcess:
+    return subprocess.run(list(args), capture_output=True, text=True, timeout=timeout,
+                          env=procs.env)  # fmt: skip
+
+
+def stamp_ns(msg) -> int:
+    return msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+
+
+def check_rig_recording(result: dict, duration_s: float, min_fraction: float = 0.9) -> None:
+    """The MCAP of an ``ok`` rig trial, read with rosbags: wall-clock log times, no /clock,
+    every controller state of the trial, and the indices of those states; at least
+    ``min_fraction`` of the rig's samples made it (a late rig skips samples, see
+    :mod:`sftb_sim.fake_rig`)."""
+    path = Path(result["mcap_path"])
+    with AnyReader([path]) as reader:
+        topics = {c.topic for c in reader.connections}
+        assert "/clock" not in topics
+        assert {"/sftb/load_cell", "/sftb/command", "/sftb/controller_state"} <= topics
+        states = []
+        for conn, log_ns, raw in reader.messages(
+            [c for c in reader.connections if c.topic == "/sftb/controller_state"]
+        ):
+            msg = reader.deserialize(raw, conn.msgtype)
+            assert log_ns == stamp_ns(msg)  # one time base: the samples' wall-clock stamps
+            states.append(msg)
+    now_ns = time.time_ns()
+    assert all(now_ns - 600e9 < stamp_ns(m) <= now_ns for m in states)  # wall, not trial, time
+    r0 = reference(np.zeros(1), duration_s)[0]
+    # The trial: from the state whose reference is the chirp's start, for the duration.
+    firsts = [i for i, m in enumerate(states) if m.fault_code == 0 and m.reference_pa == r0]
+    for i in firsts:
+        t0 = stamp_ns(states[i])
+        window = [m for m in states[i:] if 0 <= stamp_ns(m) - t0 <= duration_s * 1e9]
+        t = np.array([(stamp_ns(m) - t0) * 1e-9 for m in window])
+        r = np.array([m.reference_pa for m in window])
+        if np.allclose(r, reference(t, duration_s), rtol=0, atol=1e-6):
+            break
+    else:
+        raise AssertionError("no state of the recording starts the trial's chirp")
+    e = np.array([m.error_pa for m in window])
+    assert len(window) == result["samples"]
+    # One state per sample, in order (stamps are the bridge's receive times: they jitter);
+    # samples a loaded machine loses are missing, never doubled.
+    assert np.all(np.diff(t) > 0)
+    assert len(window) >= min_fraction * (duration_s / PERIOD_S + 1)
+    iae = float(np.sum(0.5 * np.diff(t) * (np.abs(e[1:]) + np.abs(e[:-1]))))
+    assert result["iae"] == pytest.approx(iae, rel=1e-12)
+    assert np.allclose(e, r - np.array([m.measurement_pa for m in window]), rtol=0, atol=1e-9)
+
+
+def check_mcap_readable(path: str) -> dict[str, int]:
+    from sftb_optimizer.mcap_io import summarize
+
+    summary = summarize(path)  # raises unless footer, summary and indexes are intact
+    with AnyReader([Path(path)]) as reader:
+        assert reader.message_count == summary.message_count
+    return {t.topic: t.count for t in summary.topics}
+
+
+def test_udp_rig_trial_recorded_on_the_wall_clock_and_a_lost_rig_aborts(procs, ros_node, tmp_path):
+    bridge_port = free_udp_port()
+    rig = procs.start(
+        "sftb-fake-rig", "--port", "0", "--bridge-port", str(bridge_port), "--period",
+        str(PERIOD_S), "--io-delay", "0.0002", "--pressure-gain", str(GAIN_PA),
+        "--pressure-offset", str(OFFSET_PA),
+    )  # fmt: skip
+    ready = json.loads(rig.stdout.readline())["ready"]
+    bridge = procs.start(
+        "sftb-bridge", "--ros-args", "-p", "adapter:=udp", "-p", f"period:={PERIOD_S}",
+        "-p", f"udp_bind_port:={bridge_port}", "-p", f"udp_peer_port:={ready['port']}",
+        "-p", f"pressure_gain:={GAIN_PA}", "-p", f"pressure_offset:={OFFSET_PA}",
+        "-p", f"watchdog_periods:={WATCHDOG_PERIODS}",
+        "-p", f"command_watchdog_periods:={WATCHDOG_PERIODS}", "-p", "stats_period_s:=0.0",
+    )  # fmt: skip
+    bridge_log = Lines(bridge.stderr)
+    controller_log = start_controller_and_optimizer(procs, ros_node, tmp_path)
+
+    out = run(procs, "sftb-trial", *chirp_args(1.0), "--trial-id", "rig-ok", "--json")
+    assert out.returncode == 0, out.stdout + out.stderr
+    result = json.loads(out.stdout)
+    assert result["status"] == "ok" and result["source"] == "rig", result["message"]
+    check_rig_recording(result, 1.0)
+
+    # The rig dies 0.5 s into a 3-s trial: the bridge commands the safe value, the
+    # controller's watchdog reports it, the trial ends aborted with that reason.
+    profiles = controller_log.text().count("profile linear")
+    trial = procs.start("sftb-trial", *chirp_args(3.0), "--trial-id", "rig-lost")
+    wait_for(lambda: controller_log.text().count("profile linear") > profiles, 60, "the trial")
+    time.sleep(0.5)
+    os.killpg(rig.pid, signal.SIGKILL)
+    stdout, stderr = trial.communicate(timeout=120)
+    assert trial.returncode == 1, stdout + stderr
+    assert "(rig): aborted:" in stdout
+    assert "no measurement for 0.2 s" in stdout  # the controller's watchdog, quoted
+    wait_for(lambda: "rig_silent: no sample from the rig for 0.2 s" in bridge_log.text(), 10,
+             "the bridge's watchdog")  # fmt: skip
+    assert "actuator commanded to its safe value (0 raw)" in bridge_log.text()
+    from sftb_optimizer.mcap_io import read_metadata
+
+    path = str(tmp_path / "rig-lost.mcap")
+    counts = check_mcap_readable(path)
+    assert counts["/sftb/controller_state"] > 0  # the loop before the kill
+    meta = read_metadata(path)["sftb_trial"]
+    assert meta["status"] == "aborted" and "no measurement" in meta["message"]
+
+
+def test_can_rig_trial_on_the_virtual_bus(procs, ros_node, ros_env, tmp_path, monkeypatch):
+    """The same rig class on python-can's virtual bus, with the bridge in this process (a
+    virtual bus links buses of one process only)."""
+    import can
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.parameter import Parameter
+
+    from sftb_sim.bridge.node import BridgeNode
+    from sftb_sim.fake_rig import FAKE_RIG_DEFAULTS, CanLayout, CanTransport, FakeRig, RigPhysics
+
+    channel = f"rig-test-{os.getpid()}-{time.monotonic_ns()}"
+    bridge_bus = can.Bus(interface="virtual", channel=channel)
+    rig_bus = can.Bus(interface="virtual", channel=channel)
+    layout = CanLayout()
+    params = {
+        **layout.bridge_parameters(),
+        "period": PERIOD_S,
+        "watchdog_periods": WATCHDOG_PERIODS,
+        "command_watchdog_periods": WATCHDOG_PERIODS,
+        "command_raw_min": -10.0,
+        "command_raw_max": 10.0,
+        "stats_period_s": 0.0,
+    }
+    context = Context()
+    rclpy.init(context=context, domain_id=int(ros_env["ROS_DOMAIN_ID"]))
+    bridge = BridgeNode(
+        "bridge", "/sftb", can_bus=bridge_bus, context=context,
+        parameter_overrides=[Parameter(k, value=v) for k, v in params.items()],
+    )  # fmt: skip
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(bridge.node)
+    stop = threading.Event()
+
+    def spin() -> None:
+        while not stop.is_set():
+            executor.spin_once(timeout_sec=0.02)
+
+    spinner = threading.Thread(target=spin, daemon=True)
+    rig = FakeRig(RigPhysics(FAKE_RIG_DEFAULTS, PERIOD_S, seed=1), CanTransport(rig_bus, layout))
+    try:
+        bridge.start()
+        spinner.start()
+        rig.start()
+        start_controller_and_optimizer(procs, ros_node, tmp_path)
+        out = run(procs, "sftb-trial", *chirp_args(1.0), "--trial-id", "can-ok", "--json")
+        assert out.returncode == 0, out.stdout + out.stderr
+        result = json.loads(out.stdout)
+        assert result["status"] == "ok", result["message"]
+        # In one process the rig's sample clock shares the GIL with the bridge and this test's
+        # executor: on the loaded CI machine it skipped half its samples (261 of 501).
+        check_rig_recording(result, 1.0, min_fraction=0.25)
+        assert rig.commands >= result["samples"]
+        assert math.isfinite(result["iae"])
+    finally:
+        rig.stop()
+        stop.set()
+        spinner.join(timeout=5)
+        executor.shutdown()
+        bridge.close()
+        rig_bus.shutdown()
+        context.try_shutdown()
