@@ -110,6 +110,7 @@ class ControllerNode:
         self.plant = None  # the twin's model: PlantParameters or a chain channel's ChainModel
         self._chain_text: str | None = None  # YAML text of the chain description parsed last
         self.sup = LoopSupervisor(config, lockstep=self.mode == "lockstep")
+        self.sup.profile_starts_at_next_sample = self.mode == "realtime"
         self.deadline_misses = 0
         self.last_sample_wall = time.monotonic()
         if int(p["watchdog_periods"]) < 1:

@@ -164,7 +164,10 @@ class LoopSupervisor:
         self.lockstep = lockstep
         self._newest_ns: int | None = None  # newest stamp answered in order (faults included)
         self.profile = None  # a ChirpProfile (sftb_controller.chirp) or None
-        # Real time: stamp [ns] of the profile's t = 0, the first sample after it was set.
+        # Real time (the node sets it; stamps are wall times): a profile's t = 0 is the first
+        # sample after it was set (its stamp [ns] in profile_origin_ns), and it ends after
+        # its duration.
+        self.profile_starts_at_next_sample = False
         self.profile_origin_ns: int | None = None
         self.setpoint_pa = 0.0
         # The answers to the latest stamps (retransmissions; cleared when the law is reset).
@@ -179,13 +182,14 @@ class LoopSupervisor:
     def reference_at(self, stamp_ns: int) -> float:
         """Reference [Pa] for a sample: the trial profile at the stamp, else the setpoint.
 
-        In lockstep the stamp is the trial time. In real time (stamps are wall times) the
-        profile's t = 0 is the first sample after it was set (:attr:`profile_origin_ns`) and
-        it ends after its duration: later samples get the setpoint again.
+        In lockstep the stamp is the trial time. With ``profile_starts_at_next_sample`` (real
+        time: stamps are wall times) the profile's t = 0 is the first sample after it was
+        set (:attr:`profile_origin_ns`) and it ends after its duration: later samples get
+        the setpoint again.
         """
         if self.profile is None:
             return self.setpoint_pa
-        if self.lockstep:
+        if not self.profile_starts_at_next_sample:
             return float(self.profile.evaluate(stamp_ns * 1e-9))
         if self.profile_origin_ns is None:
             self.profile_origin_ns = stamp_ns
