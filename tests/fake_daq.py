@@ -1,9 +1,10 @@
 """A fake streaming DAQ box on UDP, for the bridge tests (not part of the product).
 
-Run as a process: it streams load-cell samples of a :class:`~sftb_sim.twin_core.DiscreteTwin`
-to the bridge every ``--period`` seconds in the bridge's sample datagram format, mixes in
+Run as a process: it streams load-cell samples of the product's stand-in rig physics
+(:class:`sftb_sim.fake_rig.RigPhysics` at Table 1, not the twin) to the bridge every
+``--period`` seconds in the bridge's sample datagram format, mixes in
 a garbage datagram after every ``--garbage-every`` samples, and applies every command
-datagram it receives to the twin (the plant advances one period).  It packs and unpacks
+datagram it receives to the plant (the plant advances one period).  It packs and unpacks
 datagrams with :mod:`struct` from the documented format (``sftb_sim.bridge.daq``), not
 with the bridge's code.
 
@@ -57,12 +58,10 @@ def main() -> None:
     )
     args = parser.parse_args()
 
+    from sftb_sim.fake_rig import RigPhysics
     from sftb_sim.plant import PlantParameters
-    from sftb_sim.twin_core import DiscreteTwin
 
-    twin = DiscreteTwin(PlantParameters(), args.period, delay=0, noise_seed=args.seed)
-    DiscreteTwin(PlantParameters(), args.period).apply(0.0)  # load the numba kernels now
-    twin.measure()
+    plant = RigPhysics(PlantParameters(), args.period, seed=args.seed)
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.bind((args.host, args.port))
     foreign = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -95,7 +94,7 @@ def main() -> None:
                     _, cseq, flags, raw = COMMAND.unpack(data)
                     emit({"command": raw, "seq": cseq, "flags": flags, "t": arrived_s})
                     if math.isfinite(raw):
-                        twin.apply(raw)
+                        plant.step(raw)
                 else:
                     emit({"command": None, "bad": True})
                 continue
@@ -103,7 +102,7 @@ def main() -> None:
             if silent.is_set():
                 continue
             seq += 1
-            raw = (twin.measure() - args.pressure_offset) / args.pressure_gain
+            raw = (plant.sensed_pa() - args.pressure_offset) / args.pressure_gain
             sock.sendto(SAMPLE.pack(b"SFS1", seq, raw), bridge)
             emit({"sample": seq, "raw": raw})
             sent += 1

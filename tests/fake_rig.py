@@ -1,7 +1,8 @@
 """A fake SFTB rig on a python-can bus, for the bridge tests (not part of the product).
 
-The rig's physics is the twin's :class:`~sftb_sim.twin_core.DiscreteTwin`: each command
-frame is decoded and applied (the plant advances one period), and every ``period_s`` the
+The rig's physics is the product's stand-in rig, :class:`sftb_sim.fake_rig.RigPhysics` (not
+the twin) at Table 1: each command frame is decoded and applied (the plant advances one
+period), and every ``period_s`` the
 rig sends the current load-cell sample in a frame, with a garbage frame mixed in after
 every ``garbage_every`` samples.  It encodes and decodes its frames with :mod:`struct`
 and ``int.to_bytes``, independently of the bridge's codec, in the layout :data:`LAYOUT`
@@ -20,8 +21,8 @@ from collections import Counter
 
 import can
 
+from sftb_sim.fake_rig import RigPhysics
 from sftb_sim.plant import PlantParameters
-from sftb_sim.twin_core import DiscreteTwin
 
 #: Frame layouts and calibration shared by the rig and the bridge under test.
 LAYOUT = {
@@ -87,7 +88,7 @@ class FakeRig:
     garbage_every : int
         A garbage frame after every this many samples (0: none).
     seed : int
-        Noise seed of the twin.
+        Noise seed of the rig.
 
     Attributes
     ----------
@@ -107,9 +108,7 @@ class FakeRig:
         self.bus = bus
         self.period_s = period_s
         self.garbage_every = garbage_every
-        self.twin = DiscreteTwin(PlantParameters(), period_s, delay=0, noise_seed=seed)
-        DiscreteTwin(PlantParameters(), period_s).apply(0.0)  # load the numba kernels now,
-        self.twin.measure()  # not in the first period
+        self.physics = RigPhysics(PlantParameters(), period_s, seed=seed)
         self.sent_counts: list[int] = []
         self.command_counts: list[int] = []
         self.bad_commands = 0
@@ -142,10 +141,10 @@ class FakeRig:
         count = int.from_bytes(bytes(msg.data), "big", signed=True)
         with self._lock:
             self.command_counts.append(count)
-        self.twin.apply(count * LAYOUT["command_v_per_count"])
+        self.physics.step(count * LAYOUT["command_v_per_count"])
 
     def _send_sample(self) -> None:
-        mv = (self.twin.measure() - LAYOUT["pressure_offset"]) / LAYOUT["pressure_gain"]
+        mv = (self.physics.sensed_pa() - LAYOUT["pressure_offset"]) / LAYOUT["pressure_gain"]
         count = max(-INT24_MAX - 1, min(INT24_MAX, round(mv / LAYOUT["load_mv_per_count"])))
         data = bytes([0xA5, 0x5A]) + count.to_bytes(3, "little", signed=True) + bytes(3)
         msg = can.Message(arbitration_id=LAYOUT["load_id"], is_extended_id=False, data=data)
