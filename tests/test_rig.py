@@ -101,23 +101,27 @@ def stamp_ns(msg) -> int:
     return msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
 
 
-def check_rig_recording(result: dict, duration_s: float, min_fraction: float = 0.9) -> None:
+def check_rig_recording(result: dict, duration_s: float) -> None:
     """The MCAP of an ``ok`` rig trial, read with rosbags: wall-clock log times, no /clock,
-    every controller state of the trial, and the indices of those states; at least
-    ``min_fraction`` of the rig's samples made it (a late rig skips samples, see
-    :mod:`sftb_sim.fake_rig`)."""
+    a controller state for every load-cell sample of the trial, and the indices of those
+    states. (How many samples the fake rig sends depends on the machine's load: a late rig
+    skips samples, see :mod:`sftb_sim.fake_rig`.)"""
     path = Path(result["mcap_path"])
     with AnyReader([path]) as reader:
         topics = {c.topic for c in reader.connections}
         assert "/clock" not in topics
         assert {"/sftb/load_cell", "/sftb/command", "/sftb/controller_state"} <= topics
-        states = []
+        states, samples = [], []
         for conn, log_ns, raw in reader.messages(
-            [c for c in reader.connections if c.topic == "/sftb/controller_state"]
+            [
+                c
+                for c in reader.connections
+                if c.topic in ("/sftb/controller_state", "/sftb/load_cell")
+            ]
         ):
             msg = reader.deserialize(raw, conn.msgtype)
             assert log_ns == stamp_ns(msg)  # one time base: the samples' wall-clock stamps
-            states.append(msg)
+            (states if conn.topic.endswith("state") else samples).append(msg)
     now_ns = time.time_ns()
     assert all(now_ns - 600e9 < stamp_ns(m) <= now_ns for m in states)  # wall, not trial, time
     r0 = reference(np.zeros(1), duration_s)[0]
@@ -137,7 +141,10 @@ def check_rig_recording(result: dict, duration_s: float, min_fraction: float = 0
     # One state per sample, in order (stamps are the bridge's receive times: they jitter);
     # samples a loaded machine loses are missing, never doubled.
     assert np.all(np.diff(t) > 0)
-    assert len(window) >= min_fraction * (duration_s / PERIOD_S + 1)
+    in_trial = {stamp_ns(m): m.fluid_pressure for m in samples
+                if 0 <= stamp_ns(m) - t0 <= duration_s * 1e9}  # fmt: skip
+    assert {stamp_ns(m): m.measurement_pa for m in window} == in_trial  # every sample
+    assert len(window) > 0.25 * (duration_s / PERIOD_S + 1)  # the trial ran
     iae = float(np.sum(0.5 * np.diff(t) * (np.abs(e[1:]) + np.abs(e[:-1]))))
     assert result["iae"] == pytest.approx(iae, rel=1e-12)
     assert np.allclose(e, r - np.array([m.measurement_pa for m in window]), rtol=0, atol=1e-9)
@@ -175,6 +182,11 @@ def test_udp_rig_trial_recorded_on_the_wall_clock_and_a_lost_rig_aborts(procs, r
     result = json.loads(out.stdout)
     assert result["status"] == "ok" and result["source"] == "rig", result["message"]
     check_rig_recording(result, 1.0)
+
+    # No model of the rig: a co-design says what is missing instead of waiting for a twin.
+    out = run(procs, "sftb-optimize", "--mode", "controller", "--timeout", "60")
+    assert out.returncode == 1, out.stdout + out.stderr
+    assert "no model of the rig: start sftb-optimizer with -p model_file:=FILE" in out.stdout
 
     # The rig dies 0.5 s into a 3-s trial: the bridge commands the safe value, the
     # controller's watchdog reports it, the trial ends aborted with that reason.
@@ -251,7 +263,7 @@ def test_can_rig_trial_on_the_virtual_bus(procs, ros_node, ros_env, tmp_path, mo
         assert result["status"] == "ok", result["message"]
         # In one process the rig's sample clock shares the GIL with the bridge and this test's
         # executor: on the loaded CI machine it skipped half its samples (261 of 501).
-        check_rig_recording(result, 1.0, min_fraction=0.25)
+        check_rig_recording(result, 1.0)
         assert rig.commands >= result["samples"]
         assert math.isfinite(result["iae"])
     finally:
@@ -262,3 +274,18 @@ def test_can_rig_trial_on_the_virtual_bus(procs, ros_node, ros_env, tmp_path, mo
         bridge.close()
         rig_bus.shutdown()
         context.try_shutdown()
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["-p", "model_file:=/nonexistent.yaml"], "model_file: only with source:=rig"),
+        (["-p", "source:=rig", "-p", "model_file:=/nonexistent.yaml"],
+         "model_file: [Errno 2] No such file or directory: '/nonexistent.yaml'"),
+    ],
+)  # fmt: skip
+def test_a_bad_model_file_exits_1_naming_it(procs, args, message):
+    proc = procs.start("sftb-optimizer", "--ros-args", *args)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 1, err
+    assert message in err and "Traceback" not in err

@@ -58,8 +58,15 @@ from sftb_sim.rosutil import (
 #: Relative difference allowed between a live lockstep trial and the prediction [1]. The
 #: lockstep loop runs the offline arithmetic, so anything above rounding is a fault.
 TWIN_TOLERANCE = 1e-6
-#: The same on a rig, where the model is only a model [1].
+#: The same on a rig, where the model is only a model [1] (without a model file's noise).
 RIG_TOLERANCE = 0.10
+#: On a rig with a fitted model, a live IAE may differ from the predicted one by
+#: ``RIG_IAE_NOISE_FACTOR * sqrt(2 * noise_variance) * duration`` [Pa*s]:
+#: ``|IAE_live - IAE_model| <= int |y_live - y_model| dt <= T * rms(y_live - y_model)``
+#: (Cauchy-Schwarz), and with the model right ``y_live - y_model`` is two independent noise
+#: records of the fit's residual variance (rms ``sqrt(2) s``); the factor 3 covers the
+#: closed loop's answer to that noise and what the fit left unexplained.
+RIG_IAE_NOISE_FACTOR = 3.0
 #: How long a trial's recording may take to reach the trial's last sample on every loop
 #: topic [s]. A reader that missed samples (its shared-memory port overflowed) is sent them
 #: again at the writer's next heartbeat (``sftb_sim/fastdds_profiles.xml``: every 20 ms; the
@@ -113,6 +120,7 @@ class OptimizerNode:
             "twin": "twin",
             "controller": "controller",
             "tolerance": 0.0,
+            "model_file": "",
         }
         cfg = {k: node.declare_parameter(k, v, fixed).value for k, v in settings.items()}
         if cfg["source"] not in ("twin", "rig"):
@@ -124,6 +132,13 @@ class OptimizerNode:
             TWIN_TOLERANCE if self.source == "twin" else RIG_TOLERANCE
         )
         self.out_dir = Path(cfg["out_dir"])
+        self.model_file = cfg["model_file"]
+        if self.model_file and self.source != "rig":
+            raise SystemExit(
+                "sftb-optimizer: model_file: only with source:=rig (a twin publishes its own "
+                "model on plant_parameters)"
+            )
+        self.user_tolerance = float(cfg["tolerance"]) > 0.0
         self.namespace = node.get_namespace()
         # A second node for the loop: its clients and the recorder are spun by the thread
         # that runs a trial, while this node keeps serving goals, cancels and feedback.
@@ -132,7 +147,7 @@ class OptimizerNode:
         if self.source == "rig":
             self.client.drop_state_stream()  # rig trials subscribe for their duration
         self.busy = threading.Lock()
-        self.plant: PlantParameters | None = None
+        self.plant: PlantParameters | None = self._load_model(self.model_file)
         self._trial_count = 0
 
         latched = QoSProfile(
@@ -176,7 +191,39 @@ class OptimizerNode:
 
     # --- plumbing ---------------------------------------------------------------------------
 
+    @staticmethod
+    def _load_model(path: str) -> PlantParameters | None:
+        """The model of a params file (as ``sftb-calibrate`` writes it), or None for ""."""
+        if not path:
+            return None
+        from sftb_optimizer.calibrate import TWIN_SETTINGS
+        from sftb_sim.plant import load_params_file
+
+        try:
+            return load_params_file(path, allowed_extra=TWIN_SETTINGS)[0]
+        except (ParameterError, OSError) as exc:
+            raise SystemExit(f"sftb-optimizer: model_file: {exc}") from None
+
+    def verification_tolerance(self, objective: str, predicted: float, duration_s: float) -> float:
+        """How far a live index may be from the predicted one [the index's unit].
+
+        The ``tolerance`` parameter (relative) when set; on a rig with a ``model_file`` and
+        the IAE, :data:`RIG_IAE_NOISE_FACTOR` times the noise bound from the model's
+        ``noise_variance`` (the fit's residual variance) over ``duration_s`` [s]; else the
+        source's default relative tolerance.
+        """
+        if (
+            self.source == "rig"
+            and self.model_file
+            and objective == "iae"
+            and not (self.user_tolerance)
+        ):
+            return RIG_IAE_NOISE_FACTOR * math.sqrt(2.0 * self.plant.noise_variance) * duration_s
+        return self.tolerance * abs(predicted)
+
     def _on_plant(self, msg) -> None:
+        if self.model_file:
+            return  # the model file is the model
         try:
             self.plant = PlantParameters.from_msg(msg)
         except ParameterError as exc:
@@ -197,6 +244,10 @@ class OptimizerNode:
         return float(values["kp"]), float(values["ki"])
 
     def _live_plant(self) -> PlantParameters:
+        if self.source == "rig" and self.plant is None:
+            raise LiveLoopError(
+                "no model of the rig: start sftb-optimizer with -p model_file:=FILE"
+            )
         self.client.spin_until(lambda: self.plant is not None, 10.0, "the twin's plant model")
         return self.plant
 
@@ -807,6 +858,11 @@ class OptimizerNode:
         predicted = design.final.get(config.objective)
         live_value = None
         try:
+            if config.mode == "integrated" and self.source == "rig":
+                raise LiveLoopError(
+                    "integrated gains belong to the redesigned machine: not run on this rig "
+                    "(the design is reported as recommended parameters)"
+                )
             if config.mode == "integrated":
                 self._set_twin_plant(design.params)
             trial, _ = self.run_trial(
@@ -821,16 +877,21 @@ class OptimizerNode:
                 messages.append(f"verification trial {trial.status}: {trial.message}")
         except LiveLoopError as exc:
             messages.append(f"verification failed: {exc}")
+        tolerance = (
+            self.verification_tolerance(config.objective, predicted, profile.duration_s)
+            if predicted is not None
+            else math.nan
+        )
         matches = (
             live_value is not None
             and predicted is not None
-            and abs(live_value - predicted) <= self.tolerance * abs(predicted)
+            and abs(live_value - predicted) <= tolerance
         )
         if live_value is not None:
             out.live_iae = float(live_value)
             messages.append(
                 f"live {config.objective} {live_value:.6g} vs predicted {predicted:.6g} "
-                f"({'within' if matches else 'outside'} {self.tolerance:g} relative)"
+                f"({'within' if matches else 'outside'} the tolerance {tolerance:.3g})"
             )
         reasons = []
         if goal.push:
