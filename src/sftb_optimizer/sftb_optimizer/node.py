@@ -74,6 +74,22 @@ RIG_IAE_NOISE_FACTOR = 3.0
 RECORDING_CATCH_UP_S = 5.0
 
 
+def _compare_recorded(result, trial: LiveTrial, recorded: dict[int, float], topic: str) -> None:
+    """Fail ``result`` unless ``recorded`` (log time [ns] -> error [Pa] of the recording's
+    states on ``topic``) has every sample of ``trial`` with the same error."""
+    from sftb_msgs.msg import TrialResult
+
+    missing = [int(s) for s in trial.stamps_ns if int(s) not in recorded]
+    differ = [int(s) for s, e in zip(trial.stamps_ns, trial.e, strict=True)
+              if int(s) in recorded and recorded[int(s)] != e]  # fmt: skip
+    if missing or differ:
+        result.status = TrialResult.STATUS_FAILED
+        result.message = (
+            f"the recording lacks {len(missing)} and differs in {len(differ)} of "
+            f"{trial.stamps_ns.size} controller states on {topic}"
+        )
+
+
 def build_parser() -> argparse.ArgumentParser:
     """Command-line interface of ``sftb-optimizer``."""
     parser = argparse.ArgumentParser(
@@ -385,7 +401,6 @@ class OptimizerNode:
     ) -> None:
         """Fail ``result`` unless the closed recording holds every sample the indices used
         (``topic``: the controller's state topic, relative to the namespace)."""
-        from sftb_msgs.msg import TrialResult
         from sftb_optimizer.mcap_io import read_messages
 
         topic = f"{self.namespace.rstrip('/')}/{topic}"
@@ -408,35 +423,18 @@ class OptimizerNode:
         recorded: dict[int, float] = {}
         for m in received[starts[-1] if starts else 0 :]:
             recorded.setdefault(m.log_time_ns, m.message.error_pa)
-        missing = [int(s) for s in trial.stamps_ns if int(s) not in recorded]
-        differ = [int(s) for s, e in zip(trial.stamps_ns, trial.e, strict=True)
-                  if int(s) in recorded and recorded[int(s)] != e]  # fmt: skip
-        if missing or differ:
-            result.status = TrialResult.STATUS_FAILED
-            result.message = (
-                f"the recording lacks {len(missing)} and differs in {len(differ)} of "
-                f"{trial.stamps_ns.size} controller states on {topic}"
-            )
+        _compare_recorded(result, trial, recorded, topic)
 
     def _check_rig_recording(self, result, trial: LiveTrial, path: Path) -> None:
         """Fail ``result`` unless the closed recording holds every controller state of the
         rig trial (logged at its wall-clock stamp) with the error the indices used."""
-        from sftb_msgs.msg import TrialResult
         from sftb_optimizer.mcap_io import read_messages
 
         topic = f"{self.namespace.rstrip('/')}/controller_state"
         recorded: dict[int, float] = {}
         for m in read_messages(path, [topic]):
             recorded.setdefault(m.log_time_ns, m.message.error_pa)
-        missing = [int(s) for s in trial.stamps_ns if int(s) not in recorded]
-        differ = [int(s) for s, e in zip(trial.stamps_ns, trial.e, strict=True)
-                  if int(s) in recorded and recorded[int(s)] != e]  # fmt: skip
-        if missing or differ:
-            result.status = TrialResult.STATUS_FAILED
-            result.message = (
-                f"the recording lacks {len(missing)} and differs in {len(differ)} of "
-                f"{trial.stamps_ns.size} controller states on {topic}"
-            )
+        _compare_recorded(result, trial, recorded, topic)
 
     def _plot_trial(self, trial_id: str, trial: LiveTrial, result) -> None:
         """The trial in the thesis's Fig. 7 layout, next to its MCAP."""
