@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 from conftest import spin_until
 from rosbags.highlevel import AnyReader
+from test_bridge_node import Lines, free_udp_port, wait_for
 
 pytestmark = pytest.mark.ros
 
@@ -40,40 +41,6 @@ def reference(t: np.ndarray, duration_s: float) -> np.ndarray:
     f0, f1 = CHIRP["f0"], CHIRP["f1"]
     phase = 2 * np.pi * (f0 * t + 0.5 * (f1 - f0) / duration_s * t**2)
     return CHIRP["offset"] + CHIRP["amplitude"] * np.sin(phase)
-
-
-class Lines:
-    """A process stream read line by line in a thread."""
-
-    def __init__(self, stream) -> None:
-        self.lines: list[str] = []
-        self._lock = threading.Lock()
-        threading.Thread(target=self._read, args=(stream,), daemon=True).start()
-
-    def _read(self, stream) -> None:
-        for line in stream:
-            with self._lock:
-                self.lines.append(line.rstrip("\n"))
-
-    def text(self) -> str:
-        with self._lock:
-            return "\n".join(self.lines)
-
-
-def wait_for(predicate, timeout_s: float, what: str) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
-        time.sleep(0.02)
-
-
-def free_udp_port() -> int:
-    import socket
-
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def start_controller_and_optimizer(procs, ros_node, out_dir: Path):
