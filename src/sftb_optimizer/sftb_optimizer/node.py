@@ -58,13 +58,36 @@ from sftb_sim.rosutil import (
 #: Relative difference allowed between a live lockstep trial and the prediction [1]. The
 #: lockstep loop runs the offline arithmetic, so anything above rounding is a fault.
 TWIN_TOLERANCE = 1e-6
-#: The same on a rig, where the model is only a model [1].
+#: The same on a rig, where the model is only a model [1] (without a model file's noise).
 RIG_TOLERANCE = 0.10
+#: On a rig with a fitted model, a live IAE may differ from the predicted one by
+#: ``RIG_IAE_NOISE_FACTOR * sqrt(2 * noise_variance) * duration`` [Pa*s]:
+#: ``|IAE_live - IAE_model| <= int |y_live - y_model| dt <= T * rms(y_live - y_model)``
+#: (Cauchy-Schwarz), and with the model right ``y_live - y_model`` is two independent noise
+#: records of the fit's residual variance (rms ``sqrt(2) s``); the factor 3 covers the
+#: closed loop's answer to that noise and what the fit left unexplained.
+RIG_IAE_NOISE_FACTOR = 3.0
 #: How long a trial's recording may take to reach the trial's last sample on every loop
 #: topic [s]. A reader that missed samples (its shared-memory port overflowed) is sent them
 #: again at the writer's next heartbeat (``sftb_sim/fastdds_profiles.xml``: every 20 ms; the
 #: Fast DDS default of 3 s held such a recording's tail back for 6 s, measured).
 RECORDING_CATCH_UP_S = 5.0
+
+
+def _compare_recorded(result, trial: LiveTrial, recorded: dict[int, float], topic: str) -> None:
+    """Fail ``result`` unless ``recorded`` (log time [ns] -> error [Pa] of the recording's
+    states on ``topic``) has every sample of ``trial`` with the same error."""
+    from sftb_msgs.msg import TrialResult
+
+    missing = [int(s) for s in trial.stamps_ns if int(s) not in recorded]
+    differ = [int(s) for s, e in zip(trial.stamps_ns, trial.e, strict=True)
+              if int(s) in recorded and recorded[int(s)] != e]  # fmt: skip
+    if missing or differ:
+        result.status = TrialResult.STATUS_FAILED
+        result.message = (
+            f"the recording lacks {len(missing)} and differs in {len(differ)} of "
+            f"{trial.stamps_ns.size} controller states on {topic}"
+        )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -113,6 +136,7 @@ class OptimizerNode:
             "twin": "twin",
             "controller": "controller",
             "tolerance": 0.0,
+            "model_file": "",
         }
         cfg = {k: node.declare_parameter(k, v, fixed).value for k, v in settings.items()}
         if cfg["source"] not in ("twin", "rig"):
@@ -124,13 +148,22 @@ class OptimizerNode:
             TWIN_TOLERANCE if self.source == "twin" else RIG_TOLERANCE
         )
         self.out_dir = Path(cfg["out_dir"])
+        self.model_file = cfg["model_file"]
+        if self.model_file and self.source != "rig":
+            raise SystemExit(
+                "sftb-optimizer: model_file: only with source:=rig (a twin publishes its own "
+                "model on plant_parameters)"
+            )
+        self.user_tolerance = float(cfg["tolerance"]) > 0.0
         self.namespace = node.get_namespace()
         # A second node for the loop: its clients and the recorder are spun by the thread
         # that runs a trial, while this node keeps serving goals, cancels and feedback.
         self.loop_node = rclpy.node.Node(f"{name}_loop", namespace=namespace)
         self.client = LoopClient(self.loop_node, namespace, cfg["twin"], cfg["controller"])
+        if self.source == "rig":
+            self.client.drop_state_stream()  # rig trials subscribe for their duration
         self.busy = threading.Lock()
-        self.plant: PlantParameters | None = None
+        self.plant: PlantParameters | None = self._load_model(self.model_file)
         self._trial_count = 0
 
         latched = QoSProfile(
@@ -174,7 +207,39 @@ class OptimizerNode:
 
     # --- plumbing ---------------------------------------------------------------------------
 
+    @staticmethod
+    def _load_model(path: str) -> PlantParameters | None:
+        """The model of a params file (as ``sftb-calibrate`` writes it), or None for ""."""
+        if not path:
+            return None
+        from sftb_optimizer.calibrate import TWIN_SETTINGS
+        from sftb_sim.plant import load_params_file
+
+        try:
+            return load_params_file(path, allowed_extra=TWIN_SETTINGS)[0]
+        except (ParameterError, OSError) as exc:
+            raise SystemExit(f"sftb-optimizer: model_file: {exc}") from None
+
+    def verification_tolerance(self, objective: str, predicted: float, duration_s: float) -> float:
+        """How far a live index may be from the predicted one [the index's unit].
+
+        The ``tolerance`` parameter (relative) when set; on a rig with a ``model_file`` and
+        the IAE, :data:`RIG_IAE_NOISE_FACTOR` times the noise bound from the model's
+        ``noise_variance`` (the fit's residual variance) over ``duration_s`` [s]; else the
+        source's default relative tolerance.
+        """
+        if (
+            self.source == "rig"
+            and self.model_file
+            and objective == "iae"
+            and not (self.user_tolerance)
+        ):
+            return RIG_IAE_NOISE_FACTOR * math.sqrt(2.0 * self.plant.noise_variance) * duration_s
+        return self.tolerance * abs(predicted)
+
     def _on_plant(self, msg) -> None:
+        if self.model_file:
+            return  # the model file is the model
         try:
             self.plant = PlantParameters.from_msg(msg)
         except ParameterError as exc:
@@ -195,6 +260,10 @@ class OptimizerNode:
         return float(values["kp"]), float(values["ki"])
 
     def _live_plant(self) -> PlantParameters:
+        if self.source == "rig" and self.plant is None:
+            raise LiveLoopError(
+                "no model of the rig: start sftb-optimizer with -p model_file:=FILE"
+            )
         self.client.spin_until(lambda: self.plant is not None, 10.0, "the twin's plant model")
         return self.plant
 
@@ -239,6 +308,7 @@ class OptimizerNode:
             **(context or {}),
         }
         with TrialRecording(path, {k: json.dumps(v) for k, v in meta.items()}) as rec:
+            rig = self.source == "rig"  # wall clock: no /clock, no twin to reset
             recorder = self._trial_recorder(rec)
             try:
                 if gains is not None:
@@ -252,11 +322,14 @@ class OptimizerNode:
                 if self.plant is not None:
                     self.plant.fill_msg(result.parameters)
                 loop = self._loop_topics([""])
+                if rig:
+                    loop.remove("/clock")
                 self.client.spin_until(
                     lambda: recorder.matched(loop), 10.0, "the recorder's subscriptions"
                 )
                 recorder.begin()
-                trial = self.client.run_trial(profile, self.period_s)
+                run = self.client.run_rig_trial if rig else self.client.run_trial
+                trial = run(profile, self.period_s)
                 result.message = self._await_recording(recorder, loop, int(trial.stamps_ns[-1]))
                 result.status = (
                     TrialResult.STATUS_FAILED if result.message else TrialResult.STATUS_OK
@@ -267,6 +340,8 @@ class OptimizerNode:
                 self.node.get_logger().error(f"trial {trial_id} aborted: {exc}")
             finally:
                 recorder.close()
+                if rig:  # the rig streams on: let the executor drop the recorder's readers
+                    self.client.destroy_subscriptions([])
             if trial is not None:
                 m = error_metrics(trial.t, trial.e)
                 result.iae, result.ise, result.itae, result.itse = m.iae, m.ise, m.itae, m.itse
@@ -285,7 +360,8 @@ class OptimizerNode:
                 },
             )
         if trial is not None:
-            self._check_recording(result, trial, path)
+            check = self._check_rig_recording if self.source == "rig" else self._check_recording
+            check(result, trial, path)
             self._plot_trial(trial_id, trial, result)
         result.header.stamp = self.node.get_clock().now().to_msg()
         self.pub_trial.publish(result)
@@ -296,8 +372,15 @@ class OptimizerNode:
         samples' stamps, rig trials on the wall clock (one time base per file)."""
         from sftb_optimizer.recorder import Recorder
 
-        base = "stamp" if self.source == "twin" else "wall"
-        return Recorder(self.loop_node, rec, namespace=self.namespace, time_base=base, trial=True)
+        twin = self.source == "twin"
+        return Recorder(
+            self.loop_node,
+            rec,
+            namespace=self.namespace,
+            clock=twin,  # a rig's loop has no /clock
+            time_base="stamp" if twin else "wall",
+            trial=True,
+        )
 
     def _await_recording(self, recorder, topics: list[str], last_stamp_ns: int) -> str:
         """Spin until ``recorder`` has every one of ``topics`` up to the trial's last sample
@@ -334,7 +417,6 @@ class OptimizerNode:
     ) -> None:
         """Fail ``result`` unless the closed recording holds every sample the indices used
         (``topic``: the controller's state topic, relative to the namespace)."""
-        from sftb_msgs.msg import TrialResult
         from sftb_optimizer.mcap_io import read_messages
 
         topic = f"{self.namespace.rstrip('/')}/{topic}"
@@ -357,21 +439,25 @@ class OptimizerNode:
         recorded: dict[int, float] = {}
         for m in received[starts[-1] if starts else 0 :]:
             recorded.setdefault(m.log_time_ns, m.message.error_pa)
-        missing = [int(s) for s in trial.stamps_ns if int(s) not in recorded]
-        differ = [int(s) for s, e in zip(trial.stamps_ns, trial.e, strict=True)
-                  if int(s) in recorded and recorded[int(s)] != e]  # fmt: skip
-        if missing or differ:
-            result.status = TrialResult.STATUS_FAILED
-            result.message = (
-                f"the recording lacks {len(missing)} and differs in {len(differ)} of "
-                f"{trial.stamps_ns.size} controller states on {topic}"
-            )
+        _compare_recorded(result, trial, recorded, topic)
+
+    def _check_rig_recording(self, result, trial: LiveTrial, path: Path) -> None:
+        """Fail ``result`` unless the closed recording holds every controller state of the
+        rig trial (logged at its wall-clock stamp) with the error the indices used."""
+        from sftb_optimizer.mcap_io import read_messages
+
+        topic = f"{self.namespace.rstrip('/')}/controller_state"
+        recorded: dict[int, float] = {}
+        for m in read_messages(path, [topic]):
+            recorded.setdefault(m.log_time_ns, m.message.error_pa)
+        _compare_recorded(result, trial, recorded, topic)
 
     def _plot_trial(self, trial_id: str, trial: LiveTrial, result) -> None:
         """The trial in the thesis's Fig. 7 layout, next to its MCAP."""
         from sftb_optimizer import plots
 
-        loop = f"deployed lockstep, Ts = {self.period_s:g} s, delay {self.delay}"
+        how = "rig, real time" if self.source == "rig" else "deployed lockstep"
+        loop = f"{how}, Ts = {self.period_s:g} s, delay {self.delay}"
         plots.trial_figure(
             self.out_dir / f"{trial_id}.png",
             trial.t,
@@ -787,6 +873,11 @@ class OptimizerNode:
         predicted = design.final.get(config.objective)
         live_value = None
         try:
+            if config.mode == "integrated" and self.source == "rig":
+                raise LiveLoopError(
+                    "integrated gains belong to the redesigned machine: not run on this rig "
+                    "(the design is reported as recommended parameters)"
+                )
             if config.mode == "integrated":
                 self._set_twin_plant(design.params)
             trial, _ = self.run_trial(
@@ -801,16 +892,21 @@ class OptimizerNode:
                 messages.append(f"verification trial {trial.status}: {trial.message}")
         except LiveLoopError as exc:
             messages.append(f"verification failed: {exc}")
+        tolerance = (
+            self.verification_tolerance(config.objective, predicted, profile.duration_s)
+            if predicted is not None
+            else math.nan
+        )
         matches = (
             live_value is not None
             and predicted is not None
-            and abs(live_value - predicted) <= self.tolerance * abs(predicted)
+            and abs(live_value - predicted) <= tolerance
         )
         if live_value is not None:
             out.live_iae = float(live_value)
             messages.append(
                 f"live {config.objective} {live_value:.6g} vs predicted {predicted:.6g} "
-                f"({'within' if matches else 'outside'} {self.tolerance:g} relative)"
+                f"({'within' if matches else 'outside'} the tolerance {tolerance:.3g})"
             )
         reasons = []
         if goal.push:
