@@ -87,7 +87,9 @@ def check_rig_recording(result: dict, duration_s: float) -> None:
             ]
         ):
             msg = reader.deserialize(raw, conn.msgtype)
-            assert log_ns == stamp_ns(msg)  # one time base: the samples' wall-clock stamps
+            # One time base, the wall clock: logged when the recorder received it, after the
+            # bridge stamped the sample (same machine clock).
+            assert 0 <= log_ns - stamp_ns(msg) < 5e9
             (states if conn.topic.endswith("state") else samples).append(msg)
     now_ns = time.time_ns()
     assert all(now_ns - 600e9 < stamp_ns(m) <= now_ns for m in states)  # wall, not trial, time

@@ -31,6 +31,7 @@ import numpy as np
 
 from sftb_controller.chirp import ChirpProfile
 from sftb_optimizer.disturbance import DisturbanceTrial
+from sftb_sim.rosutil import PUBLISHER_DISCOVERY_S
 from sftb_sim.twin_core import last_sample_index, period_ns_from_s, time_from_stamp_ns
 
 #: Queue depth of the controller_state subscription [messages] (a 2-s trial at 1e-4 s).
@@ -156,6 +157,11 @@ class LiveTrial:
 
 def _nothing() -> None:
     pass
+
+
+RIG_START_S = 2.0 * PUBLISHER_DISCOVERY_S
+"""How long a rig trial waits for the loop's first controller state [s]: a bridge starts
+streaming only after its :data:`~sftb_sim.rosutil.PUBLISHER_DISCOVERY_S` watch."""
 
 
 def rig_stall_s(period_s: float) -> float:
@@ -563,6 +569,12 @@ class LoopClient:
         try:
             self.spin_until(
                 lambda: sub.get_publisher_count() > 0, timeout_s, "the controller's state"
+            )
+            # A bridge watches discovery before it opens the rig: the loop may not run yet.
+            self.spin_until(
+                lambda: bool(states),
+                RIG_START_S,
+                "the rig loop to run (a controller state; are the bridge and the rig up?)",
             )
             req = SetProfile.Request(profile=profile.fill_msg(ProfileMsg()))
             answer = self._call(self._profile, req, timeout_s)

@@ -443,13 +443,15 @@ class OptimizerNode:
 
     def _check_rig_recording(self, result, trial: LiveTrial, path: Path) -> None:
         """Fail ``result`` unless the closed recording holds every controller state of the
-        rig trial (logged at its wall-clock stamp) with the error the indices used."""
+        rig trial (keyed by its wall-clock stamp: logged when received) with the error the
+        indices used."""
         from sftb_optimizer.mcap_io import read_messages
 
         topic = f"{self.namespace.rstrip('/')}/controller_state"
         recorded: dict[int, float] = {}
         for m in read_messages(path, [topic]):
-            recorded.setdefault(m.log_time_ns, m.message.error_pa)
+            stamp = m.message.header.stamp
+            recorded.setdefault(stamp.sec * 1_000_000_000 + stamp.nanosec, m.message.error_pa)
         _compare_recorded(result, trial, recorded, topic)
 
     def _plot_trial(self, trial_id: str, trial: LiveTrial, result) -> None:
