@@ -4,11 +4,21 @@ Run from the repository root (after ``. ros_ws/env.sh``)::
 
     python bench/bench_codesign.py
 
+Run with ``--profile`` to print where the co-design's time goes (cProfile, process time,
+the 25 most expensive calls by cumulative time) after the figures.
+
 Problem: the defaults of :class:`sftb_optimizer.codesign.CodesignConfig` (integrated mode,
 relative ceilings on the true 1-50 Hz band, deployed loop at Ts = 1e-4 s with one sample of
 delay, GM >= 6 dB, PM >= 45 deg, 8 starts), from the thesis's nominal design (its gains
-halved until the floor holds). Goal: <= 10 s wall time on 2 cores (Monte Carlo robustness
-report included; numba compilation excluded by a warm-up run).
+halved until the floor holds). Goal: <= 5 s wall time on 2 cores and <= 1.5 x its
+simulation time (Monte Carlo robustness report included; numba compilation excluded by a
+warm-up run), at the same optimum.
+
+Floor: the co-design's simulations need ``evaluations x`` the flops of one deployed trial
+(``bench_cores.DEPLOYED_SAMPLE_FLOPS`` per sample); divided by the machine's flop rate on 2
+cores measured in the same run (:func:`timing.machine_flop_rate`) that is the time no
+implementation of this search can beat. The time the co-design spends inside
+``simulate_batch`` is measured too (the rest is margins, sensitivities and the search).
 
 Anchors:
 
@@ -20,6 +30,24 @@ Anchors:
    Jacobians by SciPy too, grid minimum of the margin clearance): one start, time-capped by
    its iteration limit. Its result shows what the smooth gradients buy.
 
+Where the time went (``--profile`` on this machine, 2026-12-18, before issue 18's changes;
+shares of the profiled process time, cumulative, so they overlap): the simulations 22 %
+(the deployed kernel itself only 5 %, ``discrete_matrices`` per plant 10 %, building the
+designs 10 %); the margin constraint's Jacobian 40 % (18 stencil designs per member and
+iteration, each a ``LoopResponse`` built from an eigen-decomposition, 18 %, and a bounded
+Brent refinement through SciPy's Python loop, 16 %); the sensitivity ceilings 34 % (their
+Danskin Jacobian 23 %, the band maxima 11 %, the least-violation stage 22 % of the whole
+being made of them); model building alone (``plant_with_sensor``, ``plant_state_space``,
+``eigendecomposition``) 19 % + 14 % + 15 %, spread over all of these. Kept (bit for bit
+the same search): ``discrete_matrices`` cached per (plant, period) in ``simulate`` (a
+gradient stencil simulates each plant with several gains) and the plant model and its modes
+cached per plant in ``sensitivity``. Tried and withdrawn (issue 18): the refinement compiled
+on the response's modal form (``numba``, ~100x faster per call, 1e-14 different) and the
+eight sensitivities in one compiled pass; both move the search's path by rounding, and the
+stall / join rules then end a start elsewhere (controller-only, Table 5: 14692 instead of
+14476, outside the test's 0.2 %). They need search rules that do not depend on the last bit
+first.
+
 BLAS threads: small matrix products (7x7 eigen-decompositions, expm) slow down by up to 20x
 when OpenBLAS threads compete with numba's threads or other processes; the value of
 ``OPENBLAS_NUM_THREADS`` is printed. Set it to 1 (before Python starts) for the figures
@@ -28,14 +56,19 @@ the project quotes.
 
 from __future__ import annotations
 
+import cProfile
 import math
 import os
+import pstats
+import sys
 import time
 
+import bench_cores
 import numpy as np
 import scipy.optimize
-from timing import best_time
+from timing import best_time, machine_flop_rate
 
+import sftb_optimizer.codesign as codesign_module
 from sftb_controller.chirp import thesis_chirp
 from sftb_controller.loops import LoopResponse
 from sftb_controller.margins import loop_margins, margin_grid
@@ -51,7 +84,8 @@ from sftb_optimizer.sensitivity import max_sensitivities
 from sftb_optimizer.simulate import simulate_trial
 from sftb_sim.plant import PlantParameters
 
-GOAL_S = 10.0
+GOAL_S = 5.0
+GOAL_RATIO = 1.5
 THESIS_EVALUATIONS = 208
 NOMINAL = PlantParameters()
 THESIS_GAINS = (1.4e-6, 3.3e-5)
@@ -129,7 +163,24 @@ def main() -> None:
     )
     warm_up = CodesignConfig(mode="controller", starts=1, report_samples=1)
     optimize_design(NOMINAL, *THESIS_GAINS, PROFILE, warm_up)  # numba compilation, caches
+    inside = {"seconds": 0.0}
+    batch = codesign_module.simulate_batch
+
+    def timed_batch(*args, **kwargs):
+        start = time.perf_counter()
+        try:
+            return batch(*args, **kwargs)
+        finally:
+            inside["seconds"] += time.perf_counter() - start
+
+    codesign_module.simulate_batch = timed_batch
+    profiler = cProfile.Profile(time.process_time) if "--profile" in sys.argv else None
+    if profiler is not None:
+        profiler.enable()
     result = optimize_design(NOMINAL, *THESIS_GAINS, PROFILE, config)
+    if profiler is not None:
+        profiler.disable()
+    codesign_module.simulate_batch = batch
     controller = optimize_design(NOMINAL, *THESIS_GAINS, PROFILE,
                                  CodesignConfig(mode="controller"))  # fmt: skip
     m = result.final["margins"]
@@ -153,6 +204,18 @@ def main() -> None:
         f"   anchor 2, one simulate_trial: {one * 1e3:.2f} ms x {result.evaluations} = "
         f"{sequential:.2f} s; ratio ours/anchor = {result.wall_s / sequential:.2f}"
     )
+    print(
+        f"   inside simulate_batch during the co-design: {inside['seconds']:.2f} s; ratio "
+        f"ours/that = {result.wall_s / inside['seconds']:.2f} (goal {GOAL_RATIO:g})"
+    )
+    samples = round(PROFILE.duration_s / config.period_s) + 1
+    flops = result.evaluations * samples * bench_cores.DEPLOYED_SAMPLE_FLOPS
+    rate = machine_flop_rate(2)
+    print(
+        f"   floor of the simulations: {flops / 1e9:.2f} Gflop / {rate / 1e9:.2f} Gflop/s "
+        f"measured on 2 cores = {flops / rate:.2f} s; ratio ours/floor = "
+        f"{result.wall_s / (flops / rate):.1f}"
+    )
     plain = plain_slsqp(config, max_iterations=40)
     per_start = result.wall_s / config.starts
     print(
@@ -164,7 +227,15 @@ def main() -> None:
         f"{per_start / plain['wall_s']:.2f}, IAE ratio ours/anchor = "
         f"{result.objective_final / plain['iae']:.2f}"
     )
-    print(f"   -> {result.wall_s:.2f} s vs goal {GOAL_S:g} s: {verdict(result.wall_s, GOAL_S)}")
+    ratio = result.wall_s / sequential
+    print(
+        f"   -> {result.wall_s:.2f} s vs goal {GOAL_S:g} s: {verdict(result.wall_s, GOAL_S)}; "
+        f"{ratio:.2f} x the simulations one by one vs goal {GOAL_RATIO:g}: "
+        f"{'goal met' if ratio <= GOAL_RATIO else 'goal missed'}"
+    )
+    if profiler is not None:
+        print("\nprofile of the integrated co-design (process time):")
+        pstats.Stats(profiler).sort_stats("cumulative").print_stats(25)
 
 
 if __name__ == "__main__":

@@ -8,13 +8,20 @@ Run from the repository root::
 Every timed function is called once before timing, so numba compilation (and the caches of
 the reference signals) are excluded; figures are the best of several repeats.
 
+Floors. Beside each figure the bench prints its floor: the flops the figure's arithmetic
+needs (counted per step below) divided by the machine's flop rate measured in the same run
+on the same arithmetic shape (:func:`timing.machine_flop_rate`: an 8x8 matrix-vector
+recurrence over independent streams, one core or ``numba.prange`` over two). A single trial
+is one dependent chain, so it cannot reach the throughput floor; the ratio says how far off.
+
 1. One 1-s chirp trial of the thesis's continuous loop (exact to 0.05 % in IAE; the error
    against a DOP853 reference restarted at each noise hold, rtol 1e-10, is printed).
-   Goal <= 1 ms (stretch 0.3 ms).  Anchors: scipy ``solve_ivp`` RK45 with per-state
+   Goal <= 0.3 ms.  Anchors: scipy ``solve_ivp`` RK45 with per-state
    scaled atol on the same loop, and python-control ``input_output_response``.
 2. 1000 perturbed plants (+-5 % on the masses, springs and dampers) in one batch, both
-   loop models.  Goal <= 0.5 s.  Anchors: 1000 calls of ``simulate_trial`` and 1000 times
-   a per-sample numpy loop of the deployed trial (extrapolated from one).
+   loop models.  Goal <= 0.05 ms per trial on 2 cores.  Anchors: 1000 calls of
+   ``simulate_trial`` and 1000 times a per-sample numpy loop of the deployed trial
+   (extrapolated from one).
 3. The eight sensitivities on a 30 000-point band (``sensitivity.sensitivity_functions``).
    Goal <= 50 ms.  Anchor: the same quantities by naive batched solves
    (``numpy.linalg.solve`` of ``(jw I - A)`` for ``R B`` and for each ``R dA R B``).
@@ -28,7 +35,7 @@ import time
 import control
 import numpy as np
 from scipy.integrate import solve_ivp
-from timing import best_time
+from timing import best_time, machine_flop_rate
 
 from sftb_controller.chirp import thesis_chirp
 from sftb_optimizer.sensitivity import sensitivity_functions
@@ -46,6 +53,40 @@ NOMINAL = PlantParameters()
 KP, KI = 1.4e-6, 3.3e-5
 PROFILE = thesis_chirp()
 HOLD_S = 1e-4
+
+
+#: Flops per step of the continuous loop (``simulate._continuous_core``, 8 states, three
+#: nodes): propagation 8x8 (128) + input terms 8 x 4 multiply-adds (64) + the two middle rows
+#: 2 x 12 multiply-adds (48) + output row (16) + errors and commands (12) + the exact
+#: quadratic integrals (~45) + accumulation (~15).
+CONTINUOUS_STEP_FLOPS = 128 + 64 + 48 + 16 + 12 + 45 + 15
+#: Flops per sample of the deployed loop (``twin_core`` kernels + ``pi_step`` + trapezoid):
+#: 7x7 propagation (98) + held input (7) + measurement (14) + error and PI (~8) + trapezoid
+#: indices (~16).
+DEPLOYED_SAMPLE_FLOPS = 98 + 7 + 14 + 8 + 16
+#: Flops per frequency of the eight sensitivities (modal form, 6 states): six complex
+#: reciprocals (~6 x 10), ``C R`` and ``R B`` (2 x 36 complex multiply-adds, 8 each), ``G``
+#: (6 x 8), the derivative terms (~20 complex products, ~14 each) and eight quotients and
+#: magnitudes (~8 x 14).
+SENSITIVITY_POINT_FLOPS = 60 + 576 + 48 + 280 + 112
+RATE: dict[int, float] = {}
+
+
+def flop_rate(threads: int) -> float:
+    """The machine's flop rate [flop/s] on ``threads`` cores, measured once per run."""
+    if threads not in RATE:
+        RATE[threads] = machine_flop_rate(threads)
+    return RATE[threads]
+
+
+def floor_text(seconds: float, flops: float, threads: int) -> str:
+    """``floor ... (flops / measured rate), ours/floor = ...``."""
+    floor = flops / flop_rate(threads)
+    return (
+        f"floor {floor * 1e3:.3f} ms ({flops / 1e6:.1f} Mflop / {flop_rate(threads) / 1e9:.2f} "
+        f"Gflop/s measured on {threads} core{'s' if threads > 1 else ''}), ours/floor = "
+        f"{seconds / floor:.1f}"
+    )
 
 
 def verdict(seconds: float, goal_s: float) -> str:
@@ -134,6 +175,8 @@ def bench_trial() -> None:
         f"error vs DOP853 reference {error:.1e} (requirement 5e-4; reference took "
         f"{t_reference:.1f} s)"
     )
+    steps = round(PROFILE.duration_s / HOLD_S)
+    print(f"   {floor_text(t_ours, steps * CONTINUOUS_STEP_FLOPS, 1)}")
     start = time.perf_counter()
     rk45 = ode_iae("RK45", 1e-6, restart=False)
     t_rk45 = time.perf_counter() - start
@@ -152,9 +195,8 @@ def bench_trial() -> None:
     )
     exact = error <= 5e-4
     print(
-        f"   -> {t_ours * 1e3:.3f} ms vs goal 1 ms (stretch 0.3 ms): "
-        f"{verdict(t_ours, 1e-3) if exact else 'goal missed (not exact)'}; stretch "
-        f"{'met' if t_ours <= 3e-4 and exact else 'missed'}"
+        f"   -> {t_ours * 1e3:.3f} ms vs goal 0.3 ms: "
+        f"{verdict(t_ours, 3e-4) if exact else 'goal missed (not exact)'}"
     )
 
 
@@ -205,13 +247,20 @@ def bench_batch_case(
         f"   {loop}: simulate_batch {t_batch:.3f} s; anchor 1000 x simulate_trial "
         f"{t_single:.3f} s, ratio {t_batch / t_single:.2f}"
     )
+    steps = round(PROFILE.duration_s / HOLD_S)
+    per_step = CONTINUOUS_STEP_FLOPS if loop == "continuous" else DEPLOYED_SAMPLE_FLOPS
+    print(f"   {loop}: {floor_text(t_batch, len(plants) * steps * per_step, 2)}")
     if loop == "deployed":
         t_numpy = best_time(lambda: numpy_deployed_trial(NOMINAL, kp, ki), repeats=2) * 1000
         print(
             f"   deployed: anchor 1000 x per-sample numpy loop (extrapolated from one) "
             f"{t_numpy:.1f} s, ratio {t_batch / t_numpy:.1e}"
         )
-    print(f"   -> {loop}: {t_batch:.3f} s vs goal 0.5 s: {verdict(t_batch, 0.5)}")
+    goal = 5e-5 * len(plants)
+    print(
+        f"   -> {loop}: {t_batch / len(plants) * 1e3:.3f} ms per trial vs goal 0.05 ms: "
+        f"{verdict(t_batch, goal)}"
+    )
 
 
 def bench_batch() -> None:
@@ -256,6 +305,7 @@ def bench_sensitivities() -> None:
         f"{t_naive * 1e3:.1f} ms, ratio {t_ours / t_naive:.3f}; max relative deviation "
         f"{deviation:.1e}"
     )
+    print(f"   {floor_text(t_ours, omega.size * SENSITIVITY_POINT_FLOPS, 1)}")
     print(f"   -> {t_ours * 1e3:.2f} ms vs goal 50 ms: {verdict(t_ours, 0.05)}")
 
 
