@@ -25,6 +25,7 @@ Bands. A figure is only meaningful with its band, so every result carries it:
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -32,11 +33,13 @@ from typing import Any
 
 import numpy as np
 
+from sftb_controller import loops
 from sftb_controller.loops import eigendecomposition
 from sftb_sim.plant import (
     PARAMETER_NAMES,
     SENSITIVITY_NAMES,
     PlantParameters,
+    StateSpace,
     plant_state_space,
     state_space_derivatives,
 )
@@ -148,11 +151,42 @@ def _check_names(names: Sequence[str]) -> tuple[str, ...]:
     return names
 
 
+@functools.lru_cache(maxsize=64)
+def _plant_model(p: PlantParameters) -> StateSpace:
+    """:func:`~sftb_sim.plant.plant_state_space` once per plant (read-only arrays, shared).
+
+    :func:`max_sensitivities` needs the model for its grid and for its functions, and the
+    co-design asks for the same plant's figures repeatedly: building the model is a large
+    part of a small call. The same function on the same plant: the figures do not change.
+    """
+    ss = plant_state_space(p)
+    for array in (ss.A, ss.B, ss.C, ss.state_scale):
+        array.flags.writeable = False
+    return ss
+
+
+def _plant_modes(p: PlantParameters) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """:func:`~sftb_controller.loops.eigendecomposition` of the scaled plant, once per plant
+    (and per value of its conditioning limit, which the tests vary)."""
+    return _cached_modes(p, loops.EIGENVECTOR_COND_LIMIT)
+
+
+@functools.lru_cache(maxsize=64)
+def _cached_modes(p: PlantParameters, _limit: float) -> tuple[np.ndarray, ...] | None:
+    eig = eigendecomposition(_plant_model(p).A)
+    for array in eig or ():
+        array.flags.writeable = False
+    return eig
+
+
 def _resolvent_products(
-    A: np.ndarray, B: np.ndarray, C: np.ndarray, s: np.ndarray
+    A: np.ndarray, B: np.ndarray, C: np.ndarray, s: np.ndarray, eig: tuple | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Return ``C R(s)`` and ``(R(s) B)^T``, each of shape (len(s), n), ``R = (sI - A)^{-1}``."""
-    eig = eigendecomposition(A)
+    """Return ``C R(s)`` and ``(R(s) B)^T``, each of shape (len(s), n), ``R = (sI - A)^{-1}``.
+
+    ``eig``: :func:`~sftb_controller.loops.eigendecomposition` of ``A`` if already known.
+    """
+    eig = eigendecomposition(A) if eig is None else eig
     if eig is not None:
         values, V, W = eig
         inverse_gap = 1.0 / (s[:, np.newaxis] - values)
@@ -188,9 +222,9 @@ def sensitivity_functions(
     """
     names = _check_names(names)
     omega = np.asarray(omega_rad_s, dtype=float).ravel()
-    ss = plant_state_space(p)
+    ss = _plant_model(p)
     T = ss.state_scale
-    left, right = _resolvent_products(ss.A, ss.B, ss.C, 1j * omega)
+    left, right = _resolvent_products(ss.A, ss.B, ss.C, 1j * omega, _plant_modes(p))
     G = right @ ss.C[0]
     out = np.empty((len(names), omega.size), dtype=complex)
     for row, name in enumerate(names):
@@ -253,7 +287,7 @@ def sensitivity_grid(
     omega = band_omega(band, fmin_hz, fmax_hz, points)
     if band == "thesis":
         return omega
-    values = np.linalg.eigvals(plant_state_space(p).A)
+    values = np.linalg.eigvals(_plant_model(p).A)
     values = values[values.imag > 0.0]
     offsets = np.tan(np.linspace(-1.0, 1.0, MODE_POINTS) * math.atan(_MODE_SPAN))
     lo, hi = omega[0], omega[-1]

@@ -699,6 +699,11 @@ def _compute_signals(
 
 _cached_signals = functools.lru_cache(maxsize=16)(_compute_signals)
 
+#: :func:`~sftb_sim.twin_core.discrete_matrices` per (plant, period): an optimiser's
+#: gradient stencil simulates each plant with several gain pairs, and the matrices (model
+#: and expm) cost about as much as the trial itself. The kernels never write them.
+_discrete_matrices = functools.lru_cache(maxsize=256)(discrete_matrices)
+
 
 @dataclass(frozen=True)
 class _Setup:
@@ -887,7 +892,7 @@ def simulate_trial(
     records = (np.empty(size), np.empty(size), np.empty(size))  # filled up to `done`
     if setup.loop == "deployed":
         done, diverged, saturated = _deployed_core(
-            discrete_matrices(params, setup.period_s),
+            _discrete_matrices(params, setup.period_s),
             setup.delay,
             cfg.kernel_array(),
             initial_state(),
@@ -1076,7 +1081,7 @@ divergence_limit_pa
     noise_std = np.array([noise_std_pa(p) for p in plants])
     out = np.zeros((len(plants), 7))
     if setup.loop == "deployed":
-        mats = [discrete_matrices(p, setup.period_s) for p in plants]
+        mats = [_discrete_matrices(p, setup.period_s) for p in plants]
         ad_t, bd, c = (np.stack([m[i] for m in mats]) for i in range(3))
         cfg_arr = np.stack([cfg.kernel_array() for cfg in cfgs])
         _deployed_batch(
