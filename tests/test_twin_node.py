@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 from conftest import spin_until
@@ -45,19 +47,16 @@ def test_plant_changes_are_validated_and_published(procs, ros_node):
     assert good.successful
     spin_until(ros_node, lambda: seen[-1].k12 == 53058.0, what="the new model published")
 
-    pub = ros_node.create_publisher(PlantParameters, "/sftb/set_plant_parameters", 10)
-    spin_until(ros_node, lambda: pub.get_subscription_count() > 0, what="the twin")
-    msg = PlantParameters()
-    for name in PlantParameters.get_fields_and_field_types():
-        if name != "header":
-            setattr(msg, name, getattr(seen[-1], name))
-    msg.b1 = float("nan")
-    count = len(seen)
-    pub.publish(msg)
-    msg.b1 = 250.0
-    pub.publish(msg)
-    spin_until(ros_node, lambda: seen[-1].b1 == 250.0, what="the valid message applied")
-    assert len(seen) == count + 1  # the NaN one was rejected: nothing published for it
+    # One path for the model: the parameter service, which tells the model in force; the
+    # free set_plant_parameters topic is gone (nobody subscribes it).
+    from rcl_interfaces.srv import GetParameters
+
+    client = ros_node.create_client(GetParameters, "/sftb/twin/get_parameters")
+    spin_until(ros_node, client.service_is_ready, what="the twin's parameter service")
+    future = client.call_async(GetParameters.Request(names=["k12", "m1"]))
+    spin_until(ros_node, future.done, what="the twin's parameters")
+    assert [v.double_value for v in future.result().values] == [53058.0, seen[-1].m1]
+    assert ros_node.get_subscriptions_info_by_topic("/sftb/set_plant_parameters") == []
 
 
 @pytest.mark.parametrize("delay", [0, 1, 3, 10])
@@ -74,7 +73,9 @@ def test_lockstep_runs_ahead_by_the_delay_and_retransmits_the_unanswered(procs, 
     from sftb_sim.twin_core import LOCKSTEP_MAX_IN_FLIGHT
 
     period_ns = 100_000
-    procs.start("sftb-twin", "--ros-args", "-p", f"delay:={delay}", "-p", "retransmit_s:=0.2")
+    # The test's node is the twin's controller here (the twin takes no other's commands).
+    procs.start("sftb-twin", "--ros-args", "-p", f"delay:={delay}", "-p", "retransmit_s:=0.2",
+                "-p", f"controller:={ros_node.get_fully_qualified_name()}")  # fmt: skip
     got: list = []
     ros_node.create_subscription(FluidPressure, "/sftb/load_cell", got.append, sample_qos())
     pub = ros_node.create_publisher(ActuatorCommand, "/sftb/command", sample_qos())
@@ -138,3 +139,52 @@ def test_bad_startup_parameters_exit_with_the_reason(procs):
     proc = procs.start("sftb-twin", "--ros-args", "-p", "m2:=-3.0")
     _, err = proc.communicate(timeout=60)
     assert proc.returncode != 0 and "m2" in err
+
+
+def test_commands_beyond_the_actuator_envelope_are_clipped_and_counted(procs, ros_node):
+    """A writer answering with 1e6 V drives the plant exactly as one answering with the
+    envelope's edge (10 V), and the twin says how many it clipped."""
+    from sensor_msgs.msg import FluidPressure
+
+    from sftb_msgs.msg import ActuatorCommand
+    from sftb_msgs.srv import ResetTwin
+    from sftb_sim.contracts import ACTUATOR_LIMITS_V
+    from sftb_sim.rosutil import sample_qos
+
+    n = 20
+    procs.start("sftb-twin", "--ros-args", "-p", "run_steps:=1",
+                "-p", f"controller:={ros_node.get_fully_qualified_name()}")  # fmt: skip
+    pub = ros_node.create_publisher(ActuatorCommand, "/sftb/command", sample_qos())
+    answer = {"u": 0.0}
+    got: dict[int, float] = {}
+
+    def on_sample(msg) -> None:
+        stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+        if stamp == 0:
+            got.clear()  # a new episode (the reset's sample 0)
+        if stamp in got:
+            return
+        got[stamp] = msg.fluid_pressure
+        cmd = ActuatorCommand(command_v=answer["u"])
+        cmd.header.stamp = msg.header.stamp
+        pub.publish(cmd)
+
+    ros_node.create_subscription(FluidPressure, "/sftb/load_cell", on_sample, sample_qos())
+    reset = ros_node.create_client(ResetTwin, "/sftb/twin/reset")
+    spin_until(ros_node, reset.service_is_ready, what="the twin's reset")
+    spin_until(ros_node, lambda: pub.get_subscription_count() > 0, what="the twin")
+
+    def episode(u: float) -> tuple[list[float], str]:
+        answer["u"] = u
+        future = reset.call_async(ResetTwin.Request(reseed=True, noise_seed=0, run_steps=n + 1))
+        spin_until(ros_node, future.done, what="the reset")
+        spin_until(ros_node, lambda: len(got) == n + 1, what=f"{n + 1} samples")
+        return [got[k] for k in sorted(got)], future.result().message
+
+    beyond, _ = episode(1e6)
+    edge, said = episode(ACTUATOR_LIMITS_V[1])
+    inside, _ = episode(5.0)
+    assert beyond == edge and beyond != inside
+    # The answers to samples 0 .. n - 1, and to sample n unless the reset overtook it.
+    clipped = re.search(r"(\d+) command\(s\) clipped to the actuator envelope", said)
+    assert clipped and int(clipped.group(1)) in (n, n + 1), said

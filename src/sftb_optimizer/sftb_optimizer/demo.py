@@ -3,7 +3,9 @@
 Starts ``sftb-twin``, ``sftb-controller`` and ``sftb-optimizer`` as processes in lockstep
 (their own ROS domain, discovery on the loopback), then, through ROS only:
 
-1. runs the nominal chirp trial (the thesis's hand-tuned gains, on the loop as deployed);
+1. shows the thesis's hand-tuned gains on the loop as deployed, offline: unstable there
+   (negative gain margin), so they are not run live; runs the chirp trial live with the
+   demo's start gains (:data:`START_GAINS`, margins above the floors);
 2. co-designs controller-only and integrated on the deployed loop, with the thesis's
    configuration (Table 5 ceilings on the thesis's grid) and with the defaults (relative
    ceilings on the true 1-50 Hz band), every design verified by a live trial;
@@ -36,6 +38,9 @@ from sftb_sim.rosutil import apply_network_defaults, make_executor
 #: The thesis's published figures (Chapter 4, Table 7): IAE of the chirp trial [Pa*s].
 THESIS_IAE = {"nominal": 1418.0, "controller": 1368.0, "integrated": 937.0}
 NOMINAL_GAINS = (1.4e-6, 3.3e-5)
+#: The controller's gains at the start of the demo [V/Pa, V/(Pa*s)]: on the deployed loop
+#: GM 21.7 dB, PM 83 deg (the thesis's NOMINAL_GAINS are unstable there).
+START_GAINS = (5e-8, 5e-7)
 TABLE7_CONTROLLER = (1.465e-6, 3.256e-5)
 TABLE7_INTEGRATED = (
     PlantParameters(m1=0.746, m2=0.746, m3=1.373, k12=53058.0, ks=296.0),
@@ -161,11 +166,21 @@ def offline_thesis_table() -> list[str]:
     return rows
 
 
+def nominal_offline() -> str:
+    """The thesis's gains on the deployed loop (Ts = 1e-4 s, one sample of delay), offline:
+    stability and margins (:func:`sftb_controller.margins.loop_margins`)."""
+    from sftb_controller.margins import loop_margins
+
+    m = loop_margins(PlantParameters(), *NOMINAL_GAINS, "deployed", 1e-4, 1)
+    verdict = "stable" if m.stable else "unstable"
+    return f"{verdict} on the deployed loop (GM {m.gain_db:.2f} dB, PM {m.phase_deg:.1f} deg)"
+
+
 def start_nodes(out: Path, env: dict[str, str]) -> list[subprocess.Popen]:
     """Start twin, controller and optimizer; their logs go to ``out/logs``."""
     logs = out / "logs"
     logs.mkdir(parents=True, exist_ok=True)
-    kp, ki = NOMINAL_GAINS
+    kp, ki = START_GAINS
     commands = {
         "twin": ["sftb-twin", "--ros-args", "-p", "run_steps:=1"],
         "controller": ["sftb-controller", "--ros-args", "-p", f"kp:={kp}", "-p", f"ki:={ki}"],
@@ -225,6 +240,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     for row in offline_thesis_table():
         say(row)
+    nominal_text = nominal_offline()
     say("Starting the nodes:")
     procs = start_nodes(out, env)
     summary: dict[str, Any] = {"out": str(out), "runs": {}}
@@ -232,17 +248,22 @@ def main(argv: list[str] | None = None) -> int:
     try:
         demo = Demo(out, domain)
         demo.wait_ready()
-        say("1) nominal trial (the thesis's gains kp=1.4e-6, ki=3.3e-5) through the live loop")
-        nominal = demo.trial("nominal")
+        say(f"1) nominal (the thesis's gains kp={NOMINAL_GAINS[0]:g}, ki={NOMINAL_GAINS[1]:g}): "
+            f"{nominal_text}; not run live")  # fmt: skip
+        kp0, ki0 = START_GAINS
+        say(f"   start trial (the demo's start gains kp={kp0:g}, ki={ki0:g}) through the live loop")
+        start = demo.trial("start")
         say(
-            f"   {nominal.status}: IAE {_fmt(nominal.iae, '.1f')} over {nominal.samples} "
-            f"samples; {nominal.mcap_path}"
+            f"   {start.status}: IAE {_fmt(start.iae, '.1f')} over {start.samples} samples"
+            f"{': ' + start.message if start.message else ''}; {start.mcap_path}"
         )
-        summary["nominal"] = {
-            "status": nominal.status,
-            "iae": nominal.iae,
-            "message": nominal.message,
-            "mcap": nominal.mcap_path,
+        summary["nominal"] = {"deployed_offline": nominal_text, "run_live": False}
+        summary["start"] = {
+            "gains": list(START_GAINS),
+            "status": start.status,
+            "iae": start.iae,
+            "message": start.message,
+            "mcap": start.mcap_path,
         }
         results = {}
         for config_name, options in CONFIGURATIONS:
@@ -289,8 +310,12 @@ def main(argv: list[str] | None = None) -> int:
         f"{'PM deg':>8}{'max S_p':>10}  status"
     )
     table.append(
-        f"  {'nominal (thesis gains)':<34}{THESIS_IAE['nominal']:>8.0f}{'':>11}"
-        f"{_fmt(nominal.iae, '.1f'):>11}  {'':>24}  live trial {nominal.status}"
+        f"  {'nominal (thesis gains)':<34}{THESIS_IAE['nominal']:>8.0f}  offline: {nominal_text}, "
+        "not run live"
+    )
+    table.append(
+        f"  {f'start kp={START_GAINS[0]:g} ki={START_GAINS[1]:g}':<34}{'-':>8}{'':>11}"
+        f"{_fmt(start.iae, '.1f'):>11}  {'':>24}  live trial {start.status}"
     )
     for config_name, options in CONFIGURATIONS:
         for mode in ("controller", "integrated"):
@@ -324,8 +349,6 @@ def _plots(out: Path, summary: dict[str, Any]) -> None:
     from sftb_optimizer.mcap_io import read_messages
 
     trials = {}
-    # The nominal (thesis) gains diverge on the deployed loop: their trial has its own
-    # figure (nominal.png) so that its saturated oscillation does not hide the others.
     sources = {
         f"{k} (live)": v["mcap"] for k, v in summary["runs"].items() if k.startswith("defaults")
     }

@@ -23,6 +23,7 @@ disturbance signals, and every channel's ``controller_state`` is collected.
 
 from __future__ import annotations
 
+import contextlib
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -42,6 +43,30 @@ STALL_S = 5.0
 #: 20 s), the service looks ready and a request can reach only the dead one. Every request
 #: of this module may arrive twice (parameters, profile, reset: the trial restarts).
 RESEND_S = 2.0
+#: Longest wait for the twin's and the controller's trial services to appear and answer
+#: [s]: a partner that is gone is reported within this, not at the trial's timeout.
+PARTNER_S = 4.0
+#: How often a running trial asks its guard (e.g. "is a second publisher on a loop
+#: topic?") [s].
+GUARD_PERIOD_S = 0.5
+#: Values of ``sftb_msgs/ControllerState.FAULT_GAINS_UNSAFE`` and ``FAULT_FOREIGN_PUBLISHER``
+#: (read from the message when it defines them: :func:`abort_fault_codes`).
+FAULT_GAINS_UNSAFE = 5
+FAULT_FOREIGN_PUBLISHER = 7
+
+
+def abort_fault_codes() -> dict[int, str]:
+    """The controller faults that abort a trial at once: code -> name.
+
+    The controller reports them in ``controller_state`` (``fault_code``, ``fault_text``) when
+    its gains are unsafe on the model in force or a foreign node publishes on its loop
+    topics; the values come from the message's constants when it has them.
+    """
+    from sftb_msgs.msg import ControllerState
+
+    names = {"FAULT_GAINS_UNSAFE": FAULT_GAINS_UNSAFE,
+             "FAULT_FOREIGN_PUBLISHER": FAULT_FOREIGN_PUBLISHER}  # fmt: skip
+    return {int(getattr(ControllerState, n, v)): n for n, v in names.items()}
 
 
 class LiveLoopError(RuntimeError):
@@ -150,6 +175,8 @@ class LiveTrial:
     """Error r - y [Pa]."""
     u: np.ndarray
     """Saturated command [V]."""
+    saturated: np.ndarray
+    """Per sample, whether the controller clipped the command (bool)."""
     faults: int
     """Samples answered with a fault (safe command)."""
 
@@ -168,6 +195,8 @@ class _StateCollector:
 
         self.states: dict[int, object] = {}
         self.until_ns: int | None = None  # collecting stamps up to this one; None: idle
+        self.abort_reason = ""  # a fault of abort_fault_codes() seen during the episode
+        self._abort_codes = abort_fault_codes()
         self.last_wall = 0.0
         self._count = 0
         self._on_full: Callable[[], None] = _nothing
@@ -186,6 +215,7 @@ class _StateCollector:
         """
         self.states = {}
         self.until_ns = until_ns
+        self.abort_reason = ""
         self._count, self._on_full = count, on_full
         self.last_wall = time.monotonic()
 
@@ -202,6 +232,9 @@ class _StateCollector:
             # The trial's sample 0: everything before it belongs to the previous episode (the
             # controller's states arrive in order from one writer).
             self.states = {}
+        if msg.fault_code in self._abort_codes and not self.abort_reason:
+            name = self._abort_codes[msg.fault_code]
+            self.abort_reason = f"controller fault {name}: {msg.fault_text or 'no reason given'}"
         if stamp <= self.until_ns:
             self.states.setdefault(stamp, msg)
             self.last_wall = time.monotonic()
@@ -227,6 +260,7 @@ class _StateCollector:
             y=np.array([m.measurement_pa for m in msgs]),
             e=np.array([m.error_pa for m in msgs]),
             u=np.array([m.command_v for m in msgs]),
+            saturated=np.array([bool(m.saturated) for m in msgs]),
             faults=sum(1 for m in msgs if m.fault_code),
         )
         # Per-sample and vectorised evaluation are bit-identical: compare exactly.
@@ -275,6 +309,9 @@ class LoopClient:
         self._collector = _StateCollector(node, f"{ns}/controller_state")
         self.state_sub = self._collector.sub
         self._channels: dict[str, tuple[object, _StateCollector]] = {}
+        self.guard: Callable[[], str] | None = None
+        """Asked every :data:`GUARD_PERIOD_S` during a trial: a non-empty answer aborts it
+        with that reason (e.g. a second publisher on a loop topic)."""
 
     def spin_until(self, done, timeout_s: float, what: str, future=None) -> None:
         """Spin the node until ``done()`` holds (checked at least every 50 ms, and after
@@ -453,6 +490,44 @@ class LoopClient:
         signals = [fill_signal_msg(n, s, DisturbanceSignal()) for n, s in trial.signals.items()]
         return self._run(loops, trial.duration_s, trial.noise_seed, signals, period_s, timeout_s)
 
+    def require_service(self, client, what: str, program: str) -> None:
+        """Wait at most :data:`PARTNER_S` for ``client``'s service.
+
+        Raises
+        ------
+        LiveLoopError
+            Naming ``what`` is missing and how to start it (``program``).
+        """
+        try:
+            self.spin_until(client.service_is_ready, PARTNER_S, f"service {client.srv_name}")
+        except LiveLoopError:
+            raise LiveLoopError(
+                f"no {what}: {client.srv_name} is not on the graph after {PARTNER_S:g} s "
+                f"(start {program} in {self._ns or '/'})"
+            ) from None
+
+    def require_partners(self) -> None:
+        """The twin's reset and the controller's profile service, each within
+        :data:`PARTNER_S` (:meth:`require_service`)."""
+        self.require_service(self._reset, "twin", "sftb-twin")
+        self.require_service(self._profile, "controller", "sftb-controller")
+
+    def rest(self, loops: list[tuple[object, _StateCollector, ChirpProfile]]) -> None:
+        """Put the loop to rest after an aborted trial: every controller's profile cleared
+        (reference and integrator at rest), the twin reset to sample 0 and held there.
+
+        Best effort (each request at most :data:`RESEND_S`): the loop may be what failed.
+        """
+        from sftb_msgs.msg import ChirpProfile as ProfileMsg
+        from sftb_msgs.srv import ResetTwin, SetProfile
+
+        requests = [(client, SetProfile.Request(profile=ProfileMsg())) for client, *_ in loops]
+        requests.append((self._reset, ResetTwin.Request(reseed=False, run_steps=1)))
+        for client, request in requests:
+            with contextlib.suppress(LiveLoopError):
+                if client.service_is_ready():
+                    self._call(client, request, RESEND_S)
+
     def _run(
         self,
         loops: dict[str, tuple[object, _StateCollector, ChirpProfile]],
@@ -468,9 +543,12 @@ class LoopClient:
         from sftb_msgs.msg import ChirpProfile as ProfileMsg
         from sftb_msgs.srv import ResetTwin, SetProfile
 
+        self.require_service(self._reset, "twin", "sftb-twin")
         for name, (client, _, profile) in loops.items():
+            where = f" of channel {name}" if name else ""
+            self.require_service(client, f"controller{where}", "sftb-controller")
             req = SetProfile.Request(profile=profile.fill_msg(ProfileMsg()))
-            answer = self._call(client, req, timeout_s)
+            answer = self._call(client, req, PARTNER_S)
             if not answer.success:
                 where = f" of channel {name}" if name else ""
                 raise LiveLoopError(f"controller{where} refused the profile: {answer.message}")
@@ -485,11 +563,12 @@ class LoopClient:
 
         for collector in collectors.values():
             collector.start(n * period_ns, n + 1, on_full)
+        next_guard = [time.monotonic()]
         try:
             reset = ResetTwin.Request(
                 reseed=True, noise_seed=noise_seed, run_steps=n + 1, disturbances=disturbances
             )
-            answer = self._call(self._reset, reset, timeout_s)
+            answer = self._call(self._reset, reset, PARTNER_S)
             if not answer.success:
                 raise LiveLoopError(f"twin refused the reset: {answer.message}")
             for collector in collectors.values():
@@ -497,6 +576,9 @@ class LoopClient:
 
             def complete() -> bool:
                 for name, collector in collectors.items():
+                    if collector.abort_reason:
+                        where = f" (channel {name})" if name else ""
+                        raise LiveLoopError(f"{collector.abort_reason}{where}")
                     if time.monotonic() - collector.last_wall > STALL_S:
                         have = set(collector.states)
                         gap = next(k for k in range(n + 1) if k * period_ns not in have)
@@ -506,11 +588,18 @@ class LoopClient:
                             f"states arrived (first missing: sample {gap}), none for "
                             f"{STALL_S:g} s"
                         )
+                if self.guard is not None and time.monotonic() >= next_guard[0]:
+                    next_guard[0] = time.monotonic() + GUARD_PERIOD_S
+                    if reason := self.guard():
+                        raise LiveLoopError(reason)
                 return finished.done()
 
             self.spin_until(
                 complete, timeout_s, f"{n + 1} controller states per loop", future=finished
             )
+        except LiveLoopError:
+            self.rest(list(loops.values()))
+            raise
         finally:
             for collector in collectors.values():
                 collector.until_ns = None

@@ -46,6 +46,16 @@ from sftb_controller.chirp import ChirpError, ChirpProfile, thesis_chirp
 from sftb_controller.margins import MIN_GAIN_MARGIN_DB, MIN_PHASE_MARGIN_DEG
 from sftb_optimizer.live import LiveLoopError, LiveTrial, LoopClient
 from sftb_optimizer.metrics import error_metrics
+from sftb_optimizer.trial_checks import (
+    TrialRequestError,
+    check_duration,
+    check_new_trial_id,
+    check_starts,
+    floors_at_least,
+    publisher_problem,
+    start_violations,
+    trial_verdict,
+)
 from sftb_sim.plant import ParameterError, PlantParameters
 from sftb_sim.rosutil import (
     UnknownParameterError,
@@ -65,6 +75,10 @@ RIG_TOLERANCE = 0.10
 #: again at the writer's next heartbeat (``sftb_sim/fastdds_profiles.xml``: every 20 ms; the
 #: Fast DDS default of 3 s held such a recording's tail back for 6 s, measured).
 RECORDING_CATCH_UP_S = 5.0
+#: How long a trial waits for the graph to name every publisher of the loop's topics
+#: before it refuses to start on a second (or foreign) one [s]: a node that has just started
+#: is listed under its name only after its discovery information arrives.
+GRAPH_SETTLE_S = 2.0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -196,7 +210,55 @@ class OptimizerNode:
 
     def _live_plant(self) -> PlantParameters:
         self.client.spin_until(lambda: self.plant is not None, 10.0, "the twin's plant model")
+        if not self._publishers("plant_parameters"):
+            raise LiveLoopError(
+                f"the twin's model is stale: no node publishes {self._topic('plant_parameters')} "
+                "any more (the twin that latched it is gone); start sftb-twin"
+            )
         return self.plant
+
+    # --- who is on the loop's topics (issue 12 item 6, issue 13 item 1) -------------------
+
+    def _topic(self, name: str) -> str:
+        return f"{self.namespace.rstrip('/')}/{name}"
+
+    def _publishers(self, name: str) -> list[str]:
+        """Full names of the nodes publishing the namespace's topic ``name``."""
+        infos = self.loop_node.get_publishers_info_by_topic(self._topic(name))
+        return [f"{i.node_namespace.rstrip('/')}/{i.node_name}" for i in infos]
+
+    def _loop_publisher_problem(self, strict: bool = True) -> str:
+        """A second (or, ``strict``, foreign) publisher on load_cell, command or the model
+        topic, named ("" when the loop is one loop)."""
+        twin = self.client.twin_node if self.source == "twin" else None
+        expected = {
+            self._topic("load_cell"): twin,
+            self._topic("command"): self.client.controller_node,
+            self._topic("plant_parameters"): twin,
+        }
+        publishers = {t: self._publishers(t.rsplit("/", 1)[1]) for t in expected}
+        return publisher_problem(publishers, expected, strict=strict)
+
+    def _require_one_loop(self) -> None:
+        """Refuse (LiveLoopError naming them) while the loop's topics have a second or
+        foreign publisher, after :data:`GRAPH_SETTLE_S` for the graph to name them."""
+        deadline = time.monotonic() + GRAPH_SETTLE_S
+        while problem := self._loop_publisher_problem():
+            if time.monotonic() > deadline:
+                raise LiveLoopError(problem)
+            self.client.drain(0.1)
+
+    def _controller_floors(self) -> tuple[float, float]:
+        """The controller's margin floors [dB], [deg]: its read-only parameters
+        ``min_gain_margin_db``, ``min_phase_margin_deg``, or the shared defaults of
+        :mod:`sftb_controller.margins` when it does not declare them."""
+        names = ["min_gain_margin_db", "min_phase_margin_deg"]
+        values = self.client.get_parameters(self.client.controller_node, names)
+        gm, pm = (values[n] for n in names)
+        return (
+            float(gm) if isinstance(gm, float | int) else MIN_GAIN_MARGIN_DB,
+            float(pm) if isinstance(pm, float | int) else MIN_PHASE_MARGIN_DEG,
+        )
 
     # --- trials -----------------------------------------------------------------------------
 
@@ -227,7 +289,23 @@ class OptimizerNode:
         result = TrialResult(trial_id=trial_id, source=self.source)
         profile.fill_msg(result.profile)
         result.period_s, result.delay_samples = self.period_s, self.delay
-        self.out_dir.mkdir(parents=True, exist_ok=True)
+        try:  # refused before anything is written or run
+            check_duration(profile.duration_s)
+            self.out_dir.mkdir(parents=True, exist_ok=True)
+            check_new_trial_id(self.out_dir, trial_id)
+            self.client.require_partners()
+            self._require_one_loop()
+        except (TrialRequestError, LiveLoopError, OSError) as exc:
+            result.status = (
+                TrialResult.STATUS_ABORTED
+                if isinstance(exc, LiveLoopError)
+                else TrialResult.STATUS_FAILED
+            )
+            result.message = f"refused: {exc}"
+            self.node.get_logger().error(f"trial {trial_id} {result.message}")
+            result.header.stamp = self.node.get_clock().now().to_msg()
+            self.pub_trial.publish(result)
+            return result, None
         path = self.out_dir / f"{trial_id}.mcap"
         result.mcap_path = str(path)
         trial: LiveTrial | None = None
@@ -256,21 +334,26 @@ class OptimizerNode:
                 self.client.spin_until(
                     lambda: recorder.matched(loop), 10.0, "the recorder's subscriptions"
                 )
-                trial = self.client.run_trial(profile, self.period_s)
+                self.client.guard = lambda: self._loop_publisher_problem(strict=False)
+                try:
+                    trial = self.client.run_trial(profile, self.period_s)
+                finally:
+                    self.client.guard = None
                 result.message = self._await_recording(recorder, loop, int(trial.stamps_ns[-1]))
                 result.status = (
                     TrialResult.STATUS_FAILED if result.message else TrialResult.STATUS_OK
                 )
             except LiveLoopError as exc:
+                # A second publisher explains most aborts (e.g. a reference that differs from
+                # the profile): name it rather than the symptom.
+                who = self._loop_publisher_problem(strict=False)
                 result.status = TrialResult.STATUS_ABORTED
-                result.message = str(exc)
-                self.node.get_logger().error(f"trial {trial_id} aborted: {exc}")
+                result.message = f"{who} ({exc})" if who else str(exc)
+                self.node.get_logger().error(f"trial {trial_id} aborted: {result.message}")
             finally:
                 recorder.close()
             if trial is not None:
-                m = error_metrics(trial.t, trial.e)
-                result.iae, result.ise, result.itae, result.itse = m.iae, m.ise, m.itae, m.itse
-                result.max_abs_error_pa, result.samples = m.max_abs_error_pa, m.samples
+                self._judge(result, trial, profile)
             rec.add_metadata(
                 rec.metadata_name,
                 {
@@ -281,14 +364,37 @@ class OptimizerNode:
                     "itae": str(result.itae),
                     "itse": str(result.itse),
                     "samples": str(result.samples),
+                    "saturated_fraction": str(result.saturated_fraction),
+                    "diverged": str(result.diverged),
                 },
             )
         if trial is not None:
             self._check_recording(result, trial, path)
-            self._plot_trial(trial_id, trial, result)
         result.header.stamp = self.node.get_clock().now().to_msg()
         self.pub_trial.publish(result)
         return result, trial
+
+    def _judge(self, result, trial: LiveTrial, profile: ChirpProfile) -> None:
+        """Indices, saturation and divergence of a trial that ran, its verdict (ok only
+        for a loop that neither diverged nor saturated persistently) and its plot."""
+        m = error_metrics(trial.t, trial.e)
+        result.iae, result.ise, result.itae, result.itse = m.iae, m.ise, m.itae, m.itse
+        result.max_abs_error_pa, result.samples = m.max_abs_error_pa, m.samples
+        verdict = trial_verdict(profile, trial.e, trial.saturated, trial.faults)
+        result.saturated_fraction, result.diverged = verdict.saturated_fraction, verdict.diverged
+        if result.status == "ok" and verdict.status != "ok":
+            result.status, result.message = verdict.status, verdict.reason
+            self.node.get_logger().error(
+                f"trial {result.trial_id} {verdict.status}: {verdict.reason}"
+            )
+        if verdict.status == "failed":
+            return  # nothing finite to plot
+        try:
+            self._plot_trial(result.trial_id, trial, result)
+        except (ValueError, OSError) as exc:
+            if result.status == "ok":
+                result.status = "failed"
+            result.message = "; ".join(filter(None, [result.message, f"plot not written: {exc}"]))
 
     def _await_recording(self, recorder, topics: list[str], last_stamp_ns: int) -> str:
         """Spin until ``recorder`` has every one of ``topics`` up to the trial's last sample
@@ -375,8 +481,14 @@ class OptimizerNode:
         )
 
     def _next_id(self, prefix: str) -> str:
-        self._trial_count += 1
-        return f"{prefix}-{time.strftime('%Y%m%d-%H%M%S')}-{self._trial_count:03d}"
+        """A fresh id whose files do not exist yet (the count grows past any taken one)."""
+        from sftb_optimizer.trial_checks import existing_trial_files
+
+        while True:
+            self._trial_count += 1
+            trial_id = f"{prefix}-{time.strftime('%Y%m%d-%H%M%S')}-{self._trial_count:03d}"
+            if not existing_trial_files(self.out_dir, trial_id):
+                return trial_id
 
     def _on_run_trial(self, request, response):
         from sftb_msgs.msg import TrialResult
@@ -386,13 +498,22 @@ class OptimizerNode:
                 status=TrialResult.STATUS_FAILED, message="optimizer busy with another run"
             )
             return response
+        trial_id = request.trial_id or self._next_id("trial")
         try:
             profile = profile_from_msg(request.profile)
             gains = (request.gains.kp, request.gains.ki) if request.use_gains else None
-            trial_id = request.trial_id or self._next_id("trial")
             response.result, _ = self.run_trial(profile, gains, trial_id)
         except (ChirpError, ValueError) as exc:
-            response.result = TrialResult(status=TrialResult.STATUS_FAILED, message=str(exc))
+            response.result = TrialResult(
+                trial_id=trial_id, status=TrialResult.STATUS_FAILED, message=f"refused: {exc}"
+            )
+        except Exception as exc:  # no request may end the node: report it as the trial's
+            self.node.get_logger().error(f"trial {trial_id} failed: {exc!r}")
+            response.result = TrialResult(
+                trial_id=trial_id,
+                status=TrialResult.STATUS_FAILED,
+                message=f"internal error: {type(exc).__name__}: {exc}",
+            )
         finally:
             self.busy.release()
         return response
@@ -667,6 +788,12 @@ class OptimizerNode:
 
         try:  # the busy lock was taken for this goal by _on_goal
             result = self._optimize(handle)
+        except Exception as exc:  # no goal may end the node: report it as the goal's result
+            self.node.get_logger().error(f"optimize goal failed: {exc!r}")
+            result = OptimizationResult(
+                status=OptimizationResult.STATUS_FAILED,
+                message=f"internal error: {type(exc).__name__}: {exc}",
+            )
         finally:
             self.busy.release()
         if result.status == OptimizationResult.STATUS_CANCELED:
@@ -689,6 +816,12 @@ class OptimizerNode:
         out.period_s, out.delay_samples = self.period_s, self.delay
         log = self.node.get_logger()
         try:
+            check_starts(int(goal.starts))
+            check_duration(profile_from_msg(goal.profile).duration_s)
+            self._require_one_loop()
+            floor_gm, floor_pm, floor_notes = floors_at_least(
+                goal.min_gain_margin_db, goal.min_phase_margin_deg, *self._controller_floors()
+            )
             config = CodesignConfig(
                 mode=goal.mode,
                 objective=goal.objective or "iae",
@@ -697,8 +830,8 @@ class OptimizerNode:
                 loop="deployed",
                 period_s=self.period_s,
                 delay=self.delay,
-                min_gm_db=goal.min_gain_margin_db or MIN_GAIN_MARGIN_DB,
-                min_pm_deg=goal.min_phase_margin_deg or MIN_PHASE_MARGIN_DEG,
+                min_gm_db=floor_gm,
+                min_pm_deg=floor_pm,
                 global_search=goal.global_search,
                 robust=True if goal.robust else None,
                 **({"starts": int(goal.starts)} if goal.starts else {}),
@@ -745,7 +878,15 @@ class OptimizerNode:
             out.status, out.message = OptimizationResult.STATUS_FAILED, str(exc)
             return out
         self._fill_design(out, design, plant, kp0, ki0)
-        messages = [design.message]
+        messages = [design.message, *floor_notes]
+        if violated := start_violations(
+            design.initial, config.min_gm_db, config.min_pm_deg, design.ceilings["values"],
+            config.band,
+        ):  # fmt: skip
+            messages.append(
+                "the start violates a constraint, so the objective is compared with an "
+                f"infeasible start: {'; '.join(violated)}"
+            )
         if design.status == "stopped":
             out.status = OptimizationResult.STATUS_CANCELED
             out.message = "canceled; best design so far reported, nothing pushed"

@@ -22,6 +22,7 @@ from typing import Any
 from sftb_controller.margins import MIN_GAIN_MARGIN_DB, MIN_PHASE_MARGIN_DEG
 from sftb_optimizer.optimizer_client import (
     Parser,
+    ServerWatch,
     add_chirp_options,
     add_client_options,
     chirp_profile,
@@ -31,6 +32,7 @@ from sftb_optimizer.optimizer_client import (
     print_json,
     wait_for_optimizer,
 )
+from sftb_optimizer.trial_checks import MAX_STARTS, MAX_TRIAL_DURATION_S
 
 PROG = "sftb-optimize"
 #: Wait for the optimizer to answer a cancel request (or accept a goal) [s].
@@ -68,7 +70,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="band of the sensitivity maxima: true 1-50 Hz (hz) or the thesis's MATLAB grid",
     )  # fmt: skip
     parser.add_argument(
-        "--starts", type=int, default=8, metavar="N", help="local searches, >= 1 (default 8)"
+        "--starts",
+        type=int,
+        default=8,
+        metavar="N",
+        help=f"local searches, 1 to {MAX_STARTS} (default 8)",
     )
     parser.add_argument(
         "--global", dest="global_search", action="store_true",
@@ -157,6 +163,8 @@ def summary(result: Any, push: bool) -> str:
     improvement = (
         f" (improvement {result.improvement:.1%})" if math.isfinite(result.improvement) else ""
     )
+    if "the start violates a constraint" in result.message:
+        improvement += " [the start violates a constraint: see the message]"
     if result.pushed:
         pushed = "yes"
     elif not push:
@@ -227,7 +235,11 @@ def _run(node: Any, client: Any, goal: Any, args: argparse.Namespace, node_name:
         print(f"{PROG}: goal accepted by {node_name}; Ctrl-C cancels it", file=sys.stderr)
         result = handle.get_result_async()
         cancel_sent = False
+        watch = ServerWatch(node, node_name)
         while not result.done():
+            if why := watch.gone():
+                print(f"{PROG}: no result: {why}", file=sys.stderr)
+                return 2
             if len(interrupts) > 1 or time.monotonic() >= deadline:
                 why = "interrupted again" if interrupts else f"no result within {args.timeout:g} s"
                 print(f"{PROG}: {why}; canceling the goal and leaving", file=sys.stderr)
@@ -276,8 +288,10 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     profile = chirp_profile(parser, args)
-    if args.starts < 1:
-        parser.error(f"--starts: must be >= 1 (got {args.starts})")
+    if not 1 <= args.starts <= MAX_STARTS:
+        parser.error(f"--starts: must be 1 to {MAX_STARTS} (got {args.starts})")
+    if profile.duration_s > MAX_TRIAL_DURATION_S:
+        parser.error(f"--duration: at most {MAX_TRIAL_DURATION_S:g} s (got {args.duration:g})")
     node_name = node_path(args.node)
     from rclpy.action import ActionClient
 

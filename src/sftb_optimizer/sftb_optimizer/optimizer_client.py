@@ -306,3 +306,65 @@ def json_ready(value: Any) -> Any:
 def print_json(msg: Any) -> None:
     """Print a ROS message as one line of strict JSON."""
     print(json.dumps(json_ready(message_to_dict(msg))))
+
+
+#: A server that answers no probe for this long has stopped (killed, suspended) [s]. It
+#: answers its parameter service from its own executor thread while it works; the slack is
+#: for a loaded machine (the probe waits behind the GIL of a running co-design).
+SERVER_SILENCE_S = 8.0
+#: How often :class:`ServerWatch` probes [s].
+PROBE_PERIOD_S = 1.0
+
+
+class ServerWatch:
+    """Notices within seconds that the server a command waits on is gone.
+
+    Gone: the graph no longer lists the node (it exited), or it has answered none of the
+    probes (a ``get_parameters`` of nothing, every :data:`PROBE_PERIOD_S`) for
+    :data:`SERVER_SILENCE_S` (killed: DDS lists a killed process for ~20 s; or suspended).
+
+    Parameters
+    ----------
+    node : rclpy.node.Node
+        The command's node (spun by the caller; the probes' answers arrive through it).
+    node_name : str
+        The server node's absolute name.
+    """
+
+    def __init__(self, node: Any, node_name: str) -> None:
+        from rcl_interfaces.srv import GetParameters
+
+        self.node, self.node_name = node, node_name
+        self._request = GetParameters.Request(names=[])
+        self._client = node.create_client(GetParameters, f"{node_name}/get_parameters")
+        self._pending: list[Any] = []
+        self._last_answer = self._last_probe = self._listed_at = time.monotonic()
+
+    def _listed(self) -> bool:
+        ns, _, name = self.node_name.rpartition("/")
+        return (name, ns or "/") in {
+            (n, s or "/") for n, s in self.node.get_node_names_and_namespaces()
+        }
+
+    def gone(self) -> str:
+        """Why the server is gone ("" while it is there); call it between spins."""
+        now = time.monotonic()
+        if any(f.done() for f in self._pending):
+            self._last_answer = now
+            for f in self._pending:
+                if not f.done():
+                    self._client.remove_pending_request(f)
+            self._pending = []
+        if self._listed():
+            self._listed_at = now
+        elif now - self._listed_at > PROBE_PERIOD_S:  # not a moment's gap in the graph
+            return f"{self.node_name} left the graph (it exited)"
+        if now - self._last_answer > SERVER_SILENCE_S:
+            return (
+                f"{self.node_name} has answered nothing for {SERVER_SILENCE_S:g} s (killed or "
+                "suspended)"
+            )
+        if now - self._last_probe >= PROBE_PERIOD_S:
+            self._last_probe = now
+            self._pending.append(self._client.call_async(self._request))
+        return ""

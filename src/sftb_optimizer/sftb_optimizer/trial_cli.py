@@ -4,8 +4,10 @@ Calls the optimizer's ``~/run_trial`` (sftb_msgs/RunTrial): the optimizer sets t
 the controller when ``--kp``/``--ki`` are given, records the namespace to one MCAP file, runs
 the chirp through the live loop and scores it. Prints the status, IAE/ISE/ITAE/ITSE, the
 largest error, the samples and the recording (``--json``: the whole
-sftb_msgs/TrialResult). Exit 0 when the trial ran, 1 when it was aborted or failed, 2 on
-bad input, without an optimizer, or without a result in time.
+sftb_msgs/TrialResult). Exit 0 when the trial ran and its loop was stable (status
+``ok``), 1 when it was ``unstable`` (diverged or persistently saturated: the reason is
+printed), aborted or failed, 2 on bad input, without an optimizer, or when the optimizer
+vanished (noticed within seconds, not at ``--timeout``) or gave no result in time.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from typing import Any
 
 from sftb_optimizer.optimizer_client import (
     Parser,
+    ServerWatch,
     add_chirp_options,
     add_client_options,
     chirp_profile,
@@ -26,8 +29,22 @@ from sftb_optimizer.optimizer_client import (
     print_json,
     wait_for_optimizer,
 )
+from sftb_optimizer.trial_checks import (
+    MAX_TRIAL_DURATION_S,
+    MAX_TRIAL_ID_CHARS,
+    TrialRequestError,
+    validate_trial_id,
+)
 
 PROG = "sftb-trial"
+
+
+def _trial_id(text: str) -> str:
+    """``argparse`` type of ``--trial-id`` (see ``trial_checks.validate_trial_id``)."""
+    try:
+        return validate_trial_id(text) if text else text
+    except TrialRequestError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -36,8 +53,9 @@ def build_parser() -> argparse.ArgumentParser:
         prog=PROG,
         description="Run one chirp trial through the live loop (sftb-twin or a rig, "
         "sftb-controller) by way of a running sftb-optimizer's ~/run_trial, recorded to MCAP "
-        "in the optimizer's out_dir, and print its indices. Exit 0: the trial ran; 1: aborted "
-        "or failed; 2: bad input, no optimizer, or no result in time. Example: "
+        "in the optimizer's out_dir, and print its indices. Exit 0: the trial ran, status ok; 1: "
+        "unstable (diverged or persistently saturated), aborted or failed; 2: bad input, no "
+        "optimizer (or it vanished), or no result in time. Example: "
         "sftb-trial --duration 0.2 --kp 1e-7 --ki 1e-6 --trial-id short",
     )
     add_chirp_options(parser)
@@ -49,8 +67,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--ki", type=number(0.0), metavar="V/(PA*S)", help="integral gain to set first [V/(Pa*s)]"
     )
     parser.add_argument(
-        "--trial-id", default="", help="name of the trial and its files (default: generated)"
-    )
+        "--trial-id", default="", type=_trial_id,
+        help=f"name of the trial and its files: letters, digits, '.', '_', '-', at most "
+        f"{MAX_TRIAL_ID_CHARS} characters; never overwritten (default: generated)",
+    )  # fmt: skip
     add_client_options(parser, timeout_s=300.0)
     return parser
 
@@ -100,16 +120,19 @@ def main(argv: list[str] | None = None) -> int:
     Returns
     -------
     int
-        0 when the trial ran, 1 when it was aborted or failed, 2 on bad input, without an
-        optimizer, or without a result within ``--timeout``.
+        0 when the trial ran with status ok, 1 when it was unstable, aborted or failed, 2 on
+        bad input, without an optimizer (or when it vanished), or without a result within
+        ``--timeout``.
     """
     parser = build_parser()
     args = parser.parse_args(argv)
     profile = chirp_profile(parser, args)
+    if profile.duration_s > MAX_TRIAL_DURATION_S:
+        parser.error(f"--duration: at most {MAX_TRIAL_DURATION_S:g} s (got {args.duration:g})")
     if (args.kp is None) != (args.ki is None):
         parser.error(f"{'--ki' if args.ki is None else '--kp'}: give both gains or neither")
     node_name = node_path(args.node)
-    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
 
     from sftb_msgs.srv import RunTrial
 
@@ -123,10 +146,15 @@ def main(argv: list[str] | None = None) -> int:
         if not wait_for_optimizer(PROG, node, client.wait_for_service, node_name, args.timeout):
             return 2
         future = client.call_async(request)
+        watch = ServerWatch(node, node_name)
+        executor = SingleThreadedExecutor(context=node.context)
+        executor.add_node(node)
         try:
-            rclpy.spin_until_future_complete(
-                node, future, timeout_sec=max(deadline - time.monotonic(), 0.0)
-            )
+            while not future.done() and time.monotonic() < deadline:
+                executor.spin_once(timeout_sec=0.1)
+                if not future.done() and (why := watch.gone()):
+                    print(f"{PROG}: no result: {why}", file=sys.stderr)
+                    return 2
         except KeyboardInterrupt:
             print(f"{PROG}: interrupted; {node_name} finishes the trial", file=sys.stderr)
             return 130
@@ -138,6 +166,10 @@ def main(argv: list[str] | None = None) -> int:
             print_json(result)
         else:
             print(summary(result))
+        if result.status != "ok":
+            print(f"{PROG}: trial {result.trial_id or '-'} {result.status}: {result.message}"
+                  + (f" (recording {result.mcap_path})" if result.mcap_path else ""),
+                  file=sys.stderr)  # fmt: skip
         return 0 if result.status == "ok" else 1
 
 

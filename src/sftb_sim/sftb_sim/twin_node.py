@@ -6,8 +6,9 @@ The parameter ``model`` (fixed at start) chooses the plant:
 ``sftb`` (default)
     The SFTB (:class:`sftb_sim.twin_core.DiscreteTwin`). Publishes ``load_cell``
     (sensor_msgs/FluidPressure [Pa], ``variance`` = noise variance [Pa^2]) and the latched
-    ``plant_parameters``; subscribes ``command`` (sftb_msgs/ActuatorCommand) and
-    ``set_plant_parameters``; the plant parameters are node parameters by name.
+    ``plant_parameters``; subscribes ``command`` (sftb_msgs/ActuatorCommand); the plant
+    parameters are node parameters by name, and the parameter service (validated) is the only
+    way to change them: it always tells the model in force.
 a description: a shipped name (``rftb``) or the path of a YAML file
     A chain description (:func:`sftb_sim.chain.load_description`), one
     :class:`sftb_sim.chain.ChainTwin` per channel of the description, channel ``i`` with the
@@ -19,6 +20,15 @@ a description: a shipped name (``rftb``) or the path of a YAML file
     come with ``reset`` (none until then).
 
 Both serve ``reset`` (sftb_msgs/ResetTwin) and, in lockstep, publish ``/clock``.
+
+One loop per namespace, commands from the controller only: a twin that finds another
+publisher of its ``load_cell`` at start refuses to start (exit 1, naming it). It takes
+commands only while the sole publisher of ``command`` is its controller (read-only parameter
+``controller``, default ``controller``: the node ``<namespace>/controller``, for a chain
+twin ``<namespace>/<channel>/controller``; an absolute name is taken as is); while another
+node publishes there too, it ignores every command (a message does not say its writer) and
+logs the other node's name. Every command is clipped to the actuator envelope
+:data:`sftb_sim.contracts.ACTUATOR_LIMITS_V` (counted, logged, and reported by ``reset``).
 
 Lockstep (default, deterministic): the twin publishes sample k stamped ``k * period`` on every
 channel; it advances every channel one period (ZOH, command delay d samples) and publishes
@@ -52,6 +62,7 @@ from sftb_sim.chain import (
     load_description,
     signals_from_msgs,
 )
+from sftb_sim.contracts import ACTUATOR_LIMITS_V, SAFE_COMMAND_V
 from sftb_sim.plant import PARAMETER_NAMES, ParameterError, PlantParameters
 from sftb_sim.rosutil import reject_unknown_parameters, run_node, sample_qos, sample_writer_qos
 from sftb_sim.twin_core import LOCKSTEP_MAX_IN_FLIGHT, DiscreteTwin
@@ -62,6 +73,11 @@ MODEL_PARAMETERS = (*PARAMETER_NAMES, "sensor_gain", "sensor_pole", "noise_varia
 #: The ``model`` value of the built-in SFTB twin.
 SFTB_MODEL = "sftb"
 _INVALID = (ParameterError, DescriptionError, TypeError, ValueError)
+#: How long a starting twin watches the graph for another publisher of its load_cell
+#: before it publishes [s] (discovery on the loopback takes well under this).
+ONE_LOOP_DISCOVERY_S = 1.0
+#: How often the twin re-reads who publishes on its command topics [s].
+PUBLISHER_CHECK_S = 0.5
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -97,6 +113,14 @@ class _Channel:
         self.unanswered: deque[tuple[int, float]] = deque()
         """Lockstep: (stamp [ns], pressure [Pa]) of the samples published and not answered,
         oldest first (what a retransmission sends again)."""
+        self.controller = ""
+        """The node whose commands this channel takes (absolute name)."""
+        self.command_sub: Any = None
+        self.command_topic = ""
+        self.foreign: list[str] = []
+        """Other nodes publishing on the channel's command topic (commands ignored)."""
+        self.publisher_count = -1
+        """Matched command publishers when ``foreign`` was last computed."""
 
     @property
     def noise_variance(self) -> float:
@@ -137,6 +161,9 @@ class TwinNode:
         self.remaining = int(cfg["run_steps"]) or -1  # samples still to publish; -1: forever
         self.late_steps = 0
         self.rejected_commands = 0
+        self.clipped_commands = 0  # outside ACTUATOR_LIMITS_V, clipped (since the last reset)
+        self.ignored_commands = 0  # while a foreign node published on a command topic
+        self.controller_name = node.declare_parameter("controller", "controller", fixed).value
         self._sent_wall = 0.0
         self._qos = {
             "sample": sample_qos(),
@@ -163,7 +190,9 @@ class TwinNode:
             if self.mode == "lockstep"
             else None
         )
+        self._refuse_second_loop()
         node.create_service(ResetTwin, "~/reset", self._on_reset)
+        node.create_timer(PUBLISHER_CHECK_S, self._check_command_publishers)
         reject_unknown_parameters(node)
         node.add_on_set_parameters_callback(self._on_set_parameters)
         for channel in self.channels:
@@ -199,11 +228,17 @@ class TwinNode:
             node.create_publisher(FluidPressure, f"{prefix}load_cell", qos["writer"]),
             node.create_publisher(params_type, f"{prefix}{params_topic}", qos["latched"]),
         )
-        node.create_subscription(
+        channel.command_sub = node.create_subscription(
             ActuatorCommand,
             f"{prefix}command",
             lambda msg: self._on_command(channel, msg),
             qos["sample"],
+        )
+        channel.command_topic = channel.command_sub.topic_name
+        ns = node.get_namespace().rstrip("/")
+        pinned = self.controller_name
+        channel.controller = (
+            pinned if pinned.startswith("/") and not name else f"{ns}/{prefix}{pinned.strip('/')}"
         )
         return channel
 
@@ -216,9 +251,6 @@ class TwinNode:
         params = nominal.replace(**{n: self.node.get_parameter(n).value for n in MODEL_PARAMETERS})
         twin = DiscreteTwin(params, period_s, delay, seed)
         self._plant_msg_type = PlantMsg
-        self.node.create_subscription(
-            PlantMsg, "set_plant_parameters", self._on_plant_msg, self._qos["sample"]
-        )
         return self._channel("", twin, PlantMsg, "plant_parameters")
 
     def _chain_channels(self, model: str, period_s: float, delay: int, seed: int) -> list[_Channel]:
@@ -305,13 +337,50 @@ class TwinNode:
             self._change_model(self.channels[i], model, "parameter service")
         return SetParametersResult(successful=True, reason="applied")
 
-    def _on_plant_msg(self, msg) -> None:
-        try:
-            params = PlantParameters.from_msg(msg)
-        except (ParameterError, TypeError, ValueError) as exc:
-            self.node.get_logger().warning(f"plant parameters message rejected: {exc}")
-            return
-        self._change_model(self.channels[0], params, "set_plant_parameters message")
+    # --- who is on the loop's topics -----------------------------------------------------
+
+    def _refuse_second_loop(self) -> None:
+        """Exit (SystemExit naming it) if another node publishes a load_cell of this twin."""
+        me = (self.node.get_name(), self.node.get_namespace())
+        deadline = time.monotonic() + ONE_LOOP_DISCOVERY_S
+        while True:
+            for channel in self.channels:
+                infos = self.node.get_publishers_info_by_topic(channel.pub_sample.topic_name)
+                names = [(i.node_name, i.node_namespace) for i in infos]
+                if me in names:
+                    names.remove(me)  # our own publisher (another twin may share our name)
+                if names:
+                    others = ", ".join(f"{ns.rstrip('/')}/{n}" for n, ns in names)
+                    raise SystemExit(
+                        f"sftb-twin: another node publishes {channel.pub_sample.topic_name}: "
+                        f"{others}; one loop per namespace (stop it, or start this twin in "
+                        "another namespace with --namespace)"
+                    )
+            if time.monotonic() > deadline:
+                return
+            time.sleep(0.05)
+
+    def _check_command_publishers(self) -> None:
+        """Recompute each channel's foreign command publishers (and log a change)."""
+        for channel in self.channels:
+            self._update_foreign(channel)
+
+    def _update_foreign(self, channel: _Channel) -> None:
+        infos = self.node.get_publishers_info_by_topic(channel.command_topic)
+        names = [f"{i.node_namespace.rstrip('/')}/{i.node_name}" for i in infos]
+        foreign = sorted({n for n in names if n != channel.controller})
+        channel.publisher_count = len(infos)
+        if foreign != channel.foreign:
+            log = self.node.get_logger()
+            if foreign:
+                log.error(
+                    f"second publisher on {channel.command_topic}: {', '.join(foreign)}; the "
+                    f"twin takes commands only from {channel.controller}: every command "
+                    "ignored until it leaves"
+                )
+            else:
+                log.info(f"{channel.command_topic}: only {channel.controller} publishes again")
+            channel.foreign = foreign
 
     def _on_reset(self, request, response):
         try:
@@ -332,12 +401,19 @@ class TwinNode:
             return response
         self.remaining = int(request.run_steps) or -1
         for channel in self.channels:
-            channel.command_v = 0.0
+            channel.command_v = SAFE_COMMAND_V
             channel.unanswered.clear()
         response.success = True
         response.message = f"twin at rest, seed {self.channels[0].twin.noise_seed}, " + (
             f"running {request.run_steps} samples" if request.run_steps else "running freely"
         )
+        if self.clipped_commands or self.ignored_commands:
+            response.message += (
+                f"; since the last reset {self.clipped_commands} command(s) clipped to the "
+                f"actuator envelope {ACTUATOR_LIMITS_V} V, {self.ignored_commands} ignored "
+                "(foreign publisher)"
+            )
+        self.clipped_commands = self.ignored_commands = 0
         if self.chain is not None:
             response.message += f", disturbances: {', '.join(signals) or 'none'}"
         self.node.get_logger().info(response.message)
@@ -402,15 +478,34 @@ class TwinNode:
             self.rejected_commands += 1
             self.node.get_logger().warning(f"command rejected: not finite ({u})")
             return
+        if channel.command_sub.get_publisher_count() != channel.publisher_count:
+            self._update_foreign(channel)  # a writer came or went: who is it?
+        if channel.foreign:
+            self.ignored_commands += 1
+            channel.command_v = SAFE_COMMAND_V
+            return
         if self.mode == "realtime":
-            channel.command_v = u
+            channel.command_v = self._clip(u)
             return
         stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
         if not channel.unanswered or stamp_ns != channel.unanswered[0][0]:
             return  # an answer to an older sample (retransmission), a repeat, or out of turn
         channel.unanswered.popleft()
-        channel.twin.enqueue(u)
+        channel.twin.enqueue(self._clip(u))
         self._run_ahead()
+
+    def _clip(self, u: float) -> float:
+        """``u`` [V] inside the actuator envelope (clipped, counted and logged if outside)."""
+        lo, hi = ACTUATOR_LIMITS_V
+        if lo <= u <= hi:
+            return u
+        self.clipped_commands += 1
+        if self.clipped_commands == 1 or self.clipped_commands % 1000 == 0:
+            self.node.get_logger().warning(
+                f"command {u:g} V outside the actuator envelope [{lo:g}, {hi:g}] V: clipped "
+                f"({self.clipped_commands} since the last reset)"
+            )
+        return min(max(u, lo), hi)
 
     def _retransmit(self) -> None:
         # The unanswered samples again, on the channels that wait for them (same stamps and

@@ -1,0 +1,303 @@
+"""Pure decisions about live trials: the verdict on a trial's samples, trial names, bounds.
+
+No rclpy: the optimizer node and the command-line clients call these, the unit tests check
+them against the offline simulation. Every bound a request can name is stated here.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from sftb_controller.chirp import ChirpProfile
+from sftb_optimizer.simulate import default_divergence_limit_pa
+
+#: Longest trial a request may ask for [s]: a trial's samples are held in memory and in
+#: one MCAP file (60 s at 1e-4 s: 600 001 states, ~0.5 GB of recording).
+MAX_TRIAL_DURATION_S = 60.0
+#: Most local searches an Optimize goal may ask for [count] (each one is a full local
+#: search of the co-design; the default is 8).
+MAX_STARTS = 256
+#: Longest trial id [characters] (the id names files: ``<id>.mcap``, ``<id>.png``, ...).
+MAX_TRIAL_ID_CHARS = 100
+#: A trial whose command is saturated on more than this fraction of its samples is not the
+#: linear loop its gains and margins were designed for: it ends ``unstable`` [1].
+MAX_SATURATED_FRACTION = 0.05
+#: Suffixes of the files a trial writes next to each other in ``out_dir``.
+TRIAL_FILE_SUFFIXES = (".mcap", ".png")
+
+_TRIAL_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
+
+
+class TrialRequestError(ValueError):
+    """A trial or co-design request outside its rules (the message names field and rule)."""
+
+
+def validate_trial_id(trial_id: str) -> str:
+    """Check that ``trial_id`` is a safe file name and return it.
+
+    Parameters
+    ----------
+    trial_id : str
+        The requested id.
+
+    Returns
+    -------
+    str
+        ``trial_id`` unchanged.
+
+    Raises
+    ------
+    TrialRequestError
+        Unless it is 1 to :data:`MAX_TRIAL_ID_CHARS` characters of letters, digits, ``.``,
+        ``_`` and ``-``, starting with a letter or digit (no path separators, no ``..``).
+    """
+    if len(trial_id) > MAX_TRIAL_ID_CHARS:
+        raise TrialRequestError(
+            f"trial_id: at most {MAX_TRIAL_ID_CHARS} characters (got {len(trial_id)})"
+        )
+    if not _TRIAL_ID.fullmatch(trial_id) or ".." in trial_id:
+        raise TrialRequestError(
+            "trial_id: letters, digits, '.', '_' and '-' only, starting with a letter or digit, "
+            f"no '..' (a file name in out_dir, not a path; got {trial_id!r})"
+        )
+    return trial_id
+
+
+def trial_paths(out_dir: Path, trial_id: str) -> dict[str, Path]:
+    """The files a trial ``trial_id`` writes, by suffix (:data:`TRIAL_FILE_SUFFIXES`)."""
+    return {s: out_dir / f"{trial_id}{s}" for s in TRIAL_FILE_SUFFIXES}
+
+
+def existing_trial_files(out_dir: Path, trial_id: str) -> list[Path]:
+    """The files of a trial ``trial_id`` that already exist in ``out_dir`` (never overwritten)."""
+    return [p for p in trial_paths(out_dir, trial_id).values() if p.exists()]
+
+
+def check_new_trial_id(out_dir: Path, trial_id: str) -> str:
+    """:func:`validate_trial_id`, and refuse an id whose files exist in ``out_dir``.
+
+    Raises
+    ------
+    TrialRequestError
+        For an unsafe name or one that would overwrite an earlier trial's files.
+    """
+    validate_trial_id(trial_id)
+    if taken := existing_trial_files(out_dir, trial_id):
+        raise TrialRequestError(
+            f"trial_id: {trial_id!r} is taken ({', '.join(str(p) for p in taken)} exists; "
+            "files are never overwritten): choose another id"
+        )
+    return trial_id
+
+
+def check_duration(duration_s: float) -> float:
+    """Refuse a trial longer than :data:`MAX_TRIAL_DURATION_S` [s]; returns ``duration_s``."""
+    if not (math.isfinite(duration_s) and duration_s <= MAX_TRIAL_DURATION_S):
+        raise TrialRequestError(
+            f"duration: at most {MAX_TRIAL_DURATION_S:g} s per trial (got {duration_s:g} s)"
+        )
+    return duration_s
+
+
+def check_starts(starts: int) -> int:
+    """Refuse a multi-start count outside ``0 .. MAX_STARTS`` (0: the default)."""
+    if not 0 <= starts <= MAX_STARTS:
+        raise TrialRequestError(f"starts: must be 1 to {MAX_STARTS} (got {starts})")
+    return starts
+
+
+def floors_at_least(
+    requested_gm_db: float,
+    requested_pm_deg: float,
+    controller_gm_db: float,
+    controller_pm_deg: float,
+) -> tuple[float, float, list[str]]:
+    """The margin floors a push must meet: the goal's, never below the controller's.
+
+    Parameters
+    ----------
+    requested_gm_db, requested_pm_deg
+        The goal's floors [dB], [deg] (0: not given).
+    controller_gm_db, controller_pm_deg
+        The controller's floors [dB], [deg].
+
+    Returns
+    -------
+    tuple
+        ``(gain-margin floor [dB], phase-margin floor [deg], notes)``, ``notes`` saying which
+        requested floor was raised to the controller's.
+    """
+    notes = []
+    gm, pm = requested_gm_db or controller_gm_db, requested_pm_deg or controller_pm_deg
+    if gm < controller_gm_db:
+        notes.append(f"gain-margin floor {gm:g} dB raised to the controller's {controller_gm_db:g}")
+        gm = controller_gm_db
+    if pm < controller_pm_deg:
+        notes.append(
+            f"phase-margin floor {pm:g} deg raised to the controller's {controller_pm_deg:g}"
+        )
+        pm = controller_pm_deg
+    return gm, pm, notes
+
+
+@dataclass(frozen=True)
+class TrialVerdict:
+    """What a trial's samples say about the loop that produced them."""
+
+    status: str
+    """``"ok"``, ``"unstable"`` (diverged or persistently saturated) or ``"failed"``
+    (non-finite samples)."""
+    reason: str
+    """Why, when not ok (empty otherwise)."""
+    saturated_fraction: float
+    """Fraction of samples with the command saturated [1]."""
+    diverged: bool
+    """The error envelope grew beyond the divergence limit."""
+    divergence_limit_pa: float
+    """The limit [Pa]: :func:`sftb_optimizer.simulate.default_divergence_limit_pa` of the
+    profile (an error a hundred times the reference), the offline simulation's own."""
+
+
+def trial_verdict(
+    profile: ChirpProfile, e_pa: np.ndarray, saturated: np.ndarray, faults: int = 0
+) -> TrialVerdict:
+    """Judge a trial from its samples.
+
+    A trial *diverged* when its error envelope (max ``|e|``) grew beyond
+    :func:`~sftb_optimizer.simulate.default_divergence_limit_pa`: 100 times the reference's
+    size, the limit at which the offline simulation calls a run diverged (a stable loop's
+    error stays within a few times the reference: ``|e| <= M_s |r|``). It is *persistently
+    saturated* when more than :data:`MAX_SATURATED_FRACTION` of its samples have the command
+    clipped. Either makes it ``unstable``; a non-finite error makes it ``failed``.
+
+    Parameters
+    ----------
+    profile : ChirpProfile
+        The trial's reference.
+    e_pa : numpy.ndarray
+        The error per sample [Pa].
+    saturated : numpy.ndarray
+        Per sample, whether the command was clipped (bool).
+    faults : int
+        Samples answered with a fault [count] (reported with a non-finite error).
+
+    Returns
+    -------
+    TrialVerdict
+    """
+    e = np.asarray(e_pa, dtype=float)
+    sat = np.asarray(saturated, dtype=bool)
+    fraction = float(np.mean(sat)) if sat.size else 0.0
+    limit = default_divergence_limit_pa(profile)
+    finite = np.isfinite(e)
+    envelope = float(np.max(np.abs(e[finite]))) if finite.any() else math.inf
+    diverged = bool(envelope > limit)
+    reasons = []
+    if not finite.all():
+        bad = int(e.size - np.count_nonzero(finite))
+        why = f"{bad} of {e.size} samples have a non-finite error"
+        if faults:
+            why += f" ({faults} answered with a fault)"
+        return TrialVerdict("failed", why, fraction, diverged, limit)
+    if diverged:
+        reasons.append(
+            f"diverged: max |e| {envelope:.3g} Pa exceeds {limit:.3g} Pa (100 x the reference)"
+        )
+    if fraction > MAX_SATURATED_FRACTION:
+        reasons.append(
+            f"command saturated on {fraction:.1%} of the samples (more than "
+            f"{MAX_SATURATED_FRACTION:.0%})"
+        )
+    status = "unstable" if reasons else "ok"
+    if reasons:
+        reasons.append("the gains are not safe on this loop")
+    return TrialVerdict(status, "; ".join(reasons), fraction, diverged, limit)
+
+
+def publisher_problem(
+    publishers: dict[str, list[str]], expected: dict[str, str | None], *, strict: bool = True
+) -> str:
+    """What is wrong with the publishers of a loop's topics ("" when nothing).
+
+    Parameters
+    ----------
+    publishers : dict
+        Topic -> full names of the nodes publishing it (one entry per publisher).
+    expected : dict
+        Topic -> the node that must be its only publisher (None: any one node).
+    strict : bool
+        Also refuse a sole publisher that is not the expected node (False: only a second
+        publisher is a problem, e.g. while a node's name is not yet known to the graph).
+
+    Returns
+    -------
+    str
+        E.g. ``"second publisher on /sftb/command: /rogue/node (besides /sftb/controller)"``,
+        one clause per topic, joined by ``"; "``.
+    """
+    problems = []
+    for topic, names in publishers.items():
+        want = expected.get(topic)
+        if len(names) > 1:
+            keep = want if want in names else names[0]
+            others = list(names)
+            others.remove(keep)  # one occurrence: a second node may share its name
+            problems.append(
+                f"second publisher on {topic}: {', '.join(others)} (besides {keep}); one "
+                "loop per namespace"
+            )
+        elif strict and names and want is not None and names[0] != want:
+            problems.append(f"foreign publisher on {topic}: {names[0]} (expected {want})")
+    return "; ".join(problems)
+
+
+def start_violations(
+    initial: dict, min_gm_db: float, min_pm_deg: float, ceilings: dict[str, float], band: str
+) -> list[str]:
+    """The constraints the co-design's start violates, each with by how much.
+
+    Parameters
+    ----------
+    initial : dict
+        :func:`sftb_optimizer.evaluate.evaluate_design` of the start.
+    min_gm_db, min_pm_deg : float
+        The margin floors [dB], [deg].
+    ceilings : dict
+        Parameter -> ceiling of ``max |S_p|`` on ``band``.
+    band : str
+        The sensitivity band of the ceilings.
+
+    Returns
+    -------
+    list of str
+        E.g. ``"gain margin -4.4 dB below the floor 6 dB (by 10.4 dB)"``; empty when the
+        start meets every one of them.
+    """
+    out = []
+    if not initial.get("stable", True):
+        out.append("the start's loop is unstable (closed-loop poles outside the unit circle)")
+    margins = initial.get("margins", {})
+    gm, pm = margins.get("gain_db"), margins.get("phase_deg")
+    if gm is not None and gm < min_gm_db:
+        out.append(
+            f"gain margin {gm:.3g} dB below the floor {min_gm_db:g} dB (by {min_gm_db - gm:.3g} dB)"
+        )
+    if pm is not None and pm < min_pm_deg:
+        out.append(
+            f"phase margin {pm:.3g} deg below the floor {min_pm_deg:g} deg "
+            f"(by {min_pm_deg - pm:.3g} deg)"
+        )
+    sens = initial.get("max_sensitivity", {}).get(band, {})
+    for name, ceiling in ceilings.items():
+        value = sens.get(name)
+        if value is not None and value > ceiling:
+            out.append(
+                f"max |S_{name}| {value:.4g} above its ceiling {ceiling:.4g} on band {band} "
+                f"(by {value / ceiling - 1.0:.1%})"
+            )
+    return out
