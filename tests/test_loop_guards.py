@@ -46,6 +46,16 @@ def request_trial(node, trial_id: str, duration_s: float = 0.2):
     return client.call_async(req)
 
 
+def under_way(node, states: list) -> None:
+    """Spin until ``states`` (controller_state messages) show a trial past 1 ms."""
+    spin_until(
+        node,
+        lambda: any(s.header.stamp.nanosec > 1_000_000 for s in states),
+        60,
+        what="a trial under way",
+    )
+
+
 def run_trial(node, trial_id: str, duration_s: float = 0.2, timeout_s: float = 60.0):
     future = request_trial(node, trial_id, duration_s)
     spin_until(node, future.done, timeout_s, what=f"trial {trial_id}")
@@ -118,12 +128,7 @@ def test_a_rogue_command_writer_is_named_and_the_loop_put_to_rest(procs, ros_nod
     ros_node.create_subscription(ControllerState, "/sftb/controller_state", states.append, 100)
     # A rogue node of our own starts publishing on the command topic during a trial.
     future = request_trial(ros_node, "rogue", duration_s=2.0)
-    spin_until(
-        ros_node,
-        lambda: any(s.header.stamp.nanosec > 1_000_000 for s in states),
-        60,
-        what="the trial under way",
-    )
+    under_way(ros_node, states)
     rogue = rclpy.create_node("node", namespace="/rogue", context=ros_node.context)
     pub = rogue.create_publisher(ActuatorCommand, "/sftb/command", sample_qos())
     try:
@@ -146,6 +151,26 @@ def test_a_rogue_command_writer_is_named_and_the_loop_put_to_rest(procs, ros_nod
         pub.publish(ActuatorCommand(command_v=1e6))
     finally:
         rogue.destroy_node()
+
+    # A twin stopped (SIGSTOP) during a trial: the trial aborts (stalled), the loop is put to
+    # rest, and SIGCONT does not resume the aborted chirp.
+    states.clear()
+    future = request_trial(ros_node, "stopped", duration_s=2.0)
+    under_way(ros_node, states)
+    twin.send_signal(signal.SIGSTOP)
+    try:
+        spin_until(ros_node, future.done, 60, what="the stalled trial's end")
+    finally:
+        twin.send_signal(signal.SIGCONT)
+    assert future.result().result.status == "aborted"
+    end = time.monotonic() + 1.5  # the twin works off what queued while it was stopped
+    spin_until(ros_node, lambda: time.monotonic() > end, what="the twin resumed")
+    samples.clear()
+    end = time.monotonic() + 1.0
+    spin_until(ros_node, lambda: time.monotonic() > end, what="a second of the loop")
+    stamps = {m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in samples}
+    assert stamps <= {0}, sorted(stamps)[:5]
+
     twin.send_signal(signal.SIGINT)
     _, err = twin.communicate(timeout=10)
     assert "second publisher on /sftb/command: /rogue/node" in err
@@ -201,12 +226,7 @@ def test_bad_requests_are_refused_and_the_optimizer_lives(procs, ros_node, tmp_p
     ros_node.create_subscription(ControllerState, "/sftb/controller_state", states.append, 100)
     procs.start(*TWIN)
     cli = procs.start("sftb-trial", "--duration", "30", "--timeout", "300")
-    spin_until(
-        ros_node,
-        lambda: any(s.header.stamp.nanosec > 1_000_000 for s in states),
-        60,
-        what="the CLI's trial under way",
-    )
+    under_way(ros_node, states)
     opt.send_signal(signal.SIGKILL)
     killed = time.monotonic()
     _, err = cli.communicate(timeout=60)

@@ -109,10 +109,14 @@ def test_optimize_pushes_verified_gains(procs, ros_node, tmp_path):
     spin_until(ros_node, client.server_is_ready, what="the optimize action")
     known_by_optimizer(ros_node)
     feedback = []
+    # Near-zero floors in the goal: nothing below the controller's floor may be pushed.
     sent = client.send_goal_async(
-        Optimize.Goal(mode="controller", push=True, starts=2),
+        Optimize.Goal(
+            mode="controller", push=True, starts=2, min_gain_margin_db=1e-6,
+            min_phase_margin_deg=1e-6,
+        ),
         feedback_callback=lambda fb: feedback.append(fb.feedback),
-    )
+    )  # fmt: skip
     spin_until(ros_node, sent.done, what="acceptance")
     handle = sent.result()
     assert handle.accepted
@@ -127,6 +131,14 @@ def test_optimize_pushes_verified_gains(procs, ros_node, tmp_path):
     assert res.pushed, res.message
     assert res.live_iae == pytest.approx(res.final_iae, rel=1e-6)
     assert res.gain_margin_db >= 6 - 1e-6 and res.phase_margin_deg >= 45 - 1e-6
+    assert "raised to the controller's" in res.message
+    from sftb_controller.margins import MIN_GAIN_MARGIN_DB, MIN_PHASE_MARGIN_DEG, loop_margins
+    from sftb_sim.plant import PlantParameters
+
+    pushed = loop_margins(PlantParameters(), res.final_gains.kp, res.final_gains.ki,
+                          "deployed", 1e-4, 1)  # fmt: skip
+    assert pushed.stable and pushed.gain_db >= MIN_GAIN_MARGIN_DB - 1e-6
+    assert pushed.phase_deg >= MIN_PHASE_MARGIN_DEG - 1e-6
     assert feedback and any(f.phase == "searching" for f in feedback)
     for kind in ("sensitivity", "convergence"):
         assert list(tmp_path.glob(f"optimize-controller-*-{kind}.png")), kind

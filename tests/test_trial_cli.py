@@ -44,7 +44,7 @@ def test_bad_input_exits_2_naming_the_field(ros_env):
         ("sftb-trial", "--kp", "1e-7"): "--ki: give both gains or neither",
         ("sftb-trial", "--kp", "-1", "--ki", "0"): "argument --kp: must be finite and >= 0",
         ("sftb-trial", "--kind", "custom"): "--kind: kind 'custom' needs exactly one of",
-        ("sftb-optimize", "--starts", "0"): "--starts: must be >= 1",
+        ("sftb-optimize", "--starts", "0"): "--starts: must be 1 to 256 (got 0)",
         ("sftb-optimize", "--min-pm", "nan"): "argument --min-pm: must be finite and > 0",
         ("sftb-optimize", "--f1", "0.5"): "--f1: f1_hz must be > f0_hz",
     }

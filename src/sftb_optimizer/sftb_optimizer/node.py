@@ -253,8 +253,11 @@ class OptimizerNode:
         ``min_gain_margin_db``, ``min_phase_margin_deg``, or the shared defaults of
         :mod:`sftb_controller.margins` when it does not declare them."""
         names = ["min_gain_margin_db", "min_phase_margin_deg"]
-        values = self.client.get_parameters(self.client.controller_node, names)
-        gm, pm = (values[n] for n in names)
+        try:
+            values = self.client.get_parameters(self.client.controller_node, names)
+        except ValueError:  # undeclared: the service answers no value at all
+            values = {}
+        gm, pm = (values.get(n) for n in names)
         return (
             float(gm) if isinstance(gm, float | int) else MIN_GAIN_MARGIN_DB,
             float(pm) if isinstance(pm, float | int) else MIN_PHASE_MARGIN_DEG,
@@ -328,8 +331,8 @@ class OptimizerNode:
                         raise LiveLoopError(f"controller rejected the gains: {reason}")
                 kp, ki = self._controller_gains()
                 result.gains = self._gains_msg(kp, ki, "controller", "gains of the trial")
-                if self.plant is not None:
-                    self.plant.fill_msg(result.parameters)
+                if self.plant is not None and self._publishers("plant_parameters"):
+                    self.plant.fill_msg(result.parameters)  # the model, while its twin lives
                 loop = self._loop_topics([""])
                 self.client.spin_until(
                     lambda: recorder.matched(loop), 10.0, "the recorder's subscriptions"

@@ -14,7 +14,6 @@ from pathlib import Path
 import numpy as np
 
 from sftb_controller.chirp import ChirpProfile
-from sftb_optimizer.simulate import default_divergence_limit_pa
 
 #: Longest trial a request may ask for [s]: a trial's samples are held in memory and in
 #: one MCAP file (60 s at 1e-4 s: 600 001 states, ~0.5 GB of recording).
@@ -190,6 +189,8 @@ def trial_verdict(
     -------
     TrialVerdict
     """
+    from sftb_optimizer.simulate import default_divergence_limit_pa  # numba: not for the CLIs
+
     e = np.asarray(e_pa, dtype=float)
     sat = np.asarray(saturated, dtype=bool)
     fraction = float(np.mean(sat)) if sat.size else 0.0
