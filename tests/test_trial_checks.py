@@ -117,8 +117,14 @@ def test_second_and_foreign_publishers_are_named():
     assert publisher_problem(two, expected).startswith(
         "second publisher on /sftb/command: /rogue/node (besides /sftb/controller)"
     )
-    twins = {"/sftb/command": ["/sftb/controller"], "/sftb/load_cell": ["/sftb/twin"] * 2}
-    assert "second publisher on /sftb/load_cell: /sftb/twin" in publisher_problem(twins, expected)
+    # The expected node listed twice: its killed predecessor (a live namesake refuses to
+    # start), not a second loop; an unexpected name listed twice is.
+    restarted = {"/sftb/command": ["/sftb/controller"], "/sftb/load_cell": ["/sftb/twin"] * 2}
+    assert publisher_problem(restarted, expected) == ""
+    twins = {"/sftb/command": ["/sftb/controller"], "/sftb/load_cell": ["/x/twin"] * 2}
+    assert "second publisher on /sftb/load_cell: /x/twin (besides /x/twin)" in (
+        publisher_problem(twins, expected)
+    )
     rogue = {"/sftb/command": ["/rogue/node"], "/sftb/load_cell": ["/sftb/twin"]}
     assert publisher_problem(rogue, expected) == (
         "foreign publisher on /sftb/command: /rogue/node (expected /sftb/controller)"

@@ -244,6 +244,11 @@ def publisher_problem(
     problems = []
     for topic, names in publishers.items():
         want = expected.get(topic)
+        if want in names:
+            # The expected node listed more than once is its killed predecessor, which DDS
+            # lists for ~20 s after a restart (the twin and controller refuse to start next to
+            # a live namesake), not a second loop.
+            names = [want, *(n for n in names if n != want)]
         if len(names) > 1:
             keep = want if want in names else names[0]
             others = list(names)

@@ -48,6 +48,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 import time
 from collections import deque
@@ -76,6 +77,12 @@ _INVALID = (ParameterError, DescriptionError, TypeError, ValueError)
 #: How long a starting twin watches the graph for another publisher of its load_cell
 #: before it publishes [s] (discovery on the loopback takes well under this).
 ONE_LOOP_DISCOVERY_S = 1.0
+#: How long a live publisher of our load_cell has to answer the starting twin's probe [s]
+#: (a node answers its parameter service from its executor: milliseconds when idle).
+PROBE_S = 2.0
+#: How long after its start a twin still exits when another live node publishes its
+#: load_cell [s] (later it is the newcomer's job: an established loop is never stopped).
+ONE_LOOP_WATCH_S = 10.0
 #: How often the twin re-reads who publishes on its command topics [s].
 PUBLISHER_CHECK_S = 0.5
 
@@ -190,6 +197,9 @@ class TwinNode:
             if self.mode == "lockstep"
             else None
         )
+        self._started = time.monotonic()
+        self._suspects: dict[str, str] = {}  # other node -> the load_cell topic it publishes
+        self._probed: set[str] = set()
         self._refuse_second_loop()
         node.create_service(ResetTwin, "~/reset", self._on_reset)
         node.create_timer(PUBLISHER_CHECK_S, self._check_command_publishers)
@@ -340,28 +350,80 @@ class TwinNode:
     # --- who is on the loop's topics -----------------------------------------------------
 
     def _refuse_second_loop(self) -> None:
-        """Exit (SystemExit naming it) if another node publishes a load_cell of this twin."""
-        me = (self.node.get_name(), self.node.get_namespace())
+        """Exit (SystemExit naming it) if another live node publishes a load_cell of this twin.
+
+        DDS lists a killed process for ~20 s: a listed publisher counts only if its node
+        answers a parameter probe (:meth:`_answers`), so a twin restarted after a kill starts.
+        """
         deadline = time.monotonic() + ONE_LOOP_DISCOVERY_S
-        while True:
-            for channel in self.channels:
-                infos = self.node.get_publishers_info_by_topic(channel.pub_sample.topic_name)
-                names = [(i.node_name, i.node_namespace) for i in infos]
-                if me in names:
-                    names.remove(me)  # our own publisher (another twin may share our name)
-                if names:
-                    others = ", ".join(f"{ns.rstrip('/')}/{n}" for n, ns in names)
-                    raise SystemExit(
-                        f"sftb-twin: another node publishes {channel.pub_sample.topic_name}: "
-                        f"{others}; one loop per namespace (stop it, or start this twin in "
-                        "another namespace with --namespace)"
-                    )
-            if time.monotonic() > deadline:
-                return
+        while time.monotonic() < deadline:
+            self._other_load_cell_publishers()
             time.sleep(0.05)
+        self._refuse_live_others()
+
+    def _other_load_cell_publishers(self) -> None:
+        """Add the other nodes the graph lists on our load_cell topics to ``_suspects``."""
+        me = (self.node.get_name(), self.node.get_namespace())
+        for channel in self.channels:
+            topic = channel.pub_sample.topic_name
+            names = [(i.node_name, i.node_namespace)
+                     for i in self.node.get_publishers_info_by_topic(topic)]  # fmt: skip
+            if me in names:
+                names.remove(me)  # our own publisher (another twin may share our name)
+            for n, ns in names:
+                if "_UNKNOWN_" not in n + ns:  # not yet named by discovery: next time
+                    self._suspects.setdefault(f"{ns.rstrip('/')}/{n}", topic)
+
+    def _refuse_live_others(self) -> None:
+        """SystemExit naming the first suspect that answers a probe (each probed once)."""
+        for other, topic in self._suspects.items():
+            if other in self._probed:
+                continue
+            self._probed.add(other)
+            if self._answers(other):
+                raise SystemExit(
+                    f"sftb-twin: another node publishes {topic}: {other}; one loop per "
+                    "namespace (stop it, or start this twin in another namespace with "
+                    "--namespace)"
+                )
+            self.node.get_logger().warning(
+                f"{other} is listed as a publisher of {topic} but does not answer (a process "
+                "that was killed: DDS lists it for ~20 s); starting"
+            )
+
+    def _answers(self, node_name: str) -> bool:
+        """Whether ``node_name`` answers a parameter probe within ``PROBE_S`` (from a probe
+        node of our own: this twin may have the same name and must not answer itself)."""
+        import rclpy
+        from rcl_interfaces.srv import GetParameters
+        from rclpy.executors import SingleThreadedExecutor
+
+        probe = rclpy.create_node(f"twin_probe_{os.getpid()}", context=self.node.context)
+        executor = SingleThreadedExecutor(context=self.node.context)
+        executor.add_node(probe)
+        try:
+            client = probe.create_client(GetParameters, f"{node_name}/get_parameters")
+            deadline = time.monotonic() + PROBE_S
+            futures: list = []
+            sent = 0.0
+            while time.monotonic() < deadline and not any(f.done() for f in futures):
+                # Resent every 0.5 s: a first request can precede the match of our replies.
+                if client.service_is_ready() and time.monotonic() - sent > 0.5:
+                    futures.append(client.call_async(GetParameters.Request(names=[])))
+                    sent = time.monotonic()
+                executor.spin_once(timeout_sec=0.05)
+            return any(f.done() for f in futures)
+        finally:
+            executor.remove_node(probe)
+            probe.destroy_node()
 
     def _check_command_publishers(self) -> None:
-        """Recompute each channel's foreign command publishers (and log a change)."""
+        """Recompute each channel's foreign command publishers (and log a change); during
+        the first :data:`ONE_LOOP_WATCH_S`, refuse a second live load_cell publisher too
+        (discovery of an existing one can take longer than the start-up check)."""
+        if time.monotonic() - self._started < ONE_LOOP_WATCH_S:
+            self._other_load_cell_publishers()
+            self._refuse_live_others()
         for channel in self.channels:
             self._update_foreign(channel)
 
