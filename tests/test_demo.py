@@ -29,7 +29,10 @@ def test_short_demo_summary_and_files(ros_env, tmp_path):
 
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert set(summary["runs"]) == set(RUNS)
-    assert summary["nominal"]["status"] in ("ok", "failed", "aborted")  # reported, not hidden
+    # The thesis's gains are unstable on the deployed loop: shown offline, never run live.
+    assert summary["nominal"]["run_live"] is False
+    assert "unstable" in summary["nominal"]["deployed_offline"]
+    assert summary["start"]["status"] == "ok"  # the live trial runs gains that hold the margins
     for name, run in summary["runs"].items():
         assert run["status"] in ("converged", "infeasible"), (name, run["message"])
         # Live = predicted: every design was verified through ROS and matched.
