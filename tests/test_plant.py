@@ -227,15 +227,36 @@ def test_values_are_stored_as_float():
         p.m1 = 1.0  # type: ignore[misc]
 
 
+#: Table 1 (thesis), written out here as the oracle of the plausible ranges.
+TABLE1 = {
+    "m1": 0.280, "m2": 1.700, "m3": 0.4977, "k0": 60577.0, "k12": 17512.0, "ks": 630.0,
+    "kc": 1.05e9, "kt": 1e9, "b1": 100.0, "b2": 1000.0, "bt": 1.0, "cs": 0.001,
+    "sensor_gain": 1.0, "sensor_pole": 0.1, "noise_variance": 3.0,
+}  # fmt: skip
+
+
 @settings(max_examples=60, deadline=None)
 @given(
     st.fixed_dictionaries(
-        {name: st.floats(min_value=1e-12, max_value=1e12) for name in NUMERIC_FIELDS}
+        {name: st.floats(min_value=1e-3, max_value=1e3) for name in NUMERIC_FIELDS}
     )
 )
-def test_any_positive_finite_values_accepted(values):
+def test_any_value_within_a_factor_1000_of_table1_accepted(factors):
+    values = {name: TABLE1[name] * f for name, f in factors.items()}
+    values["noise_variance"] = min(values["noise_variance"], 1e12)
     p = PlantParameters(**values)
     assert p.as_dict() == {**values, "model": "sftb"}
+
+
+@pytest.mark.parametrize(
+    ("name", "value"),
+    [("m1", 1e-300), ("k0", 1e300), ("b1", 1e300), ("sensor_pole", 1e300), ("kc", 1e5),
+     ("bt", 1.1e3), ("noise_variance", 1e13)],
+)  # fmt: skip
+def test_implausible_values_refused_naming_the_range(name, value):
+    """Values that pass 'finite and > 0' but are no physical SFTB (issue 13) are refused."""
+    with pytest.raises(ParameterError, match=rf"^{name}: must lie in \[.*plausible range"):
+        NOMINAL.replace(**{name: value})
 
 
 @settings(max_examples=60, deadline=None)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import yaml
 from hypothesis import assume, given, settings
@@ -167,6 +168,17 @@ def test_gain_envelope_rules(values):
 
 
 NUMERIC_FIELDS = [n for n in FIELD_NAMES if n != "model"]
+#: The plausible ranges (issue 13), written out from Table 1 as the oracle: a factor 1000 either
+#: way (0 allowed for the dampers), the noise variance in [0, 1e12] Pa^2.
+_TABLE1 = {
+    "m1": 0.280, "m2": 1.700, "m3": 0.4977, "k0": 60577.0, "k12": 17512.0, "ks": 630.0,
+    "kc": 1.05e9, "kt": 1e9, "b1": 100.0, "b2": 1000.0, "bt": 1.0, "cs": 0.001,
+    "sensor_gain": 1.0, "sensor_pole": 0.1,
+}  # fmt: skip
+PLAUSIBLE = {
+    **{n: (0.0 if n in ("b1", "b2", "bt") else v / 1e3, v * 1e3) for n, v in _TABLE1.items()},
+    "noise_variance": (0.0, 1e12),
+}
 
 
 @FAST
@@ -179,16 +191,42 @@ def test_a_rejected_plant_change_names_the_field_and_keeps_the_old_model(name, v
     non_negative = name in ("b1", "b2", "bt", "noise_variance")
     number = not isinstance(value, bool) and isinstance(value, (int, float))
     ok = number and math.isfinite(value) and (value >= 0 if non_negative else value > 0)
+    low, high = PLAUSIBLE[name]
+    plausible = ok and low <= value <= high
     try:
         after = before.replace(**{name: value})
     except ParameterError as exc:
-        assert not ok
+        assert not plausible
         text = str(exc)
-        assert text.startswith(f"{name}: must be"), text
-        assert any(r in text for r in ("real number", "finite and > 0", "finite and >= 0"))
+        assert text.startswith(f"{name}: must"), text
+        rules = ("real number", "finite and > 0", "finite and >= 0", "must lie in [")
+        assert any(r in text for r in rules), text
+        if ok:  # a finite number of the right sign, outside its plausible range
+            assert f"must lie in [{low:g}, {high:g}]" in text, text
         assert before == NOMINAL.replace(k12=2e4)  # frozen: the old model is intact
     else:
-        assert ok and getattr(after, name) == float(value)
+        assert plausible and getattr(after, name) == float(value)
+
+
+@FAST
+@given(
+    name=st.sampled_from(NUMERIC_FIELDS),
+    exponent=st.floats(-300.0, 300.0),
+)
+def test_plant_values_are_accepted_exactly_within_their_plausible_range(name, exponent):
+    """Issue 13: a model value far from Table 1 (m1 = 1e-300, k0 = 1e300) is refused, so
+    that no accepted model breaks a computation; every accepted one gives finite poles."""
+    value = 10.0**exponent
+    low, high = PLAUSIBLE[name]
+    try:
+        p = NOMINAL.replace(**{name: value})
+    except ParameterError as exc:
+        assert not low <= value <= high, exc
+        assert str(exc).startswith(f"{name}: must lie in [{low:g}, {high:g}]"), exc
+    else:
+        assert low <= value <= high
+        poles = closed_loop_poles(p, 5e-8, 5e-7, "deployed", TS, 1).poles
+        assert np.all(np.isfinite(poles))
 
 
 @FAST

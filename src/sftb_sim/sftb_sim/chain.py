@@ -80,6 +80,8 @@ import numpy as np
 import yaml
 
 from sftb_sim.plant import (
+    PLAUSIBLE_FACTOR,
+    PLAUSIBLE_RANGES,
     REFERENCE_PRESSURE_PA,
     PlantParameters,
     StateSpace,
@@ -665,6 +667,41 @@ def _check_role(where: str, value: float, role: str) -> None:
         )
 
 
+#: Upper bound of a role whose nominal value is 0 (no factor to scale): the SFTB's widest
+#: Table 1 range of that role.
+_ZERO_NOMINAL_CAP = {
+    "damping": PLAUSIBLE_RANGES["b2"][1],
+    "noise variance": PLAUSIBLE_RANGES["noise_variance"][1],
+}
+
+
+def plausible_range(parameter: Parameter) -> tuple[float, float]:
+    """Accepted range (inclusive) of a model value, in the parameter's unit.
+
+    Within :data:`sftb_sim.plant.PLAUSIBLE_FACTOR` of the description's nominal value either
+    way (as the SFTB's fields around Table 1); 0 is allowed where the role allows it, and a
+    role whose nominal value is 0 is capped at the SFTB's widest range of that role.
+
+    Parameters
+    ----------
+    parameter
+        The description's parameter (nominal value and role).
+    """
+    nominal, zero_ok = parameter.value, ROLES[parameter.role][1]
+    if nominal == 0.0:
+        return 0.0, _ZERO_NOMINAL_CAP[parameter.role]
+    return (0.0 if zero_ok else nominal / PLAUSIBLE_FACTOR), nominal * PLAUSIBLE_FACTOR
+
+
+def _check_plausible(where: str, value: float, parameter: Parameter) -> None:
+    low, high = plausible_range(parameter)
+    if not low <= value <= high:
+        raise DescriptionError(
+            f"{where}: must lie in [{low:g}, {high:g}] {parameter.unit}, within a factor "
+            f"{PLAUSIBLE_FACTOR:g} of the nominal {parameter.value:g} (got {value!r})"
+        )
+
+
 def _check_signal(disturbance: Disturbance, signal: DisturbanceSignal) -> None:
     where = f"disturbance {disturbance.name!r}"
     expected = StepDisturbance if disturbance.signal == "step" else PeriodicDisturbance
@@ -942,6 +979,7 @@ class ChainModel:
         for name, parameter in known.items():
             value = _finite(f"{description.name}: {name}", values[name])
             _check_role(f"{description.name}: {name}", value, parameter.role)
+            _check_plausible(f"{description.name}: {name}", value, parameter)
             checked[name] = value
         self.description = description
         self.values: dict[str, float] = checked

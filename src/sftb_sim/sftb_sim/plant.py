@@ -71,6 +71,11 @@ _UNITS = {
 }
 _NON_NEGATIVE = frozenset({"b1", "b2", "bt", "noise_variance"})
 
+PLAUSIBLE_FACTOR = 1e3
+"""How far a model value may lie from its Table 1 value, either way (a factor): beyond it the
+value is not a physical SFTB and would break the computations (``m1 = 1e-300``, ``k0 = 1e300``
+give infinite or NaN matrices). The dampers and the noise variance may also be 0."""
+
 
 class ParameterError(ValueError):
     """A plant parameter (or parameter file entry) is missing, unknown, mistyped or invalid."""
@@ -88,6 +93,12 @@ def _check_number(name: str, value: Any) -> float:
             raise ParameterError(f"{name}: must be finite and >= 0 {_UNITS[name]} (got {x!r})")
     elif not (math.isfinite(x) and x > 0.0):
         raise ParameterError(f"{name}: must be finite and > 0 {_UNITS[name]} (got {x!r})")
+    low, high = PLAUSIBLE_RANGES[name]
+    if not low <= x <= high:
+        raise ParameterError(
+            f"{name}: must lie in [{low:g}, {high:g}] {_UNITS[name]}, the plausible range "
+            f"around Table 1's {_TABLE1[name]:g} (got {x!r})"
+        )
     return x
 
 
@@ -99,7 +110,9 @@ class PlantParameters:
     field is a real number (``bool`` and strings are rejected) and finite; masses [kg], spring
     rates [N/m], ``cs`` [m^2], ``sensor_gain`` [1] and ``sensor_pole`` [rad/s] are > 0; the
     dampers b1, b2, bt [N*s/m] and ``noise_variance`` [Pa^2] are >= 0 (zero damping is a valid,
-    if idealised, mechanism); ``model`` is one of :data:`MODELS`. Values are stored as floats.
+    if idealised, mechanism); every value lies within :data:`PLAUSIBLE_RANGES` (a factor
+    :data:`PLAUSIBLE_FACTOR` of Table 1 either way); ``model`` is one of :data:`MODELS`.
+    Values are stored as floats.
     """
 
     m1: float = 0.280
@@ -214,6 +227,22 @@ class PlantParameters:
         for name, value in self.as_dict().items():
             setattr(msg, name, value)
         return msg
+
+
+_TABLE1 = {f.name: f.default for f in dataclasses.fields(PlantParameters) if f.name != "model"}
+
+PLAUSIBLE_RANGES: dict[str, tuple[float, float]] = {
+    **{
+        name: (0.0 if name in _NON_NEGATIVE else nominal / PLAUSIBLE_FACTOR, nominal * PLAUSIBLE_FACTOR)
+        for name, nominal in _TABLE1.items()
+    },
+    "noise_variance": (0.0, 1e12),
+}
+"""Accepted range (inclusive) of every numeric field, in its unit: Table 1's value divided and
+multiplied by :data:`PLAUSIBLE_FACTOR` (lower bound 0 for the dampers), e.g. m1 in
+[2.8e-4, 280] kg, k0 in [60.577, 6.0577e7] N/m, sensor_pole in [1e-4, 100] rad/s. The noise
+variance enters no loop computation: [0, 1e12] Pa^2 (a standard deviation up to 1e6 Pa, 100
+times the working pressure; a calibration's fit passes through large values)."""
 
 
 def _reject_unknown(names: Iterable[str]) -> None:
