@@ -3,26 +3,34 @@
 from __future__ import annotations
 
 import math
+import re
 
 import pytest
+from control_oracle import control_margins
 from hypothesis import given
 from hypothesis import strategies as st
 
 from sftb_controller.pi import PIConfig
 from sftb_controller.supervisor import (
+    ENVELOPE_ONLY,
+    FAULT_FOREIGN_PUBLISHER,
+    FAULT_GAINS_UNSAFE,
     FAULT_NON_FINITE_MEASUREMENT,
     FAULT_NONE,
+    FAULT_SAMPLE_REJECTED,
     FAULT_STAMP_ORDER,
     GainEnvelope,
     GainRejectedError,
     LoopSupervisor,
+    check_command_limits,
     check_gains,
 )
 from sftb_sim.plant import PlantParameters
 from sftb_sim.twin_core import LOCKSTEP_MAX_IN_FLIGHT
 
 TS = 1e-4
-STABLE = (2e-7, 2e-6)  # stable on the nominal plant at Ts = 1e-4 s with one sample of delay
+STABLE = (5e-8, 5e-7)  # GM 21.7 dB, PM 83 deg on the nominal plant at 1e-4 s, one sample delay
+LOW_PM = (2e-7, 2e-6)  # stable there, but PM 18 deg (python-control: 18.2)
 THESIS = (1.4e-6, 3.3e-5)  # unstable there (FINDINGS)
 
 
@@ -61,7 +69,8 @@ def test_recent_samples_again_are_answered_again_in_any_order():
     fresh = supervisor()
     start = fresh.on_sample(0, 5.0)
     fresh.reconfigure(PIConfig(kp=2e-6, ki=1e-5, period_s=TS))
-    again = fresh.on_sample(0, 5.0)  # but stamp 0 now starts an episode, under the new gains
+    fresh.arm()  # the next trial's handshake
+    again = fresh.on_sample(0, 5.0)  # stamp 0 then starts an episode, under the new gains
     assert again.kp == 2e-6 and again.command_v != start.command_v
 
 
@@ -69,6 +78,7 @@ def test_stamp_zero_with_another_value_starts_a_new_episode():
     sup, fresh = supervisor(), supervisor()
     sup.setpoint_pa = fresh.setpoint_pa = 1000.0
     sup.on_sample(0, 5.0)
+    sup.arm()  # the trial's handshake (SetProfile)
     again = sup.on_sample(0, 7.0)  # a reset twin with another seed: not a retransmission
     assert again == fresh.on_sample(0, 7.0)  # from rest, not stepped on top of the first
     assert sup.pi.integral_v == fresh.pi.integral_v
@@ -80,6 +90,8 @@ def test_stamp_zero_after_later_ones_starts_a_new_episode():
     first = sup.on_sample(0, 0.0)
     for k in range(1, 50):
         sup.on_sample(k * 100_000, 0.0)
+    sup.arm()
+    sup.on_sample(50 * 100_000, 0.0)  # the old episode's samples may still come after the arming
     assert sup.on_sample(0, 0.0) == first  # the PI is back at rest
 
 
@@ -103,9 +115,93 @@ def test_non_finite_measurement_gives_safe_command_and_keeps_state(bad):
     assert sup.on_sample(200_000, 1.0).fault_code == FAULT_NONE
 
 
-def test_safe_command_is_clipped_into_limits():
-    sup = supervisor(u_min_v=1.0, u_max_v=5.0)
-    assert sup.on_sample(0, math.nan).command_v == 1.0
+def test_safe_command_is_the_fixed_safe_value():
+    sup = LoopSupervisor(PIConfig(1e-7, 1e-6, TS, u_min_v=-1.0, u_max_v=5.0), safe_command_v=0.5)
+    assert sup.on_sample(0, math.nan).command_v == 0.5
+
+
+def test_command_limits_inside_the_actuator_envelope_and_around_the_safe_value():
+    check_command_limits(-10.0, 10.0, (-10.0, 10.0), 0.0)
+    cases = [
+        ((-10.0, 1e9), "u_max: 1e+09 V is outside the actuator envelope [-10, 10] V"),
+        ((-11.0, 10.0), "u_min: -11 V is outside the actuator envelope"),
+        ((5.0, 10.0), "must contain the safe command 0 V"),
+        ((50.0, 50.0), "u_min: 50 V is outside"),
+    ]
+    for (lo, hi), message in cases:
+        with pytest.raises(GainRejectedError, match=re.escape(message)):
+            check_command_limits(lo, hi, (-10.0, 10.0), 0.0)
+
+
+TS_NS = 100_000
+
+
+def _run(sup: LoopSupervisor, ks, pressure: float = 100.0) -> list:
+    return [sup.on_sample(k * TS_NS, pressure) for k in ks]
+
+
+def test_a_sample_far_ahead_is_dropped_without_latching_the_loop():
+    """Issue 13: one sample stamped 1e6 s latched the loop safe until the next stamp 0."""
+    sup = LoopSupervisor(PIConfig(*STABLE, TS), lockstep=True, max_gap_s=0.5)
+    ref = LoopSupervisor(PIConfig(*STABLE, TS), lockstep=True, max_gap_s=0.5)
+    sup.setpoint_pa = ref.setpoint_pa = 1e4
+    _run(sup, range(10)), _run(ref, range(10))
+    assert sup.on_sample(10**15, 100.0) is None  # 1e6 s: no answer at all
+    assert sup.rejected_samples == 1
+    after, expected = sup.on_sample(10 * TS_NS, 100.0), ref.on_sample(10 * TS_NS, 100.0)
+    assert after.fault_code == FAULT_SAMPLE_REJECTED and not after.safe
+    assert "dropped a sample stamped 1000000000000000 ns" in after.fault_text
+    assert (after.command_v, after.i_term_v) == (expected.command_v, expected.i_term_v)
+    nxt = sup.on_sample(11 * TS_NS, 100.0)
+    assert nxt.fault_code == FAULT_NONE and nxt == ref.on_sample(11 * TS_NS, 100.0)
+    # 0.5 s ahead is still the loop (a gap, flagged); beyond it only after a resync
+    assert sup.on_sample(11 * TS_NS + 500_000_000, 1.0).fault_code == FAULT_STAMP_ORDER
+    sup.resync()  # the watchdog tripped: the partner may come back anywhere
+    assert sup.on_sample(10**15, 100.0).fault_code == FAULT_NONE
+
+
+def test_a_stamp_zero_sample_starts_an_episode_only_after_the_handshake():
+    """Issue 13: a rogue stamp-0 sample must not reset the integrator mid-run."""
+    sup = LoopSupervisor(PIConfig(*STABLE, TS), lockstep=True, max_gap_s=0.5)
+    sup.setpoint_pa = 1e4
+    answers = _run(sup, range(20))
+    integral = sup.pi.integral_v
+    assert sup.on_sample(0, 100.0) is None and sup.pi.integral_v == integral
+    nxt = sup.on_sample(20 * TS_NS, 100.0)
+    assert (
+        nxt.fault_code == FAULT_SAMPLE_REJECTED and "without a trial's handshake" in nxt.fault_text
+    )
+    assert sup.pi.integral_v != 0.0
+    sup.arm()
+    start = sup.on_sample(0, 100.0)
+    assert start == answers[0] and start.fault_code == FAULT_NONE  # from rest
+    _run(sup, range(1, 5))
+    assert sup.on_sample(0, 50.0) is None  # armed once: another stamp-0 sample is dropped
+
+
+def test_gains_unsafe_hold_the_safe_command_until_checked_gains_are_set():
+    sup = LoopSupervisor(PIConfig(*STABLE, TS), lockstep=True, safe_command_v=0.0)
+    sup.setpoint_pa = 1e4
+    _run(sup, range(5))
+    sup.hold_safe("unstable on the new model")
+    held = _run(sup, range(5, 20))
+    assert all(o.safe and o.command_v == 0.0 and o.fault_code == FAULT_GAINS_UNSAFE for o in held)
+    assert held[0].fault_text == "unstable on the new model"
+    sup.reconfigure(PIConfig(1e-8, 1e-7, TS))
+    out = sup.on_sample(20 * TS_NS, 100.0)
+    assert not out.safe and out.fault_code == FAULT_NONE and out.kp == 1e-8
+    assert out.i_term_v == pytest.approx(1e-7 * TS * (1e4 - 100.0))  # the law from rest
+
+
+def test_a_foreign_publisher_holds_the_safe_command_while_it_exists():
+    sup = LoopSupervisor(PIConfig(*STABLE, TS), lockstep=True)
+    sup.setpoint_pa = 1e4
+    _run(sup, range(5))
+    sup.set_foreign("load_cell has 2 publishers (/rogue foreign)")
+    (held,) = _run(sup, [5])
+    assert held.safe and held.fault_code == FAULT_FOREIGN_PUBLISHER and "/rogue" in held.fault_text
+    sup.set_foreign(None)
+    assert not sup.on_sample(6 * TS_NS, 100.0).safe
 
 
 def test_reference_comes_from_the_profile_at_the_stamp():
@@ -117,20 +213,67 @@ def test_reference_comes_from_the_profile_at_the_stamp():
     assert out.reference_pa == pytest.approx(float(sup.profile.evaluate(2.5e-3)), rel=0, abs=0)
 
 
-def test_gain_checks_name_the_rule():
+def test_gain_checks_name_the_rule_and_quote_the_margins():
     env = GainEnvelope()
     plant = PlantParameters()
-    check_gains(*STABLE, env, plant, TS, 1)
+    gm, pm = control_margins(plant, *STABLE, TS)
+    assert gm > 6.0 and pm > 45.0  # the oracle: STABLE passes the floors
+    verdict = check_gains(*STABLE, env, plant, TS, 1)
+    assert f"GM {gm:.2f} dB (floor 6 dB)" in verdict and "PM 83.3" in verdict, verdict
+    gm_low, pm_low = control_margins(plant, *LOW_PM, TS)
+    assert pm_low < 45.0 < 180 and gm_low > 6.0  # the oracle: PM below the floor
     cases = [
         ((math.nan, 1e-6), "kp: must be finite"),
         ((1e-7, -1.0), "ki: must be >= 0"),
         ((1.0, 0.0), "outside the gain envelope"),
         (THESIS, "unstable at period 0.0001 s with 1 sample"),
+        (LOW_PM, rf"phase margin below the floor .*PM {pm_low:.2f} deg \(floor 45 deg\)"),
     ]
     for gains, message in cases:
         with pytest.raises(GainRejectedError, match=message):
             check_gains(*gains, env, plant, TS, 1)
-    check_gains(*THESIS, env, None, TS, 1)  # no model known: only finite/sign/envelope
+    # the floors are the caller's: 15 deg lets LOW_PM pass
+    check_gains(*LOW_PM, env, plant, TS, 1, 6.0, 15.0)
+    assert check_gains(*THESIS, env, None, TS, 1) == ENVELOPE_ONLY  # no model: envelope only
+
+
+def test_a_spectral_radius_of_0_9999_is_refused_for_want_of_margin():
+    """Issue 12: stable on paper (radius < 1), no margin: refused, quoting GM and the floor."""
+    from sftb_controller.loops import closed_loop_poles
+
+    plant = PlantParameters()
+
+    def radius(scale: float) -> float:
+        return closed_loop_poles(
+            plant, 1e-6 * scale, 1e-5 * scale, "deployed", TS, 1
+        ).spectral_radius
+
+    lo, hi = 0.1, 1.0  # 0.99942 at 0.1 (1e-7, 1e-6), 1.011 at 1 (1e-6, 1e-5)
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if radius(mid) < 0.9999 else (lo, mid)
+    kp, ki = 1e-6 * lo, 1e-5 * lo
+    assert radius(lo) == pytest.approx(0.9999, abs=1e-6)
+    gm, _ = control_margins(plant, kp, ki, TS)
+    assert gm < 6.0  # the oracle
+    with pytest.raises(GainRejectedError, match=r"gain margin below the floor.*floor 6 dB"):
+        check_gains(kp, ki, GainEnvelope(), plant, TS, 1)
+
+
+def test_chain_channel_margins_match_python_control():
+    """The RFTB's resistive load cell (no cancellation): the same check, on the chain model."""
+    from sftb_controller.margins import loop_margins
+    from sftb_sim.chain import load_description
+
+    model = load_description("rftb").model()
+    kp, ki, period = 5e-6, 4.8e-4, 1e-3  # the README's RFTB example
+    gm, pm = control_margins(model, kp, ki, period)
+    m = loop_margins(model, kp, ki, "deployed", period, 1)
+    assert m.stable and m.gain_db == pytest.approx(gm, abs=1e-3)
+    assert m.phase_deg == pytest.approx(pm, abs=1e-2)
+    assert "stable at period 0.001 s" in check_gains(kp, ki, GainEnvelope(), model, period, 1)
+    with pytest.raises(GainRejectedError, match=r"gain margin below the floor .*GM 3\.71 dB"):
+        check_gains(5e-5, 4.8e-3, GainEnvelope(), model, period, 1)  # python-control: 3.71
 
 
 def test_envelope_validation():

@@ -11,15 +11,18 @@ import math
 import numpy as np
 import pytest
 import yaml
+from control_oracle import control_margins
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from sftb_controller.chirp import ChirpError, ChirpProfile
 from sftb_controller.loops import closed_loop_poles
+from sftb_controller.margins import MIN_GAIN_MARGIN_DB, MIN_PHASE_MARGIN_DEG
 from sftb_controller.pi import PIConfig, PIConfigError, PIController
 from sftb_controller.supervisor import (
     FAULT_NON_FINITE_MEASUREMENT,
     FAULT_NONE,
+    FAULT_SAMPLE_REJECTED,
     FAULT_STAMP_ORDER,
     GainEnvelope,
     GainRejectedError,
@@ -134,15 +137,23 @@ def test_a_pair_with_one_bad_gain_is_refused_naming_that_gain(good, bad, which):
 
 @settings(max_examples=25, deadline=None)
 @given(kp=st.floats(1e-9, 2e-6), ki=st.floats(1e-8, 1e-4), period=st.sampled_from([1e-4, 1e-3]))
-def test_gains_are_accepted_exactly_when_the_deployed_loop_is_stable(kp, ki, period):
+def test_gains_are_accepted_exactly_when_the_deployed_loop_is_stable_with_margin(kp, ki, period):
+    """Oracle: the closed-loop poles for stability, python-control for the margins."""
     stable = closed_loop_poles(NOMINAL, kp, ki, "deployed", period, 1).stable
+    gm, pm = control_margins(NOMINAL, kp, ki, period)
+    if stable:  # no verdict asked of the checks within a hair of a floor
+        assume(abs(gm - MIN_GAIN_MARGIN_DB) > 0.01 and abs(pm - MIN_PHASE_MARGIN_DEG) > 0.05)
+    good = stable and gm >= MIN_GAIN_MARGIN_DB and pm >= MIN_PHASE_MARGIN_DEG
     try:
-        check_gains(kp, ki, GainEnvelope(), NOMINAL, period, 1)
+        verdict = check_gains(kp, ki, GainEnvelope(), NOMINAL, period, 1)
     except GainRejectedError as exc:
-        assert not stable
-        assert f"kp={kp:g}, ki={ki:g}: closed loop unstable at period {period:g} s" in str(exc)
+        assert not good, exc
+        why = "closed loop unstable" if not stable else "margin below the floor"
+        assert str(exc).startswith(f"kp={kp:g}, ki={ki:g}: ") and why in str(exc)
+        assert f"at period {period:g} s" in str(exc)
+        assert "(floor 6 dB)" in str(exc) and "(floor 45 deg)" in str(exc)
     else:
-        assert stable
+        assert good and "stable at period" in verdict
 
 
 @FAST
@@ -420,12 +431,22 @@ def test_samples_never_give_a_bad_command_and_bad_ones_change_nothing(events, lo
     sup.setpoint_pa = 1e4
     newest = None  # newest stamp answered in order
     recent: dict[int, object] = {}  # the latest stepped answers, by stamp
+    rejected = False  # a dropped sample is reported with the next stepped answer
     for move, pressure in events:
         k = 0 if newest is None else newest // TS_NS
         k = {"next": k + 1, "same": k, "skip": k + 3, "back": max(k - 2, 1), "zero": 0}[move]
         stamp = k * TS_NS
         integral = sup.pi.integral_v
         out = sup.on_sample(stamp, pressure)
+        if (
+            stamp == 0
+            and newest is not None
+            and not (stamp in recent and recent[stamp].measurement_pa == pressure)
+        ):
+            # no trial handshake: a stamp-0 sample is dropped, the law untouched (issue 13)
+            assert out is None and sup.pi.integral_v == integral
+            rejected = True
+            continue
         assert math.isfinite(out.command_v) and out.stamp_ns == stamp
         if stamp in recent and recent[stamp].measurement_pa == pressure:
             assert out == recent[stamp]  # retransmission: the same answer, the law not stepped
@@ -443,11 +464,12 @@ def test_samples_never_give_a_bad_command_and_bad_ones_change_nothing(events, lo
             what = "went backwards" if stamp < newest else "repeated with another value"
             assert what in out.fault_text
             continue
-        if stamp == 0:
-            recent.clear()  # a new episode
         assert not out.safe
         skipped = newest is not None and stamp > newest + TS_NS
-        if lockstep and skipped:
+        if rejected:
+            assert out.fault_code == FAULT_SAMPLE_REJECTED and "stamped 0" in out.fault_text
+            rejected = False
+        elif lockstep and skipped:
             gap = (stamp - newest) // TS_NS - 1
             assert out.fault_code == FAULT_STAMP_ORDER
             assert f"measurement stamp skipped {gap} sample(s)" in out.fault_text

@@ -37,6 +37,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 
+from sftb_sim.chain import ChainModel
 from sftb_sim.plant import (
     PlantParameters,
     StateSpace,
@@ -274,11 +275,30 @@ class _LoopRealisation:
     C_F: np.ndarray  # (1, 7): K times the (unscaled) sensor state
 
 
-def _realisation(p: PlantParameters) -> _LoopRealisation:
-    ps = plant_with_sensor(p)
+def _realisation(p: PlantParameters | ChainModel) -> _LoopRealisation:
+    """The cancellation-free realisation of the SFTB or of a chain channel (capacitive cell)."""
+    if isinstance(p, ChainModel):
+        ps = p.plant_with_sensor()
+        gain = p.value(p.description.sensor.gain)
+        scale = p.sensor_state_space().state_scale[0]
+    else:
+        ps = plant_with_sensor(p)
+        gain, scale = p.sensor_gain, sensor_state_space(p).state_scale[0]
     C_F = np.zeros((1, ps.n_states))
-    C_F[0, -1] = p.sensor_gain * sensor_state_space(p).state_scale[0]
+    C_F[0, -1] = gain * scale
     return _LoopRealisation(A=ps.A, B=ps.B, C_F=C_F)
+
+
+def _resistive(p: PlantParameters | ChainModel) -> bool:
+    """Whether the load cell is resistive (``K p/(s + p)``: no zero to cancel the integrator)."""
+    return isinstance(p, ChainModel) and p.description.sensor.kind != "capacitive"
+
+
+def sensor_pole_rad_s(p: PlantParameters | ChainModel) -> float:
+    """The load cell's pole p [rad/s] of the SFTB or of a chain channel."""
+    if isinstance(p, ChainModel):
+        return p.value(p.description.sensor.pole)
+    return p.sensor_pole
 
 
 def eigendecomposition(A: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
@@ -344,10 +364,15 @@ class LoopResponse:
     cancellation-free form of the module docstring, from the eigen-decomposition of the scaled
     plant-and-sensor matrix (batched solves if its eigenvectors are ill-conditioned).
 
+    A chain channel (:class:`sftb_sim.chain.ChainModel`) has the deployed loop only; with a
+    resistive load cell (no zero at s = 0, nothing cancelled) L is evaluated directly,
+    ``C(z) z^{-d} (H G)_zoh(z)`` with ``C(z) = ((Kp + Ki Ts) z - Kp)/(z - 1)``, by batched
+    solves.
+
     Parameters
     ----------
     p
-        Plant parameters.
+        Plant parameters, or a chain channel's model.
     kp, ki
         PI gains [V/Pa], [V/(Pa*s)].
     loop
@@ -358,7 +383,7 @@ class LoopResponse:
 
     def __init__(
         self,
-        p: PlantParameters,
+        p: PlantParameters | ChainModel,
         kp: float,
         ki: float,
         loop: str,
@@ -372,6 +397,18 @@ class LoopResponse:
             self.period_s, self.delay = None, None
         else:
             self.period_s, self.delay = check_timing(period_s, delay)
+        self._integrating = None
+        if isinstance(p, ChainModel) and loop != "deployed":
+            raise ValueError(f"loop: a chain channel has the deployed loop only (got {loop!r})")
+        if _resistive(p):
+            ps = p.plant_with_sensor()
+            self._poles = None
+            self._matrix, self._B = discretize_zoh(ps, self.period_s)
+            self._rows = ps.C
+            self._integrating = (kp + ki * self.period_s, kp) if has_integrator(ki) else None
+            if self._integrating is None:
+                self._rows = kp * ps.C
+            return
         real = _realisation(p)
         self._B = real.B
         # Continuous: (kp s + ki) F(s) = C_F (kp A + ki I)(sI - A)^{-1} B, as C_F B = 0.
@@ -407,6 +444,9 @@ class LoopResponse:
             response = (1.0 / (points[:, np.newaxis] - self._poles)) @ self._weights
         else:
             response = _resolvent_rows(self._matrix, self._B, self._rows, points)[:, 0]
+        if self._integrating is not None:  # resistive cell: the PI's own C(z), pole at z = 1
+            c1, c0 = self._integrating
+            response = response * (c1 * points - c0) / (points - 1.0)
         if self.loop == "deployed":
             response = response * points ** (-self.delay)
         return response.reshape(omega.shape)
@@ -475,7 +515,7 @@ def sensed_plant_response_zoh(
 
 
 def open_loop_modes(
-    p: PlantParameters, loop: str, period_s: float = 1e-4
+    p: PlantParameters | ChainModel, loop: str, period_s: float = 1e-4
 ) -> tuple[np.ndarray, np.ndarray]:
     """Frequencies and half-bandwidths of the plant-and-sensor modes as the loop sees them.
 
@@ -495,7 +535,8 @@ def open_loop_modes(
         One entry per mode (complex pairs counted once).
     """
     _check_loop(loop)
-    values = np.linalg.eigvals(_realisation(p).A)
+    A = p.plant_with_sensor().A if isinstance(p, ChainModel) else _realisation(p).A
+    values = np.linalg.eigvals(A)
     values = values[values.imag >= 0.0]
     if loop == "continuous":
         return np.abs(values.imag), np.abs(values.real)
@@ -664,3 +705,27 @@ def chain_closed_loop_poles(
         period_s=period_s,
         delay=delay,
     )
+
+
+def lowest_frequency_rad_s(p: PlantParameters | ChainModel) -> float:
+    """Bottom [rad/s] of the margin grid: 1e-3 times the load cell's pole, and 1e-6 times for a
+    resistive cell (nothing cancels the PI integrator there: ``|L|`` crosses 1 again at a low
+    frequency, about ``Ki`` times the loop's DC gain)."""
+    return (1e-6 if _resistive(p) else 1e-3) * sensor_pole_rad_s(p)
+
+
+def loop_poles(
+    p: PlantParameters | ChainModel,
+    kp: float,
+    ki: float,
+    loop: str = "deployed",
+    period_s: float = 1e-4,
+    delay: int = 1,
+) -> ClosedLoopPoles:
+    """Closed-loop poles of the SFTB (:func:`closed_loop_poles`) or of a chain channel
+    (:func:`chain_closed_loop_poles`, deployed loop only); same parameters."""
+    if isinstance(p, ChainModel):
+        if loop != "deployed":
+            raise ValueError(f"loop: a chain channel has the deployed loop only (got {loop!r})")
+        return chain_closed_loop_poles(p, kp, ki, period_s, delay)
+    return closed_loop_poles(p, kp, ki, loop, period_s, delay)

@@ -42,7 +42,13 @@ from typing import Any
 import numpy as np
 import scipy.optimize
 
-from sftb_controller.loops import LoopResponse, closed_loop_poles, open_loop_modes
+from sftb_controller.loops import (
+    LoopResponse,
+    loop_poles,
+    lowest_frequency_rad_s,
+    open_loop_modes,
+)
+from sftb_sim.chain import ChainModel
 from sftb_sim.plant import PlantParameters
 
 MIN_GAIN_MARGIN_DB = 6.0
@@ -132,7 +138,10 @@ class Margins:
 
 
 def margin_grid(
-    p: PlantParameters, loop: str, period_s: float = 1e-4, points: int = MARGIN_GRID_POINTS
+    p: PlantParameters | ChainModel,
+    loop: str,
+    period_s: float = 1e-4,
+    points: int = MARGIN_GRID_POINTS,
 ) -> np.ndarray:
     """Angular-frequency grid [rad/s] on which the margins are searched.
 
@@ -158,7 +167,7 @@ def margin_grid(
         if loop == "deployed"
         else 10.0 * float(np.max(np.hypot(centres, half_widths)))
     )
-    bottom = 1e-3 * p.sensor_pole
+    bottom = lowest_frequency_rad_s(p)
     parts = [np.geomspace(bottom, top, points)]
     offsets = np.tan(np.linspace(-1.0, 1.0, MODE_POINTS) * math.atan(_MODE_SPAN))
     for centre, width in zip(centres, half_widths, strict=True):
@@ -174,7 +183,7 @@ def _refine(function: Callable[[float], float], a: float, b: float) -> float:
 
 
 def loop_margins(
-    p: PlantParameters,
+    p: PlantParameters | ChainModel,
     kp: float,
     ki: float,
     loop: str = "deployed",
@@ -186,7 +195,8 @@ def loop_margins(
     Parameters
     ----------
     p
-        Plant parameters.
+        Plant parameters, or a chain channel's :class:`sftb_sim.chain.ChainModel` (deployed
+        loop only).
     kp, ki
         PI gains [V/Pa], [V/(Pa*s)].
     loop
@@ -200,7 +210,7 @@ def loop_margins(
         See the module docstring for the conventions.
     """
     response = LoopResponse(p, kp, ki, loop, period_s, delay)
-    poles = closed_loop_poles(p, kp, ki, loop, period_s, delay)
+    poles = loop_poles(p, kp, ki, loop, period_s, delay)
     grid = margin_grid(p, loop, period_s)
     L = response(grid)
 

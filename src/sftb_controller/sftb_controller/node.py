@@ -1,13 +1,19 @@
 """``sftb-controller``: the PI law as a ROS node (thin adapter over the pure cores).
 
 Subscribes ``load_cell`` (sensor_msgs/FluidPressure), ``reference`` (sftb_msgs/Setpoint)
-and the twin's model, ``plant_parameters`` (SFTB) or ``chain_parameters`` (one channel of a
-chain rig such as the RFTB; both latched); publishes ``command`` (sftb_msgs/ActuatorCommand) and
-``controller_state``; serves ``~/set_profile`` (sftb_msgs/SetProfile: the chirp of the
-next lockstep trial, evaluated at each sample's stamp, so the loop never waits on a
-stream). Gains arrive as the parameters ``kp`` and ``ki`` (set both at once with
-``sftb-gains set``); every change is validated and either applied bumplessly or rejected
-with the reason, and logged either way.
+and the paired twin's model, ``plant_parameters`` (SFTB) or ``chain_parameters`` (one channel
+of a chain rig such as the RFTB; both latched, taken only from the node ``twin_node``); on a
+rig the model comes from ``model_file`` instead (a params file, or ``nominal``: Table 1).
+Publishes ``command`` (sftb_msgs/ActuatorCommand) and ``controller_state``; serves
+``~/set_profile`` (sftb_msgs/SetProfile: the chirp of the next lockstep trial, evaluated at
+each sample's stamp, so the loop never waits on a stream; it also arms the next stamp-0
+sample as an episode start). Gains arrive as the parameters ``kp`` and ``ki`` (set both at
+once with ``sftb-gains set``); every change is checked as a pair (envelope, stability and
+margin floors on the deployed loop when a model is known) and either applied bumplessly or
+rejected with the reason, and logged either way. A new model re-checks the gains in force:
+failing ones put the loop on its safe command (``FAULT_GAINS_UNSAFE``) until good ones are
+set. A second publisher on ``load_cell``, ``command`` or the model topic also holds the loop
+on its safe command (``FAULT_FOREIGN_PUBLISHER``, naming the node) while it exists.
 """
 
 from __future__ import annotations
@@ -17,15 +23,19 @@ import math
 import sys
 import time
 
+from sftb_controller.margins import MIN_GAIN_MARGIN_DB, MIN_PHASE_MARGIN_DEG
 from sftb_controller.pi import ANTI_WINDUP_MODES, PIConfig, PIConfigError
 from sftb_controller.supervisor import (
+    ENVELOPE_ONLY,
     FAULT_MEASUREMENT_TIMEOUT,
     GainEnvelope,
     GainRejectedError,
     LoopSupervisor,
     Outcome,
+    check_command_limits,
     check_gains,
 )
+from sftb_sim.contracts import ACTUATOR_LIMITS_V, DEFAULT_DELAY, DEFAULT_PERIOD_S, SAFE_COMMAND_V
 from sftb_sim.rosutil import (
     reject_unknown_parameters,
     run_node,
@@ -36,6 +46,21 @@ from sftb_sim.rosutil import (
 
 #: Parameters a user can change while the node runs (the rest are fixed at start).
 LIVE_PARAMETERS = ("kp", "ki", "u_min", "u_max", "anti_windup", "tracking_time")
+#: Physically meaningful controller periods [s] (inclusive).
+PERIOD_RANGE_S = (1e-5, 1.0)
+#: Most command delay [samples] (the loop models grow with it).
+MAX_DELAY = 1000
+#: The twin's default node name: the controller's model comes only from this node.
+DEFAULT_TWIN_NODE = "/sftb/twin"
+#: A model that arrives this soon after start [s] is the start-up model: launch gains that
+#: fail on it end the node (exit 1), as gains failing on ``model_file`` do.
+STARTUP_MODEL_WINDOW_S = 3.0
+#: How often the graph is checked for foreign publishers on the loop's topics [s].
+GRAPH_CHECK_PERIOD_S = 0.5
+#: How long a model message whose publisher the graph does not list yet is kept [s].
+MODEL_PENDING_S = 5.0
+#: Gains that are safe on the default model, for examples (GM 21.7 dB, PM 83 deg, 1e-4 s).
+EXAMPLE_GAINS = (5e-8, 5e-7)
 #: A client names itself by setting this string parameter in the same atomic call as the
 #: change; the log line of the verdict quotes it (DDS has no authentication: it is the
 #: client's declaration, not a proof).
@@ -50,11 +75,19 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="sftb-controller",
         description="PI controller node of the SFTB loop. Parameters are ROS parameters: "
-        "pass them as --ros-args -p kp:=1e-6 -p ki:=1e-5 (or --params-file FILE). "
-        "Parameters: kp [V/Pa], ki [V/(Pa s)], period [s], delay [samples], u_min/u_max [V], "
+        f"pass them as --ros-args -p kp:={EXAMPLE_GAINS[0]:g} -p ki:={EXAMPLE_GAINS[1]:g} "
+        "(or --params-file FILE). "
+        "Parameters: kp [V/Pa], ki [V/(Pa s)], period [s] (1e-5..1), delay [samples], "
+        "u_min/u_max [V] (inside actuator_limits), "
         f"anti_windup {'|'.join(ANTI_WINDUP_MODES)}, tracking_time [s] (0: Kp/Ki), "
         "watchdog_periods, gain_envelope [kp_min, kp_max, ki_min, ki_max], "
-        f"mode {'|'.join(MODES)}, check_stability.",
+        f"mode {'|'.join(MODES)}; read-only: actuator_limits [V] (default "
+        f"{list(ACTUATOR_LIMITS_V)}), safe_command_v [V] (default {SAFE_COMMAND_V:g}), "
+        f"min_gain_margin_db (default {MIN_GAIN_MARGIN_DB:g}), min_phase_margin_deg (default "
+        f"{MIN_PHASE_MARGIN_DEG:g}), twin_node (the only model source, default "
+        f"{DEFAULT_TWIN_NODE}), model_file (a rig's model: a params file as sftb-calibrate "
+        "writes it, or 'nominal' for Table 1; without any model the gain checks are "
+        "envelope-only).",
     )
     parser.add_argument("--namespace", default="/sftb", help="node namespace (default /sftb)")
     parser.add_argument("--name", default="controller", help="node name (default controller)")
@@ -80,11 +113,16 @@ class ControllerNode:
         from sftb_msgs.srv import SetProfile
 
         self.node = node = rclpy.node.Node(name, namespace=namespace)
+        self._started = time.monotonic()
         fixed = ParameterDescriptor(read_only=True)
         defaults = {
-            "kp": 0.0, "ki": 0.0, "period": 1e-4, "delay": 1, "u_min": -10.0, "u_max": 10.0,
+            "kp": 0.0, "ki": 0.0, "period": DEFAULT_PERIOD_S, "delay": DEFAULT_DELAY,
+            "u_min": ACTUATOR_LIMITS_V[0], "u_max": ACTUATOR_LIMITS_V[1],
             "anti_windup": "none", "tracking_time": 0.0, "watchdog_periods": 20,
-            "gain_envelope": GainEnvelope().as_list(), "mode": "lockstep", "check_stability": True,
+            "gain_envelope": GainEnvelope().as_list(), "mode": "lockstep",
+            "actuator_limits": list(ACTUATOR_LIMITS_V), "safe_command_v": SAFE_COMMAND_V,
+            "min_gain_margin_db": MIN_GAIN_MARGIN_DB, "min_phase_margin_deg": MIN_PHASE_MARGIN_DEG,
+            "twin_node": DEFAULT_TWIN_NODE, "model_file": "",
             SOURCE_PARAMETER: "",
         }  # fmt: skip
         p = {
@@ -93,32 +131,25 @@ class ControllerNode:
             ).value
             for name, value in defaults.items()
         }
-        self.mode = p["mode"]
-        if self.mode not in MODES:
-            raise SystemExit(f"sftb-controller: mode: must be one of {MODES} (got {self.mode!r})")
-        self.period_s = float(p["period"])
-        self.delay = int(p["delay"])
-        if self.delay < 0:
-            raise SystemExit(f"sftb-controller: delay: must be >= 0 (got {self.delay})")
         try:
+            self._read_fixed(p)
             self.envelope = GainEnvelope.from_list(list(p["gain_envelope"]))
             config = self._config_from(p)
-            check_gains(config.kp, config.ki, self.envelope, None, self.period_s, self.delay)
-        except (PIConfigError, GainRejectedError) as exc:
+            self.plant, self.model_source = self._model_from_file(str(p["model_file"]))
+            verdict = check_gains(config.kp, config.ki, self.envelope, self.plant,
+                                  self.period_s, self.delay, *self.floors)  # fmt: skip
+        except (PIConfigError, GainRejectedError, ValueError) as exc:
             raise SystemExit(f"sftb-controller: {exc}") from None
-        self.check_stability = bool(p["check_stability"])
-        self.plant = None  # the twin's model: PlantParameters or a chain channel's ChainModel
+        self._launch_gains = (config.kp, config.ki)
         self._chain_text: str | None = None  # YAML text of the chain description parsed last
-        self.sup = LoopSupervisor(config, lockstep=self.mode == "lockstep")
+        self._pending: list = []  # model messages whose publisher the graph does not list yet
+        self._foreign_text = ""
+        self.sup = LoopSupervisor(
+            config, lockstep=self.mode == "lockstep", safe_command_v=self.safe_v,
+            max_gap_s=self.watchdog_s,
+        )  # fmt: skip
         self.deadline_misses = 0
         self.last_sample_wall = time.monotonic()
-        if int(p["watchdog_periods"]) < 1:
-            raise SystemExit(
-                f"sftb-controller: watchdog_periods: must be >= 1 (got {p['watchdog_periods']})"
-            )
-        self.watchdog_s = int(p["watchdog_periods"]) * self.period_s
-        if self.mode == "lockstep":
-            self.watchdog_s = max(self.watchdog_s, LOCKSTEP_WATCHDOG_FLOOR_S)
         self.tripped = False
         self._last_header = None
 
@@ -135,21 +166,97 @@ class ControllerNode:
         node.create_subscription(FluidPressure, "load_cell", self._on_load_cell, reliable)
         node.create_subscription(Setpoint, "reference", self._on_setpoint, reliable)
         node.create_service(SetProfile, "~/set_profile", self._on_set_profile)
-        node.create_subscription(PlantParameters, "plant_parameters", self._on_plant, latched)
-        node.create_subscription(ChainParameters, "chain_parameters", self._on_chain, latched)
+        self._model_subs = (
+            node.create_subscription(PlantParameters, "plant_parameters", self._on_plant, latched),
+            node.create_subscription(ChainParameters, "chain_parameters", self._on_chain, latched),
+        )
         reject_unknown_parameters(node)
         node.add_on_set_parameters_callback(self._on_set_parameters)
         node.create_timer(watchdog_check_period(self.watchdog_s), self._watchdog)
-        node.get_logger().info(
+        node.create_timer(GRAPH_CHECK_PERIOD_S, self._check_graph)
+        log = node.get_logger()
+        log.info(
             f"controller up: mode {self.mode}, period {self.period_s:g} s, delay {self.delay}, "
             f"kp {config.kp:g}, ki {config.ki:g}, envelope {self.envelope.as_list()}, "
-            f"watchdog {self.watchdog_s:g} s"
+            f"command limits [{config.u_min_v:g}, {config.u_max_v:g}] V inside "
+            f"{list(self.actuator_limits)} V, safe command {self.safe_v:g} V, "
+            f"watchdog {self.watchdog_s:g} s, model: {self.model_source}"
         )
+        if self.plant is None:
+            log.warning(
+                f"no model yet (model from {self.twin_node} only; no model_file): gain checks "
+                "are envelope-only until the twin's model arrives"
+            )
+        log.info(f"start-up gains: {verdict}")
+
+    def _read_fixed(self, p: dict) -> None:
+        """Check and keep the read-only parameters; SystemExit names the field and rule."""
+        from sftb_controller.validation import finite_float
+
+        self.mode = p["mode"]
+        if self.mode not in MODES:
+            raise ValueError(f"mode: must be one of {MODES} (got {self.mode!r})")
+        self.period_s = finite_float("period", p["period"])
+        low, high = PERIOD_RANGE_S
+        if not low <= self.period_s <= high:
+            raise ValueError(f"period: must lie in [{low:g}, {high:g}] s (got {self.period_s!r})")
+        self.delay = int(p["delay"])
+        if not 0 <= self.delay <= MAX_DELAY:
+            raise ValueError(f"delay: must lie in [0, {MAX_DELAY}] samples (got {self.delay})")
+        if int(p["watchdog_periods"]) < 1:
+            raise ValueError(f"watchdog_periods: must be >= 1 (got {p['watchdog_periods']})")
+        self.watchdog_s = int(p["watchdog_periods"]) * self.period_s
+        if self.mode == "lockstep":
+            self.watchdog_s = max(self.watchdog_s, LOCKSTEP_WATCHDOG_FLOOR_S)
+        limits = list(p["actuator_limits"])
+        if len(limits) != 2:
+            raise ValueError(f"actuator_limits: must be [low, high] V (got {limits!r})")
+        lo, hi = (finite_float(f"actuator_limits[{i}]", v) for i, v in enumerate(limits))
+        if not lo < hi:
+            raise ValueError(f"actuator_limits: low must be < high (got {limits!r})")
+        self.actuator_limits = (lo, hi)
+        self.safe_v = finite_float("safe_command_v", p["safe_command_v"])
+        if not lo <= self.safe_v <= hi:
+            raise ValueError(
+                f"safe_command_v: {self.safe_v:g} V is outside actuator_limits [{lo:g}, {hi:g}] V"
+            )
+        gm = finite_float("min_gain_margin_db", p["min_gain_margin_db"])
+        pm = finite_float("min_phase_margin_deg", p["min_phase_margin_deg"])
+        if gm <= 0.0:
+            raise ValueError(f"min_gain_margin_db: must be > 0 dB (got {gm:g})")
+        if not 0.0 < pm < 180.0:
+            raise ValueError(f"min_phase_margin_deg: must lie in (0, 180) deg (got {pm:g})")
+        self.floors = (gm, pm)
+        self.twin_node = "/" + str(p["twin_node"]).strip("/")
+
+    def _model_from_file(self, spec: str):
+        """The model of ``model_file``: (None, reason) without one, Table 1 for ``nominal``."""
+        from sftb_sim.plant import ParameterError, PlantParameters
+
+        if not spec:
+            return None, f"from the twin {self.twin_node} (none yet)"
+        if spec == "nominal":
+            return PlantParameters(), "model_file nominal (Table 1)"
+        try:
+            plant = _load_model_file(spec, self.node.get_fully_qualified_name())
+        except (ParameterError, OSError) as exc:
+            raise ValueError(f"model_file: {exc}") from None
+        return plant, f"model_file {spec}"
 
     # --- parameters -------------------------------------------------------------------------
 
     def _config_from(self, values: dict) -> PIConfig:
-        tt = float(values["tracking_time"])
+        """The PI configuration of ``values``, limits checked against the actuator envelope."""
+        tt = values["tracking_time"]
+        if (
+            isinstance(tt, bool)
+            or not isinstance(tt, (int, float))
+            or not math.isfinite(tt)
+            or tt < 0
+        ):
+            raise PIConfigError(f"tracking_time: must be finite and >= 0 s (got {tt!r})")
+        tt = float(tt)
+        check_command_limits(values["u_min"], values["u_max"], self.actuator_limits, self.safe_v)
         return PIConfig(
             kp=values["kp"],
             ki=values["ki"],
@@ -176,15 +283,21 @@ class ControllerNode:
                 return self._verdict(False, reason, {prm.name: prm.value}, source)
             changed[prm.name] = prm.value
         values.update(changed)
+        # Gains change as a pair: kp or ki alone (also in a non-atomic set_parameters, where
+        # rclpy calls this once per parameter) is checked as the pair it leaves in force.
+        verdict = ""
         try:
             config = self._config_from(values)
-            if "kp" in changed or "ki" in changed:
-                plant = self.plant if self.check_stability else None
-                check_gains(config.kp, config.ki, self.envelope, plant, self.period_s, self.delay)
+            if "kp" in changed or "ki" in changed or self.sup.unsafe_reason is not None:
+                verdict = check_gains(config.kp, config.ki, self.envelope, self.plant,
+                                      self.period_s, self.delay, *self.floors)  # fmt: skip
         except (PIConfigError, GainRejectedError, TypeError, ValueError) as exc:
             return self._verdict(False, str(exc), changed, source)
+        if self.sup.unsafe_reason is not None and "kp" not in changed and "ki" not in changed:
+            verdict += " (the gains in force stay refused: set gains that pass)"
+            return self._verdict(False, verdict, changed, source)
         self.sup.reconfigure(config)
-        return self._verdict(True, "applied", changed, source)
+        return self._verdict(True, f"applied: {verdict}" if verdict else "applied", changed, source)
 
     def _verdict(self, ok: bool, reason: str, changed: dict, source: str):
         from rcl_interfaces.msg import SetParametersResult
@@ -194,9 +307,11 @@ class ControllerNode:
         log = self.node.get_logger()
         # rclpy's logger refuses two severities from one call site: one call per severity.
         if ok:
-            log.info(f"parameter change {text} {origin}: applied")
+            log.info(f"parameter change {text} {origin}: {reason}")
         else:
             log.warning(f"parameter change {text} {origin}: rejected: {reason}")
+        if ENVELOPE_ONLY in reason or (self.plant is None and ("kp" in changed or "ki" in changed)):
+            log.warning(f"gain verdict without a model: {ENVELOPE_ONLY}")
         return SetParametersResult(successful=ok, reason=reason)
 
     # --- inputs -----------------------------------------------------------------------------
@@ -227,39 +342,138 @@ class ControllerNode:
             return response
         self.sup.profile = profile
         self.sup.reset()
+        self.sup.arm()  # the trial's handshake: its sample stamped 0 starts the episode
         response.success = True
         response.message = f"profile {profile.kind if profile else 'cleared'}; loop at rest"
         self.node.get_logger().info(response.message)
         return response
 
-    def _on_plant(self, msg) -> None:
-        from sftb_sim.plant import ParameterError, PlantParameters
+    def _on_plant(self, msg, info) -> None:
+        self._on_model(msg, info, 0)
 
+    def _on_chain(self, msg, info) -> None:
+        self._on_model(msg, info, 1)
+
+    def _on_model(self, msg, info, which: int, first_seen: float | None = None) -> None:
+        """A model message: taken only from the paired twin, and only without model_file."""
+        log = self.node.get_logger()
+        topic = self._model_subs[which].topic_name
+        gid = _publisher_gid(info)
+        publisher = self._publisher_node(topic, gid)
+        if publisher is None:  # the graph may list the endpoint a little after its data
+            self._pending.append((msg, info, which, first_seen or time.monotonic()))
+            return
+        if publisher != self.twin_node or self.model_source.startswith("model_file"):
+            why = "the controller uses model_file" if publisher == self.twin_node else (
+                f"not the paired twin {self.twin_node}"
+            )  # fmt: skip
+            log.warning(f"model on {topic} from {publisher} ignored: {why}")
+            return
         try:
-            self.plant = PlantParameters.from_msg(msg)
-        except ParameterError as exc:
-            self.node.get_logger().warning(f"plant parameters rejected: {exc}")
+            model = self._model_of(msg, which)
+        except ValueError as exc:
+            log.warning(f"model on {topic} from {publisher} rejected: {exc}")
+            return
+        self.plant = model
+        self.model_source = f"from the twin {publisher}"
+        self._recheck_gains(topic)
 
-    def _on_chain(self, msg) -> None:
-        from sftb_sim.chain import ChainModel, DescriptionError, description_from_text
+    def _model_of(self, msg, which: int):
+        from sftb_sim.chain import ChainModel, description_from_text
+        from sftb_sim.plant import PlantParameters
 
+        if which == 0:
+            return PlantParameters.from_msg(msg)
+        if self._chain_text != msg.description:  # parse a description once
+            self._chain = description_from_text(msg.description, f"{msg.model} (twin)")
+            self._chain_text = msg.description
+        return ChainModel(self._chain, dict(zip(msg.names, msg.values, strict=True)))
+
+    def _recheck_gains(self, topic: str) -> None:
+        """A new model: the gains in force are checked at once; failing ones hold the loop
+        on its safe command (or end the node, for launch gains at start-up)."""
+        cfg, log = self.sup.pi.config, self.node.get_logger()
         try:
-            if self._chain_text != msg.description:  # parse a description once
-                self._chain = description_from_text(msg.description, f"{msg.model} (twin)")
-                self._chain_text = msg.description
-            self.plant = ChainModel(self._chain, dict(zip(msg.names, msg.values, strict=True)))
-        except (DescriptionError, ValueError) as exc:
-            self.node.get_logger().warning(f"chain parameters rejected: {exc}")
+            verdict = check_gains(cfg.kp, cfg.ki, self.envelope, self.plant, self.period_s,
+                                  self.delay, *self.floors)  # fmt: skip
+        except GainRejectedError as exc:
+            startup = time.monotonic() - self._started < STARTUP_MODEL_WINDOW_S
+            if startup and (cfg.kp, cfg.ki) == self._launch_gains and self._last_header is None:
+                raise SystemExit(
+                    f"sftb-controller: start-up gains refused on the model {self.model_source}: "
+                    f"{exc}"
+                ) from None
+            self.sup.hold_safe(f"gains in force unsafe on the new model: {exc}")
+            log.error(
+                f"model {self.model_source} on {topic}: {exc}: the loop answers its safe command "
+                f"{self.safe_v:g} V until gains that pass are set"
+            )
+            return
+        if self.sup.unsafe_reason is not None:
+            self.sup.reconfigure(cfg)  # the gains in force pass on this model: the hold ends
+        log.info(f"model {self.model_source} on {topic}: gains in force pass: {verdict}")
+
+    def _publisher_node(self, topic: str, gid: bytes | None) -> str | None:
+        """Fully qualified name of the node whose publisher has ``gid`` on ``topic``."""
+        if gid is None:
+            return None
+        for endpoint in self.node.get_publishers_info_by_topic(topic):
+            if bytes(endpoint.endpoint_gid)[: len(gid)] == gid[: len(endpoint.endpoint_gid)]:
+                return _fqn(endpoint.node_namespace, endpoint.node_name)
+        return None
+
+    def _check_graph(self) -> None:
+        """Foreign publishers on the loop's topics; pending model messages."""
+        log = self.node.get_logger()
+        pending, self._pending = self._pending, []
+        for msg, info, which, seen in pending:
+            if time.monotonic() - seen < MODEL_PENDING_S:
+                self._on_model(msg, info, which, seen)
+            else:
+                log.warning("a model message from a publisher the graph never listed: ignored")
+        own = self.node.get_fully_qualified_name()
+
+        def names(topic: str) -> list[str]:
+            infos = self.node.get_publishers_info_by_topic(self.node.resolve_topic_name(topic))
+            return sorted(_fqn(i.node_namespace, i.node_name) for i in infos)
+
+        found = []
+        cell = names("load_cell")
+        if len(cell) > 1:
+            others = [n for n in cell if n != self.twin_node] if self.twin_node in cell else cell
+            found.append(f"load_cell has {len(cell)} publishers ({', '.join(others)} foreign)")
+        for topic in ("plant_parameters", "chain_parameters"):
+            alien = [
+                n
+                for n in names(topic)
+                if n != self.twin_node or self.model_source.startswith("model_file")
+            ]
+            if alien:
+                found.append(f"{topic} published by {', '.join(alien)} (not {self.twin_node})")
+        commanders = [n for n in names("command") if n != own]
+        if commanders:
+            found.append(f"command also published by {', '.join(commanders)}")
+        text = "; ".join(found)
+        if text == self._foreign_text:
+            return
+        self._foreign_text = text
+        self.sup.set_foreign(f"foreign publisher: {text}: safe command" if text else None)
+        if text:
+            log.error(f"foreign publisher: {text}: the loop answers its safe command "
+                      f"{self.safe_v:g} V while it exists")  # fmt: skip
+        else:
+            log.info("foreign publishers gone: the loop runs again (from rest)")
 
     def _on_load_cell(self, msg) -> None:
         stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
-        now = time.monotonic()
-        self.last_sample_wall = now
+        out = self.sup.on_sample(stamp_ns, msg.fluid_pressure)
+        if out is None:
+            return  # dropped (far from the expected stamp): the next answer reports it
+        self.last_sample_wall = time.monotonic()
         if self.tripped:
             self.tripped = False
             self.node.get_logger().info("measurements resumed: watchdog cleared")
         self._last_header = msg.header
-        out = self.sup.on_sample(stamp_ns, msg.fluid_pressure)
         if self.mode == "realtime":
             latency_s = self.node.get_clock().now().nanoseconds * 1e-9 - stamp_ns * 1e-9
             if latency_s > self.period_s:
@@ -286,6 +500,7 @@ class ControllerNode:
             header.stamp = self.node.get_clock().now().to_msg()
         stamp_ns = header.stamp.sec * 1_000_000_000 + header.stamp.nanosec
         self._publish(self.sup.fault(stamp_ns, FAULT_MEASUREMENT_TIMEOUT, reason), header)
+        self.sup.resync()  # the partner was silent: it may come back from anywhere
         self.node.get_logger().error(reason)  # after the safe command: a log line may block
 
     # --- outputs ----------------------------------------------------------------------------
@@ -314,7 +529,54 @@ class ControllerNode:
         st.deadline_misses = self.deadline_misses
         st.fault_code = out.fault_code
         st.fault_text = out.fault_text
+        st.rejected_samples = self.sup.rejected_samples
         self.pub_state.publish(st)
+
+
+def _fqn(namespace: str, name: str) -> str:
+    return f"{namespace.rstrip('/')}/{name}"
+
+
+def _publisher_gid(info) -> bytes | None:
+    """The publisher's GID from a subscription's message info (None without one)."""
+    if not info:
+        return None
+    gid = info.get("publisher_gid") if isinstance(info, dict) else None
+    if isinstance(gid, dict):
+        gid = gid.get("data")
+    return None if gid is None else bytes(gid)
+
+
+def _load_model_file(path: str, node_fqn: str):
+    """The plant of a params file as ``sftb-calibrate`` writes it (entry ``/**`` or this node).
+
+    Non-plant entries (the twin's settings) are ignored, except names one edit away from a
+    plant field, which are refused (a typo would leave the nominal value in force).
+    """
+    import difflib
+
+    import yaml
+
+    from sftb_sim.plant import FIELD_NAMES, ParameterError, load_params_file
+
+    with open(path, encoding="utf-8") as stream:
+        try:
+            document = yaml.safe_load(stream)
+        except yaml.YAMLError:
+            document = None  # load_params_file names the YAML error
+    keys: set[str] = set()
+    if isinstance(document, dict):
+        for entry in document.values():
+            if isinstance(entry, dict) and isinstance(entry.get("ros__parameters"), dict):
+                keys |= set(map(str, entry["ros__parameters"]))
+    extra = keys - set(FIELD_NAMES)
+    for name in sorted(extra):
+        close = difflib.get_close_matches(name, FIELD_NAMES, n=1, cutoff=0.75)
+        if close:
+            raise ParameterError(f"{path}: {name}: not a plant field (did you mean {close[0]!r}?)")
+    node = None if isinstance(document, dict) and len(document) == 1 else node_fqn
+    plant, _ = load_params_file(path, node=node, allowed_extra=extra)
+    return plant
 
 
 def main(argv: list[str] | None = None) -> int:

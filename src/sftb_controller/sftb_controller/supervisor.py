@@ -10,6 +10,15 @@ measurement, stamp going backwards, watchdog) answered with the safe command, an
 validation. In
 lockstep a sample that skips stamps (k + 2 after k: a lost step) is answered normally, as
 the loop must go on, but flagged with :data:`FAULT_STAMP_ORDER` and the count skipped.
+
+Samples are judged in context (nothing on the graph is trusted): a sample stamped more than
+``max_gap_s`` (the watchdog time) after the newest one, or stamped 0 while no episode start
+is armed, is dropped: no command, the law and the stamps untouched, and the next answer
+carries :data:`FAULT_SAMPLE_REJECTED` with the count. An episode start is armed by the
+trial's handshake (``SetProfile``: :meth:`LoopSupervisor.arm`) or by a watchdog trip (the
+partner was silent: a restarted twin starts again at 0, a real-time stream may resume later).
+Gains found unsafe on a new model (:meth:`LoopSupervisor.hold_safe`) make every answer the
+safe command with :data:`FAULT_GAINS_UNSAFE` until gains that pass are configured.
 """
 
 from __future__ import annotations
@@ -17,16 +26,24 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from sftb_controller.loops import chain_closed_loop_poles, closed_loop_poles
+from sftb_controller.margins import MIN_GAIN_MARGIN_DB, MIN_PHASE_MARGIN_DEG, loop_margins
 from sftb_controller.pi import PIConfig, PIController
 from sftb_sim.chain import ChainModel
+from sftb_sim.contracts import SAFE_COMMAND_V
 from sftb_sim.plant import PlantParameters
 from sftb_sim.twin_core import LOCKSTEP_MAX_IN_FLIGHT, period_ns_from_s
 
+# The codes of sftb_msgs/ControllerState (FAULT_ACTUATOR = 4 is the bridge's).
 FAULT_NONE = 0
 FAULT_MEASUREMENT_TIMEOUT = 1
 FAULT_NON_FINITE_MEASUREMENT = 2
 FAULT_STAMP_ORDER = 3
+FAULT_GAINS_UNSAFE = 5
+FAULT_SAMPLE_REJECTED = 6
+FAULT_FOREIGN_PUBLISHER = 7
+
+ENVELOPE_ONLY = "envelope only: no model known, stability and margins not checked"
+"""The verdict of a gain check without a model (a rig without ``model_file``)."""
 
 
 class GainRejectedError(ValueError):
@@ -70,6 +87,10 @@ class GainEnvelope:
         return [self.kp_min, self.kp_max, self.ki_min, self.ki_max]
 
 
+def _db(value: float) -> str:
+    return f"{value:.2f}" if math.isfinite(value) else "inf"
+
+
 def check_gains(
     kp: float,
     ki: float,
@@ -77,7 +98,9 @@ def check_gains(
     plant: PlantParameters | ChainModel | None,
     period_s: float,
     delay: int,
-) -> None:
+    min_gain_margin_db: float = MIN_GAIN_MARGIN_DB,
+    min_phase_margin_deg: float = MIN_PHASE_MARGIN_DEG,
+) -> str:
     """Validate a gain pair for the live loop.
 
     Parameters
@@ -87,16 +110,25 @@ def check_gains(
     envelope
         Allowed ranges.
     plant
-        The twin's model when known, the SFTB's parameters or a channel's
+        The loop's model when known, the SFTB's parameters or a channel's
         :class:`sftb_sim.chain.ChainModel`: the deployed closed loop (this period and delay)
-        must then be stable. ``None`` skips that check (a rig without a model).
+        must then be stable with a gain margin >= ``min_gain_margin_db`` and a phase margin
+        >= ``min_phase_margin_deg`` (:func:`sftb_controller.margins.loop_margins`). ``None``
+        checks the envelope only (a rig without a model).
     period_s, delay
         The controller's actual period [s] and command delay [samples].
+    min_gain_margin_db, min_phase_margin_deg
+        The margin floors [dB], [deg].
+
+    Returns
+    -------
+    str
+        The verdict: the margins and the floors, or :data:`ENVELOPE_ONLY`.
 
     Raises
     ------
     GainRejectedError
-        Naming the gain and the rule it breaks; nothing is applied.
+        Naming the gain and the rule it breaks, with the figures; nothing is applied.
     """
     for name, value in (("kp", kp), ("ki", ki)):
         if not isinstance(value, (int, float)) or isinstance(value, bool):
@@ -113,17 +145,61 @@ def check_gains(
         raise GainRejectedError(
             f"ki: {ki:g} is outside the gain envelope [{envelope.ki_min:g}, {envelope.ki_max:g}]"
         )
-    if plant is not None:
-        poles = (
-            closed_loop_poles(plant, kp, ki, "deployed", period_s, delay)
-            if isinstance(plant, PlantParameters)
-            else chain_closed_loop_poles(plant, kp, ki, period_s, delay)
+    if plant is None:
+        return ENVELOPE_ONLY
+    m = loop_margins(plant, kp, ki, "deployed", period_s, delay)
+    figures = (
+        f"GM {_db(m.gain_db)} dB (floor {min_gain_margin_db:g} dB), PM {_db(m.phase_deg)} deg "
+        f"(floor {min_phase_margin_deg:g} deg), spectral radius {m.spectral_radius:.6f}"
+    )
+    where = f"at period {period_s:g} s with {delay} sample(s) of delay"
+    if not m.stable:
+        raise GainRejectedError(
+            f"kp={kp:g}, ki={ki:g}: closed loop unstable {where} "
+            f"(spectral radius {m.spectral_radius:.6f} >= 1; {figures})"
         )
-        if not poles.stable:
+    if m.gain_db < min_gain_margin_db or m.phase_deg < min_phase_margin_deg:
+        which = "gain" if m.gain_db < min_gain_margin_db else "phase"
+        raise GainRejectedError(
+            f"kp={kp:g}, ki={ki:g}: {which} margin below the floor {where} ({figures})"
+        )
+    return f"kp={kp:g}, ki={ki:g}: stable {where}, {figures}"
+
+
+def check_command_limits(
+    u_min_v: float,
+    u_max_v: float,
+    actuator_limits_v: tuple[float, float],
+    safe_command_v: float,
+) -> None:
+    """Check command limits against the actuator envelope and the safe value.
+
+    Parameters
+    ----------
+    u_min_v, u_max_v
+        The PI's command limits [V].
+    actuator_limits_v
+        The hardware envelope ``(low, high)`` [V]; no client can widen it.
+    safe_command_v
+        The fixed safe command [V]; it must lie within the limits.
+
+    Raises
+    ------
+    GainRejectedError
+        Naming the limit and the rule.
+    """
+    low, high = actuator_limits_v
+    for name, value in (("u_min", u_min_v), ("u_max", u_max_v)):
+        if not low <= value <= high:
             raise GainRejectedError(
-                f"kp={kp:g}, ki={ki:g}: closed loop unstable at period {period_s:g} s with "
-                f"{delay} sample(s) of delay (spectral radius {poles.spectral_radius:.6f} >= 1)"
+                f"{name}: {value:g} V is outside the actuator envelope [{low:g}, {high:g}] V "
+                "(actuator_limits)"
             )
+    if not u_min_v <= safe_command_v <= u_max_v:
+        raise GainRejectedError(
+            f"u_min/u_max: [{u_min_v:g}, {u_max_v:g}] V must contain the safe command "
+            f"{safe_command_v:g} V (safe_command_v)"
+        )
 
 
 @dataclass(frozen=True, slots=True)
@@ -157,11 +233,30 @@ class LoopSupervisor:
         The PI law's configuration.
     lockstep
         Samples are stamped ``k * period`` (lockstep): flag samples that skip stamps.
+    safe_command_v
+        The fixed safe command [V] of every fault answer (inside the command limits).
+    max_gap_s
+        A sample stamped more than this after the newest one is dropped [s] (the node passes
+        its watchdog time: a longer silence trips the watchdog, which arms a resynchronisation).
     """
 
-    def __init__(self, config: PIConfig, lockstep: bool = False) -> None:
+    def __init__(
+        self,
+        config: PIConfig,
+        lockstep: bool = False,
+        safe_command_v: float = SAFE_COMMAND_V,
+        max_gap_s: float = math.inf,
+    ) -> None:
         self.pi = PIController(config)
         self.lockstep = lockstep
+        self._safe_v = float(safe_command_v)
+        self._max_gap_ns = max_gap_s * 1e9
+        self._armed = False  # the trial's handshake: the next stamp-0 sample starts an episode
+        self._resync = False  # the partner was silent: the next sample may start anywhere
+        self.unsafe_reason: str | None = None  # gains found unsafe: answer safe until set
+        self.foreign_reason: str | None = None  # a foreign publisher on a loop topic
+        self.rejected_samples = 0  # samples dropped since start [count]
+        self._pending_rejection = ""  # reported with the next answer
         self._newest_ns: int | None = None  # newest stamp answered in order (faults included)
         self.profile = None  # a ChirpProfile (sftb_controller.chirp) or None
         self.setpoint_pa = 0.0
@@ -170,9 +265,32 @@ class LoopSupervisor:
 
     @property
     def safe_command_v(self) -> float:
-        """The safe actuator value: 0 V, clipped into the command limits [V]."""
-        cfg = self.pi.config
-        return min(max(0.0, cfg.u_min_v), cfg.u_max_v)
+        """The fixed safe actuator command [V]."""
+        return self._safe_v
+
+    def arm(self) -> None:
+        """Let the next sample stamped 0 start an episode (the trial's handshake)."""
+        self._armed = True
+
+    def resync(self) -> None:
+        """Let the next sample start anywhere, stamp 0 or far ahead (the partner was silent
+        for the watchdog time: a restarted twin, a resumed real-time stream)."""
+        self._resync = True
+
+    def set_foreign(self, reason: str | None) -> None:
+        """Answer every sample with the safe command and :data:`FAULT_FOREIGN_PUBLISHER`
+        while ``reason`` is set (a foreign publisher on a loop topic: the loop cannot tell
+        which participant is its partner); None ends the hold, the law restarting at rest."""
+        if reason is None and self.foreign_reason is not None:
+            self.pi.reset()
+            self._recent.clear()
+            self._newest_ns = None
+        self.foreign_reason = reason
+
+    def hold_safe(self, reason: str) -> None:
+        """Answer every sample with the safe command and :data:`FAULT_GAINS_UNSAFE` (the
+        gains in force failed on a new model) until :meth:`reconfigure` sets checked gains."""
+        self.unsafe_reason = reason
 
     def reference_at(self, stamp_ns: int) -> float:
         """Reference [Pa] for a sample: the trial profile at the stamp, else the setpoint."""
@@ -189,6 +307,11 @@ class LoopSupervisor:
         """
         self.pi.reconfigure(config)
         self._recent.pop(0, None)
+        if self.unsafe_reason is not None:  # leaving the safe hold: the law starts at rest
+            self.unsafe_reason = None
+            self.pi.reset()
+            self._recent.clear()
+            self._newest_ns = None
 
     def fault(self, stamp_ns: int, code: int, text: str, measurement: float = math.nan) -> Outcome:
         """The safe answer with a fault; the PI state is left untouched.
@@ -208,7 +331,7 @@ class LoopSupervisor:
             self.pi.integral_v, u, u, False, True, code, text, cfg.kp, cfg.ki,
         )  # fmt: skip
 
-    def on_sample(self, stamp_ns: int, pressure_pa: float) -> Outcome:
+    def on_sample(self, stamp_ns: int, pressure_pa: float) -> Outcome | None:
         """Answer one measurement sample.
 
         Parameters
@@ -220,12 +343,36 @@ class LoopSupervisor:
 
         Returns
         -------
-        Outcome
-            The command and everything the controller state reports.
+        Outcome or None
+            The command and everything the controller state reports; None when the sample
+            is dropped (no answer; the next answer reports it).
         """
         answered = self._recent.get(stamp_ns)
         if answered is not None and answered.measurement_pa == pressure_pa:
             return answered  # lockstep retransmission: answer again, don't step twice
+        newest = self._newest_ns
+        restart = newest is not None and (stamp_ns == 0 or stamp_ns - newest > self._max_gap_ns)
+        if restart and not (self._resync or (self._armed and stamp_ns == 0)):
+            self.rejected_samples += 1
+            why = (
+                "stamped 0 without a trial's handshake (not an episode start)"
+                if stamp_ns == 0
+                else f"{(stamp_ns - newest) * 1e-9:g} s after the newest sample ({newest} ns)"
+            )
+            self._pending_rejection = (
+                f"dropped a sample stamped {stamp_ns} ns, {why}; "
+                f"{self.rejected_samples} dropped since start"
+            )
+            return None
+        if self.unsafe_reason is not None or self.foreign_reason is not None:
+            self._newest_ns = stamp_ns if restart else max(stamp_ns, newest or 0)
+            self._armed = self._armed and stamp_ns != 0
+            self._resync = False
+            if self.foreign_reason is not None:
+                return self.fault(
+                    stamp_ns, FAULT_FOREIGN_PUBLISHER, self.foreign_reason, pressure_pa
+                )
+            return self.fault(stamp_ns, FAULT_GAINS_UNSAFE, self.unsafe_reason, pressure_pa)
         gap = self._skipped(stamp_ns)
         if not math.isfinite(pressure_pa):
             self._newest_ns = stamp_ns
@@ -233,9 +380,9 @@ class LoopSupervisor:
                 stamp_ns, FAULT_NON_FINITE_MEASUREMENT,
                 f"measurement at {stamp_ns} ns is not finite ({pressure_pa})", pressure_pa,
             )  # fmt: skip
-        newest = self._newest_ns
-        if stamp_ns == 0 and newest is not None:
-            self.reset()  # a sample stamped 0 (not a retransmission) starts a new episode
+        if restart:
+            self.reset()  # a new episode (stamp 0, handshake) or a resynchronised stream
+            gap = ""
         elif newest is not None and (stamp_ns < newest or answered is not None):
             what = "went backwards" if stamp_ns < newest else "repeated with another value"
             return self.fault(
@@ -243,7 +390,15 @@ class LoopSupervisor:
                 f"measurement stamp {what} ({stamp_ns} ns after {newest} ns)", pressure_pa,
             )  # fmt: skip
         self._newest_ns = stamp_ns
+        self._armed = self._armed and stamp_ns != 0  # the handshake's episode has started
+        self._resync = False
         code, text = (FAULT_STAMP_ORDER, gap) if gap else (FAULT_NONE, "")
+        if self._pending_rejection:
+            code, text = (
+                FAULT_SAMPLE_REJECTED,
+                "; ".join(filter(None, (self._pending_rejection, gap))),
+            )
+            self._pending_rejection = ""
         ref = self.reference_at(stamp_ns)
         err = ref - pressure_pa
         s, cfg = self.pi.step(err), self.pi.config
@@ -275,16 +430,22 @@ class LoopSupervisor:
         self.pi.reset()
         self._recent.clear()
         self._newest_ns = None
+        self._armed = self._resync = False
 
 
 __all__ = [
+    "ENVELOPE_ONLY",
+    "FAULT_FOREIGN_PUBLISHER",
+    "FAULT_GAINS_UNSAFE",
     "FAULT_MEASUREMENT_TIMEOUT",
     "FAULT_NONE",
     "FAULT_NON_FINITE_MEASUREMENT",
+    "FAULT_SAMPLE_REJECTED",
     "FAULT_STAMP_ORDER",
     "GainEnvelope",
     "GainRejectedError",
     "LoopSupervisor",
     "Outcome",
+    "check_command_limits",
     "check_gains",
 ]

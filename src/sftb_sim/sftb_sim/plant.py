@@ -233,8 +233,8 @@ _TABLE1 = {f.name: f.default for f in dataclasses.fields(PlantParameters) if f.n
 
 PLAUSIBLE_RANGES: dict[str, tuple[float, float]] = {
     **{
-        name: (0.0 if name in _NON_NEGATIVE else nominal / PLAUSIBLE_FACTOR, nominal * PLAUSIBLE_FACTOR)
-        for name, nominal in _TABLE1.items()
+        name: (0.0 if name in _NON_NEGATIVE else nom / PLAUSIBLE_FACTOR, nom * PLAUSIBLE_FACTOR)
+        for name, nom in _TABLE1.items()
     },
     "noise_variance": (0.0, 1e12),
 }
