@@ -231,7 +231,7 @@ def main() -> int:
     rt_arg = f"--rt-priority={args.rt_priority}"
     procs = [
         start(env, "sftb-twin", rt_arg),
-        start(env, "sftb-controller", rt_arg, "--ros-args", "-p", "kp:=1e-7", "-p", "ki:=1e-6"),
+        start(env, "sftb-controller", rt_arg, "--ros-args", "-p", "kp:=7e-8", "-p", "ki:=7e-7"),
     ]
     try:
         lockstep_node = rclpy.create_node("bench_lockstep")
@@ -262,7 +262,7 @@ def main() -> int:
     rt += ["-p", f"period:={period}"]
     procs = [
         start(env, "sftb-twin", *rt),
-        start(env, "sftb-controller", *rt, "-p", "kp:=1e-7", "-p", "ki:=1e-6"),
+        start(env, "sftb-controller", *rt, "-p", "kp:=1e-8", "-p", "ki:=5e-8"),
     ]
     try:
         node = rclpy.create_node("bench_realtime")

@@ -186,8 +186,9 @@ def main() -> int:
         out = args.out or Path(tmp) / "soak.mcap"
         rt = [f"--rt-priority={args.rt_priority}", "--ros-args", "-p", "mode:=realtime"]
         rt += ["-p", f"period:={args.period}"]
-        gains = ["-p", "kp:=1e-7", "-p", "ki:=1e-6"] if args.period <= 2e-4 else [
-            "-p", "kp:=3e-8", "-p", "ki:=3e-7"
+        # Gains that pass the controller's margin floors at these periods (GM >= 6 dB, PM >= 45)
+        gains = ["-p", "kp:=5e-8", "-p", "ki:=5e-7"] if args.period <= 2e-4 else [
+            "-p", "kp:=1e-8", "-p", "ki:=5e-8"
         ]  # fmt: skip
         procs = {
             "twin": start(env, "sftb-twin", *rt),

@@ -14,7 +14,8 @@ from conftest import spin_until
 
 pytestmark = pytest.mark.ros
 
-KP, KI = 1e-7, 1e-6  # stable at 1e-4 s
+KP, KI = 7e-8, 7e-7  # GM 18.7 dB, PM 53 deg at 1e-4 s (above the 6 dB / 45 deg floors)
+DRIVER = "/sftb_test_driver"  # the ros_node fixture: the test plays the twin
 TS_NS = 100_000
 
 
@@ -67,7 +68,8 @@ def test_controller_refuses_bad_samples_gains_and_profiles(procs, ros_node):
     from sftb_msgs.srv import SetProfile
     from sftb_sim.plant import PlantParameters as Plant
 
-    procs.start("sftb-controller", "--ros-args", "-p", f"kp:={KP}", "-p", f"ki:={KI}")
+    procs.start("sftb-controller", "--ros-args", "-p", f"kp:={KP}", "-p", f"ki:={KI}",
+                "-p", f"twin_node:={DRIVER}")  # fmt: skip
     states: list = []
     ros_node.create_subscription(ControllerState, "/sftb/controller_state", states.append,
                                  reliable())  # fmt: skip
@@ -122,6 +124,12 @@ def test_controller_refuses_bad_samples_gains_and_profiles(procs, ros_node):
         ([double("kp", math.inf), double("ki", 2e-6)], "kp: must be finite"),
         ([double("kp", 2e-7), double("ki", 1.0)], "ki: 1 is outside the gain envelope"),
         ([double("kp", 1.4e-6), double("ki", 3.3e-5)], "closed loop unstable at period 0.0001"),
+        ([double("kp", 2e-7), double("ki", 2e-6)], "phase margin below the floor"),
+        ([double("u_max", 1e9)], "u_max: 1e+09 V is outside the actuator envelope [-10, 10] V"),
+        ([double("u_min", 5.0)], "must contain the safe command 0 V"),
+        ([double("tracking_time", math.nan)], "tracking_time: must be finite and >= 0"),
+        ([double("safe_command_v", 1.0)], "read-only parameter: safe_command_v"),
+        ([double("min_gain_margin_db", 1e-6)], "read-only parameter: min_gain_margin_db"),
         ([double("kp", 2e-7), double("period", 1e-3)], "read-only parameter: period"),
     ]
     for params, reason in cases:
@@ -134,6 +142,13 @@ def test_controller_refuses_bad_samples_gains_and_profiles(procs, ros_node):
     (typed,) = call(ros_node, SetParameters, "/sftb/controller/set_parameters",
                     SetParameters.Request(parameters=[double("kp", "big")])).results  # fmt: skip
     assert not typed.successful and gains() == (KP, KI)
+    # non-atomic set_parameters with the thesis's pair: each gain is checked as the pair it
+    # would leave, (1.4e-6, KI) and (KP, 3.3e-5); both fail: nothing nobody checked applied
+    thesis = [double("kp", 1.4e-6), double("ki", 3.3e-5)]
+    results = call(ros_node, SetParameters, "/sftb/controller/set_parameters",
+                   SetParameters.Request(parameters=thesis)).results  # fmt: skip
+    assert not any(r.successful for r in results), [r.reason for r in results]
+    assert gains() == (KP, KI)
     assert sample(11, 100.0).kp == KP  # the loop runs on the old gains
 
     # --- profiles: the sweep rules, and amplitudes beyond the actuator's reach
@@ -168,6 +183,13 @@ def test_bad_startup_parameters_exit_naming_the_field(procs):
         ("sftb-controller", "watchdog_periods:=0", "watchdog_periods: must be >= 1"),
         ("sftb-controller", "kp:=-1.0", "kp: must be >= 0"),
         ("sftb-controller", "gain_envelope:=[1.0, 0.0, 0.0, 1.0]", "min must be <= max"),
+        ("sftb-controller", "period:=1e-12", "period: must lie in [1e-05, 1] s (got 1e-12)"),
+        ("sftb-controller", "tracking_time:=-5.0", "tracking_time: must be finite and >= 0 s"),
+        ("sftb-controller", "u_max:=1e9", "u_max: 1e+09 V is outside the actuator envelope"),
+        ("sftb-controller", "u_min:=5.0", "must contain the safe command 0 V"),
+        ("sftb-controller", "actuator_limits:=[-10.0, 1e9]", "actuator_limits: must satisfy"),
+        ("sftb-controller", "safe_command_v:=50.0", "safe_command_v: 50 V is outside"),
+        ("sftb-controller", "min_gain_margin_db:=0.0", "min_gain_margin_db: must be > 0 dB"),
         ("sftb-optimizer", "period:=abc", "period: must be of type DOUBLE (got STRING 'abc')"),
         ("sftb-bridge", "period:=abc", "period: expected a value like 0.0001 (got 'abc')"),
         ("sftb-twin", "mm1:=1.0", "mm1: no such parameter of /sftb/twin (did you mean 'm1'?)"),

@@ -18,7 +18,7 @@ pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
 #: The rig: the nominal twin with four parameters off by 8-15 %.
 TRUE = {"sensor_gain": 1.10, "b1": 115.0, "k12": 19_600.0, "b2": 880.0}
-KP, KI = 1e-7, 1e-6  # stable in the deployed loop at the default period 1e-4 s
+KP, KI = 7e-8, 7e-7  # GM 18.7 dB, PM 53 deg on the nominal deployed loop (1e-4 s, d = 1)
 SEEDS = (21, 22)  # one noise seed per trial
 DURATION_S = 0.4  # linear chirp 1 -> 50 Hz: 4001 samples per trial
 

@@ -17,7 +17,7 @@ from sftb_optimizer.metrics import error_metrics
 
 pytestmark = pytest.mark.ros
 
-KP, KI = 1e-7, 1e-6  # stable on the nominal plant at Ts = 1e-4 s, one sample of delay
+KP, KI = 7e-8, 7e-7  # GM 18.7 dB, PM 53 deg on the nominal deployed loop (1e-4 s, d = 1)
 SEED = 7
 
 
@@ -94,7 +94,7 @@ def test_live_gain_change_is_bumpless_and_bad_gains_are_rejected(procs, ros_node
     rec = procs.start("sftb-mcap", "record", "--namespace", "/sftb", "--out", str(recording))
     read_until_subscribed(rec, ["/sftb/controller_state"])
 
-    new_kp, new_ki = 2e-7, 2e-6
+    new_kp, new_ki = 3e-8, 3e-7  # GM 26.1 dB, PM 115 deg
     out = gains_cli(procs, ros_node, "set", "--kp", str(new_kp), "--ki", str(new_ki))
     assert out.returncode == 0 and "applied" in out.stdout, out.stdout + out.stderr
     # 60 s: the test's subscriber can run seconds behind the loop

@@ -104,7 +104,7 @@ def test_the_installed_entry_point_reports_bad_input(tmp_path):
 
 def start_loop(procs):
     procs.start("sftb-twin", "--ros-args", "-p", "seed:=3")
-    procs.start("sftb-controller", "--ros-args", "-p", "kp:=1e-7", "-p", "ki:=1e-6")
+    procs.start("sftb-controller", "--ros-args", "-p", "kp:=7e-8", "-p", "ki:=7e-7")
 
 
 def check_loop_recording(path: Path) -> dict[str, int]:

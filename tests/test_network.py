@@ -77,7 +77,7 @@ def test_the_loop_talks_on_loopback_only(procs, loopback_guard) -> None:
     on_lo = RtpsWatch(["lo"])
     try:
         procs.start("sftb-twin")
-        procs.start("sftb-controller", "--ros-args", "-p", "kp:=1e-7", "-p", "ki:=1e-6")
+        procs.start("sftb-controller", "--ros-args", "-p", "kp:=7e-8", "-p", "ki:=7e-7")
         deadline = time.monotonic() + 30
         while sum(on_lo.snapshot().values()) < 50:  # discovery and the latched parameters
             assert time.monotonic() < deadline, "no RTPS traffic on lo: is the capture blind?"

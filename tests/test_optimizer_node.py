@@ -14,7 +14,7 @@ from sftb_optimizer.live import wait_known_by
 
 pytestmark = pytest.mark.ros
 
-KP, KI = 1e-7, 1e-6
+KP, KI = 7e-8, 7e-7  # GM 18.7 dB, PM 53 deg at 1e-4 s
 SEED = 3
 
 

@@ -30,7 +30,7 @@ def test_the_lockstep_loop_is_recorded_on_its_sample_stamps(procs, ros_node, tmp
     from sftb_sim.rosutil import make_executor
 
     procs.start("sftb-twin", "--ros-args", "-p", "seed:=7")
-    procs.start("sftb-controller", "--ros-args", "-p", "kp:=1e-7", "-p", "ki:=1e-6")
+    procs.start("sftb-controller", "--ros-args", "-p", "kp:=7e-8", "-p", "ki:=7e-7")
     path = tmp_path / "loop.mcap"
     writer = TrialRecording(path, {"trial_id": "live"})
     recorder = Recorder(ros_node, writer, namespace="/sftb")

@@ -11,7 +11,7 @@ import time
 import pytest
 from conftest import spin_until
 
-KP, KI = 1e-7, 1e-6
+KP, KI = 7e-8, 7e-7  # GM 18.7 dB, PM 53 deg at 1e-4 s
 SHORT = ("--duration", "0.2")  # a 0.2-s chirp: 2001 samples at the default 1e-4 s
 
 

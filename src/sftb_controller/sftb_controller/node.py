@@ -166,10 +166,13 @@ class ControllerNode:
         node.create_subscription(FluidPressure, "load_cell", self._on_load_cell, reliable)
         node.create_subscription(Setpoint, "reference", self._on_setpoint, reliable)
         node.create_service(SetProfile, "~/set_profile", self._on_set_profile)
-        self._model_subs = (
-            node.create_subscription(PlantParameters, "plant_parameters", self._on_plant, latched),
-            node.create_subscription(ChainParameters, "chain_parameters", self._on_chain, latched),
+        self._model_types = (
+            (PlantParameters, "plant_parameters", self._on_plant),
+            (ChainParameters, "chain_parameters", self._on_chain),
         )
+        self._latched = latched
+        self._reread: set[int] = set()  # model topics to read again once foreign ones left
+        self._model_subs = [self._subscribe_model(0), self._subscribe_model(1)]
         reject_unknown_parameters(node)
         node.add_on_set_parameters_callback(self._on_set_parameters)
         node.create_timer(watchdog_check_period(self.watchdog_s), self._watchdog)
@@ -188,6 +191,10 @@ class ControllerNode:
                 "are envelope-only until the twin's model arrives"
             )
         log.info(f"start-up gains: {verdict}")
+
+    def _subscribe_model(self, which: int):
+        msg_type, topic, callback = self._model_types[which]
+        return self.node.create_subscription(msg_type, topic, callback, self._latched)
 
     def _read_fixed(self, p: dict) -> None:
         """Check and keep the read-only parameters; SystemExit names the field and rule."""
@@ -212,8 +219,12 @@ class ControllerNode:
         if len(limits) != 2:
             raise ValueError(f"actuator_limits: must be [low, high] V (got {limits!r})")
         lo, hi = (finite_float(f"actuator_limits[{i}]", v) for i, v in enumerate(limits))
-        if not lo < hi:
-            raise ValueError(f"actuator_limits: low must be < high (got {limits!r})")
+        env_lo, env_hi = ACTUATOR_LIMITS_V
+        if not env_lo <= lo < hi <= env_hi:  # narrower for a weaker amplifier, never wider
+            raise ValueError(
+                f"actuator_limits: must satisfy {env_lo:g} <= low < high <= {env_hi:g} V, the "
+                f"actuator's hardware envelope (got {limits!r})"
+            )
         self.actuator_limits = (lo, hi)
         self.safe_v = finite_float("safe_command_v", p["safe_command_v"])
         if not lo <= self.safe_v <= hi:
@@ -348,34 +359,43 @@ class ControllerNode:
         self.node.get_logger().info(response.message)
         return response
 
-    def _on_plant(self, msg, info) -> None:
-        self._on_model(msg, info, 0)
+    def _on_plant(self, msg) -> None:
+        self._on_model(msg, 0)
 
-    def _on_chain(self, msg, info) -> None:
-        self._on_model(msg, info, 1)
+    def _on_chain(self, msg) -> None:
+        self._on_model(msg, 1)
 
-    def _on_model(self, msg, info, which: int, first_seen: float | None = None) -> None:
-        """A model message: taken only from the paired twin, and only without model_file."""
+    def _on_model(self, msg, which: int, first_seen: float | None = None) -> None:
+        """A model message: taken only from the paired twin, and only without model_file.
+
+        The message carries no sender (the EventsExecutor gives no message info), so it is
+        attributed through the graph: taken only when every publisher of the topic is the
+        paired twin; with another one on the topic it is ignored (and reported by
+        :meth:`_check_graph`), and the twin's latched model is read again once it is gone.
+        """
         log = self.node.get_logger()
         topic = self._model_subs[which].topic_name
-        gid = _publisher_gid(info)
-        publisher = self._publisher_node(topic, gid)
-        if publisher is None:  # the graph may list the endpoint a little after its data
-            self._pending.append((msg, info, which, first_seen or time.monotonic()))
+        publishers = self._publisher_names(topic)
+        if not publishers:  # the graph may list the endpoint a little after its data
+            self._pending.append((msg, which, first_seen or time.monotonic()))
             return
-        if publisher != self.twin_node or self.model_source.startswith("model_file"):
-            why = "the controller uses model_file" if publisher == self.twin_node else (
-                f"not the paired twin {self.twin_node}"
-            )  # fmt: skip
-            log.warning(f"model on {topic} from {publisher} ignored: {why}")
+        from_file = self.model_source.startswith("model_file")
+        if from_file or set(publishers) != {self.twin_node}:
+            why = (
+                "the controller uses model_file"
+                if from_file
+                else f"the topic has publishers other than the paired twin {self.twin_node}"
+            )
+            log.warning(f"model on {topic} (publishers {', '.join(publishers)}) ignored: {why}")
+            self._reread.add(which)
             return
         try:
             model = self._model_of(msg, which)
         except ValueError as exc:
-            log.warning(f"model on {topic} from {publisher} rejected: {exc}")
+            log.warning(f"model on {topic} from {self.twin_node} rejected: {exc}")
             return
         self.plant = model
-        self.model_source = f"from the twin {publisher}"
+        self.model_source = f"from the twin {self.twin_node}"
         self._recheck_gains(topic)
 
     def _model_of(self, msg, which: int):
@@ -413,41 +433,35 @@ class ControllerNode:
             self.sup.reconfigure(cfg)  # the gains in force pass on this model: the hold ends
         log.info(f"model {self.model_source} on {topic}: gains in force pass: {verdict}")
 
-    def _publisher_node(self, topic: str, gid: bytes | None) -> str | None:
-        """Fully qualified name of the node whose publisher has ``gid`` on ``topic``."""
-        if gid is None:
-            return None
-        for endpoint in self.node.get_publishers_info_by_topic(topic):
-            if bytes(endpoint.endpoint_gid)[: len(gid)] == gid[: len(endpoint.endpoint_gid)]:
-                return _fqn(endpoint.node_namespace, endpoint.node_name)
-        return None
+    def _publisher_names(self, topic: str) -> list[str]:
+        """Fully qualified names of the nodes publishing ``topic`` (one per publisher)."""
+        infos = self.node.get_publishers_info_by_topic(self.node.resolve_topic_name(topic))
+        return sorted(_fqn(i.node_namespace, i.node_name) for i in infos)
 
     def _check_graph(self) -> None:
         """Foreign publishers on the loop's topics; pending model messages."""
         log = self.node.get_logger()
         pending, self._pending = self._pending, []
-        for msg, info, which, seen in pending:
+        for msg, which, seen in pending:
             if time.monotonic() - seen < MODEL_PENDING_S:
-                self._on_model(msg, info, which, seen)
+                self._on_model(msg, which, seen)
             else:
                 log.warning("a model message from a publisher the graph never listed: ignored")
         own = self.node.get_fully_qualified_name()
-
-        def names(topic: str) -> list[str]:
-            infos = self.node.get_publishers_info_by_topic(self.node.resolve_topic_name(topic))
-            return sorted(_fqn(i.node_namespace, i.node_name) for i in infos)
-
+        names = self._publisher_names
+        for which in sorted(self._reread):  # a foreign model publisher gone: read the twin's
+            sub = self._model_subs[which]
+            if set(names(sub.topic_name)) == {self.twin_node}:
+                self._reread.discard(which)
+                self._model_subs[which] = self._subscribe_model(which)
+                self.node.destroy_subscription(sub)
         found = []
         cell = names("load_cell")
         if len(cell) > 1:
             others = [n for n in cell if n != self.twin_node] if self.twin_node in cell else cell
             found.append(f"load_cell has {len(cell)} publishers ({', '.join(others)} foreign)")
         for topic in ("plant_parameters", "chain_parameters"):
-            alien = [
-                n
-                for n in names(topic)
-                if n != self.twin_node or self.model_source.startswith("model_file")
-            ]
+            alien = [n for n in names(topic) if n != self.twin_node]
             if alien:
                 found.append(f"{topic} published by {', '.join(alien)} (not {self.twin_node})")
         commanders = [n for n in names("command") if n != own]
@@ -535,16 +549,6 @@ class ControllerNode:
 
 def _fqn(namespace: str, name: str) -> str:
     return f"{namespace.rstrip('/')}/{name}"
-
-
-def _publisher_gid(info) -> bytes | None:
-    """The publisher's GID from a subscription's message info (None without one)."""
-    if not info:
-        return None
-    gid = info.get("publisher_gid") if isinstance(info, dict) else None
-    if isinstance(gid, dict):
-        gid = gid.get("data")
-    return None if gid is None else bytes(gid)
 
 
 def _load_model_file(path: str, node_fqn: str):

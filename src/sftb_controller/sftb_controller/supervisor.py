@@ -150,7 +150,7 @@ def check_gains(
     m = loop_margins(plant, kp, ki, "deployed", period_s, delay)
     figures = (
         f"GM {_db(m.gain_db)} dB (floor {min_gain_margin_db:g} dB), PM {_db(m.phase_deg)} deg "
-        f"(floor {min_phase_margin_deg:g} deg), spectral radius {m.spectral_radius:.6f}"
+        f"(floor {min_phase_margin_deg:g} deg)"
     )
     where = f"at period {period_s:g} s with {delay} sample(s) of delay"
     if not m.stable:
@@ -161,9 +161,12 @@ def check_gains(
     if m.gain_db < min_gain_margin_db or m.phase_deg < min_phase_margin_deg:
         which = "gain" if m.gain_db < min_gain_margin_db else "phase"
         raise GainRejectedError(
-            f"kp={kp:g}, ki={ki:g}: {which} margin below the floor {where} ({figures})"
+            f"kp={kp:g}, ki={ki:g}: {which} margin below the floor {where} ({figures}, "
+            f"spectral radius {m.spectral_radius:.6f})"
         )
-    return f"kp={kp:g}, ki={ki:g}: stable {where}, {figures}"
+    return (
+        f"kp={kp:g}, ki={ki:g}: stable {where}, {figures}, spectral radius {m.spectral_radius:.6f}"
+    )
 
 
 def check_command_limits(

@@ -38,7 +38,7 @@ def build_parser() -> argparse.ArgumentParser:
         "sftb-controller) by way of a running sftb-optimizer's ~/run_trial, recorded to MCAP "
         "in the optimizer's out_dir, and print its indices. Exit 0: the trial ran; 1: aborted "
         "or failed; 2: bad input, no optimizer, or no result in time. Example: "
-        "sftb-trial --duration 0.2 --kp 1e-7 --ki 1e-6 --trial-id short",
+        "sftb-trial --duration 0.2 --kp 7e-8 --ki 7e-7 --trial-id short",
     )
     add_chirp_options(parser)
     gains = parser.add_argument_group("gains (both or neither; default: keep the controller's)")
