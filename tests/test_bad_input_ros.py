@@ -81,6 +81,12 @@ def test_controller_refuses_bad_samples_gains_and_profiles(procs, ros_node):
                what="the controller's state publisher")  # fmt: skip
     spin_until(ros_node, lambda: plant_pub.get_subscription_count() > 0, what="the plant sub")
 
+    def controller_knows_the_plant() -> bool:  # taken once the graph names its publisher
+        req = SetProfile.Request(profile=profile_msg(amplitude=5e8))
+        return not call(ros_node, SetProfile, "/sftb/controller/set_profile", req).success
+
+    spin_until(ros_node, controller_knows_the_plant, what="the model taken by the controller")
+
     def sample(k: int, pressure: float):
         msg = FluidPressure(fluid_pressure=pressure)
         msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(k * TS_NS, 10**9)

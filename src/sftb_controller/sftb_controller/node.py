@@ -52,13 +52,19 @@ PERIOD_RANGE_S = (1e-5, 1.0)
 MAX_DELAY = 1000
 #: The twin's default node name: the controller's model comes only from this node.
 DEFAULT_TWIN_NODE = "/sftb/twin"
-#: A model that arrives this soon after start [s] is the start-up model: launch gains that
-#: fail on it end the node (exit 1), as gains failing on ``model_file`` do.
-STARTUP_MODEL_WINDOW_S = 3.0
+#: A first model that arrives this soon after start [s] is the start-up model (a running
+#: twin's latched model; discovery takes seconds on a loaded machine): launch gains that fail
+#: on it end the node (exit 1), as gains failing on ``model_file`` do.
+STARTUP_MODEL_WINDOW_S = 10.0
 #: How often the graph is checked for foreign publishers on the loop's topics [s].
 GRAPH_CHECK_PERIOD_S = 0.5
-#: How long a model message whose publisher the graph does not list yet is kept [s].
+#: How long a model message whose publisher the graph does not name yet is kept [s], and
+#: how often it is judged again.
 MODEL_PENDING_S = 5.0
+PENDING_RETRY_S = 0.02
+#: The name given to an endpoint whose node the graph does not know yet.
+UNKNOWN_NODE = "(unnamed yet)"
+_LOOP_TOPICS = ("load_cell", "command", "plant_parameters", "chain_parameters")
 #: Gains that are safe on the default model, for examples (GM 21.7 dB, PM 83 deg, 1e-4 s).
 EXAMPLE_GAINS = (5e-8, 5e-7)
 #: A client names itself by setting this string parameter in the same atomic call as the
@@ -143,6 +149,7 @@ class ControllerNode:
         self._launch_gains = (config.kp, config.ki)
         self._chain_text: str | None = None  # YAML text of the chain description parsed last
         self._pending: list = []  # model messages whose publisher the graph does not list yet
+        self._doubt = False  # the safe hold is for a pending model
         self._foreign_text = ""
         self.sup = LoopSupervisor(
             config, lockstep=self.mode == "lockstep", safe_command_v=self.safe_v,
@@ -177,6 +184,7 @@ class ControllerNode:
         node.add_on_set_parameters_callback(self._on_set_parameters)
         node.create_timer(watchdog_check_period(self.watchdog_s), self._watchdog)
         node.create_timer(GRAPH_CHECK_PERIOD_S, self._check_graph)
+        node.create_timer(PENDING_RETRY_S, self._retry_pending)
         log = node.get_logger()
         log.info(
             f"controller up: mode {self.mode}, period {self.period_s:g} s, delay {self.delay}, "
@@ -376,9 +384,18 @@ class ControllerNode:
         log = self.node.get_logger()
         topic = self._model_subs[which].topic_name
         publishers = self._publisher_names(topic)
-        if not publishers:  # the graph may list the endpoint a little after its data
+        if not publishers or UNKNOWN_NODE in publishers:
+            # the graph lists an endpoint, and then its node, a little after its data; a model
+            # in doubt: the safe command meanwhile (the gains may not suit it)
             self._pending.append((msg, which, first_seen or time.monotonic()))
+            if self.sup.unsafe_reason is None:
+                self._doubt = True
+                self.sup.hold_safe(f"a new model on {topic} awaits its publisher's name")
             return
+        if self._doubt and not self._pending:
+            self._doubt = False
+            if self.sup.unsafe_reason is not None:
+                self.sup.unsafe_reason = None  # the doubt is resolved below, either way
         from_file = self.model_source.startswith("model_file")
         if from_file or set(publishers) != {self.twin_node}:
             why = (
@@ -394,9 +411,10 @@ class ControllerNode:
         except ValueError as exc:
             log.warning(f"model on {topic} from {self.twin_node} rejected: {exc}")
             return
+        first = self.plant is None
         self.plant = model
         self.model_source = f"from the twin {self.twin_node}"
-        self._recheck_gains(topic)
+        self._recheck_gains(topic, first)
 
     def _model_of(self, msg, which: int):
         from sftb_sim.chain import ChainModel, description_from_text
@@ -409,16 +427,17 @@ class ControllerNode:
             self._chain_text = msg.description
         return ChainModel(self._chain, dict(zip(msg.names, msg.values, strict=True)))
 
-    def _recheck_gains(self, topic: str) -> None:
+    def _recheck_gains(self, topic: str, first: bool) -> None:
         """A new model: the gains in force are checked at once; failing ones hold the loop
-        on its safe command (or end the node, for launch gains at start-up)."""
+        on its safe command, or end the node when they are the launch gains and this is the
+        first model, arriving at start-up (a running twin's latched model)."""
         cfg, log = self.sup.pi.config, self.node.get_logger()
         try:
             verdict = check_gains(cfg.kp, cfg.ki, self.envelope, self.plant, self.period_s,
                                   self.delay, *self.floors)  # fmt: skip
         except GainRejectedError as exc:
-            startup = time.monotonic() - self._started < STARTUP_MODEL_WINDOW_S
-            if startup and (cfg.kp, cfg.ki) == self._launch_gains and self._last_header is None:
+            startup = first and time.monotonic() - self._started < STARTUP_MODEL_WINDOW_S
+            if startup and (cfg.kp, cfg.ki) == self._launch_gains:
                 raise SystemExit(
                     f"sftb-controller: start-up gains refused on the model {self.model_source}: "
                     f"{exc}"
@@ -434,19 +453,32 @@ class ControllerNode:
         log.info(f"model {self.model_source} on {topic}: gains in force pass: {verdict}")
 
     def _publisher_names(self, topic: str) -> list[str]:
-        """Fully qualified names of the nodes publishing ``topic`` (one per publisher)."""
+        """Fully qualified names of the nodes publishing ``topic`` (one per publisher;
+        :data:`UNKNOWN_NODE` for an endpoint whose node the graph does not name yet)."""
         infos = self.node.get_publishers_info_by_topic(self.node.resolve_topic_name(topic))
-        return sorted(_fqn(i.node_namespace, i.node_name) for i in infos)
+        return sorted(
+            UNKNOWN_NODE
+            if i.node_name == "_NODE_NAME_UNKNOWN_"
+            else _fqn(i.node_namespace, i.node_name)
+            for i in infos
+        )
 
-    def _check_graph(self) -> None:
-        """Foreign publishers on the loop's topics; pending model messages."""
-        log = self.node.get_logger()
+    def _retry_pending(self) -> None:
+        """Model messages whose publishers the graph did not name yet: judged again."""
+        if not self._pending:
+            return
         pending, self._pending = self._pending, []
         for msg, which, seen in pending:
             if time.monotonic() - seen < MODEL_PENDING_S:
                 self._on_model(msg, which, seen)
             else:
-                log.warning("a model message from a publisher the graph never listed: ignored")
+                self.node.get_logger().warning(
+                    "a model message whose publisher the graph never named: ignored"
+                )
+
+    def _check_graph(self) -> None:
+        """Foreign publishers on the loop's topics; pending model messages."""
+        log = self.node.get_logger()
         own = self.node.get_fully_qualified_name()
         names = self._publisher_names
         for which in sorted(self._reread):  # a foreign model publisher gone: read the twin's
@@ -455,6 +487,8 @@ class ControllerNode:
                 self._reread.discard(which)
                 self._model_subs[which] = self._subscribe_model(which)
                 self.node.destroy_subscription(sub)
+        if any(UNKNOWN_NODE in names(t) for t in _LOOP_TOPICS):
+            return  # an endpoint the graph cannot name yet: judged on the next check
         found = []
         cell = names("load_cell")
         if len(cell) > 1:

@@ -351,7 +351,8 @@ class LoopSupervisor:
             is dropped (no answer; the next answer reports it).
         """
         answered = self._recent.get(stamp_ns)
-        if answered is not None and answered.measurement_pa == pressure_pa:
+        held = self.unsafe_reason is not None or self.foreign_reason is not None
+        if answered is not None and answered.measurement_pa == pressure_pa and not held:
             return answered  # lockstep retransmission: answer again, don't step twice
         newest = self._newest_ns
         restart = newest is not None and (stamp_ns == 0 or stamp_ns - newest > self._max_gap_ns)
@@ -367,7 +368,7 @@ class LoopSupervisor:
                 f"{self.rejected_samples} dropped since start"
             )
             return None
-        if self.unsafe_reason is not None or self.foreign_reason is not None:
+        if held:  # retransmissions included: the answers given before are not safe now
             self._newest_ns = stamp_ns if restart else max(stamp_ns, newest or 0)
             self._armed = self._armed and stamp_ns != 0
             self._resync = False
