@@ -86,6 +86,8 @@ def test_controller_refuses_bad_samples_gains_and_profiles(procs, ros_node):
         return not call(ros_node, SetProfile, "/sftb/controller/set_profile", req).success
 
     spin_until(ros_node, controller_knows_the_plant, what="the model taken by the controller")
+    # a probe accepted before the model was taken installed its profile: clear it
+    assert call(ros_node, SetProfile, "/sftb/controller/set_profile", SetProfile.Request()).success
 
     def sample(k: int, pressure: float):
         msg = FluidPressure(fluid_pressure=pressure)
