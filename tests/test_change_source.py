@@ -32,7 +32,10 @@ def test_verdicts_are_logged_with_the_clients_declared_source(procs, ros_node, r
     lines = [line for line in log.splitlines() if "parameter change" in line]
     assert len(lines) == 4, log
     cli = f"from 'sftb-gains ({getpass.getuser()}@{socket.gethostname()}, pid "
-    assert "kp=2e-07, ki=2e-06 " + cli in lines[0] and lines[0].endswith(": applied")
+    assert "kp=2e-07, ki=2e-06 " + cli in lines[0]
+    assert lines[0].endswith(
+        ": applied: envelope only: no model known, stability and margins not checked"
+    )
     assert cli in lines[1] and "rejected: ki" in lines[1]
     assert "from an unnamed parameter client: applied" in lines[2]
     assert "kp=5e-07, ki=5e-06 from 'a lab script': applied" in lines[3]

@@ -21,8 +21,17 @@ SEED = 3
 TWIN_ARGS = ("sftb-twin", "--ros-args", "-p", "run_steps:=1")
 
 
+SLOW_KP, SLOW_KI = 1e-8, 1e-7  # GM 22.4 dB, PM 102 deg at 5e-4 s (KP, KI fail there)
+
+
+def launch_gains(period: float) -> tuple[float, float]:
+    """Gains that pass the controller's start-up check at ``period``."""
+    return (KP, KI) if period <= 1e-4 else (SLOW_KP, SLOW_KI)
+
+
 def controller_args(period: float = 1e-4) -> tuple[str, ...]:
-    return ("sftb-controller", "--ros-args", "-p", f"kp:={KP}", "-p", f"ki:={KI}",
+    kp, ki = launch_gains(period)
+    return ("sftb-controller", "--ros-args", "-p", f"kp:={kp}", "-p", f"ki:={ki}",
             "-p", f"period:={period}")  # fmt: skip
 
 
@@ -154,5 +163,6 @@ def test_design_failing_margins_at_the_controllers_period_is_not_pushed(procs, r
     assert "not pushed" in res.message and "controller's period 0.0005 s" in res.message
     got = subprocess.run(["sftb-gains", "get"], capture_output=True, text=True, timeout=60,
                          env=procs.env)  # fmt: skip
-    assert f"kp={KP:g}" in got.stdout and f"ki={KI:g}" in got.stdout  # previous gains kept
+    kp, ki = launch_gains(5e-4)
+    assert f"kp={kp:g}" in got.stdout and f"ki={ki:g}" in got.stdout  # previous gains kept
     assert math.isfinite(res.final_iae)
