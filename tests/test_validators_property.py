@@ -8,17 +8,21 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import yaml
+from control_oracle import control_margins
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from sftb_controller.chirp import ChirpError, ChirpProfile
 from sftb_controller.loops import closed_loop_poles
+from sftb_controller.margins import MIN_GAIN_MARGIN_DB, MIN_PHASE_MARGIN_DEG
 from sftb_controller.pi import PIConfig, PIConfigError, PIController
 from sftb_controller.supervisor import (
     FAULT_NON_FINITE_MEASUREMENT,
     FAULT_NONE,
+    FAULT_SAMPLE_REJECTED,
     FAULT_STAMP_ORDER,
     GainEnvelope,
     GainRejectedError,
@@ -133,15 +137,23 @@ def test_a_pair_with_one_bad_gain_is_refused_naming_that_gain(good, bad, which):
 
 @settings(max_examples=25, deadline=None)
 @given(kp=st.floats(1e-9, 2e-6), ki=st.floats(1e-8, 1e-4), period=st.sampled_from([1e-4, 1e-3]))
-def test_gains_are_accepted_exactly_when_the_deployed_loop_is_stable(kp, ki, period):
+def test_gains_are_accepted_exactly_when_the_deployed_loop_is_stable_with_margin(kp, ki, period):
+    """Oracle: the closed-loop poles for stability, python-control for the margins."""
     stable = closed_loop_poles(NOMINAL, kp, ki, "deployed", period, 1).stable
+    gm, pm = control_margins(NOMINAL, kp, ki, period)
+    if stable:  # no verdict asked of the checks within a hair of a floor
+        assume(abs(gm - MIN_GAIN_MARGIN_DB) > 0.01 and abs(pm - MIN_PHASE_MARGIN_DEG) > 0.05)
+    good = stable and gm >= MIN_GAIN_MARGIN_DB and pm >= MIN_PHASE_MARGIN_DEG
     try:
-        check_gains(kp, ki, GainEnvelope(), NOMINAL, period, 1)
+        verdict = check_gains(kp, ki, GainEnvelope(), NOMINAL, period, 1)
     except GainRejectedError as exc:
-        assert not stable
-        assert f"kp={kp:g}, ki={ki:g}: closed loop unstable at period {period:g} s" in str(exc)
+        assert not good, exc
+        why = "closed loop unstable" if not stable else "margin below the floor"
+        assert str(exc).startswith(f"kp={kp:g}, ki={ki:g}: ") and why in str(exc)
+        assert f"at period {period:g} s" in str(exc)
+        assert "(floor 6 dB)" in str(exc) and "(floor 45 deg)" in str(exc)
     else:
-        assert stable
+        assert good and "stable at period" in verdict
 
 
 @FAST
@@ -167,6 +179,17 @@ def test_gain_envelope_rules(values):
 
 
 NUMERIC_FIELDS = [n for n in FIELD_NAMES if n != "model"]
+#: The plausible ranges (issue 13), written out from Table 1 as the oracle: a factor 1000 either
+#: way (0 allowed for the dampers), the noise variance in [0, 1e12] Pa^2.
+_TABLE1 = {
+    "m1": 0.280, "m2": 1.700, "m3": 0.4977, "k0": 60577.0, "k12": 17512.0, "ks": 630.0,
+    "kc": 1.05e9, "kt": 1e9, "b1": 100.0, "b2": 1000.0, "bt": 1.0, "cs": 0.001,
+    "sensor_gain": 1.0, "sensor_pole": 0.1,
+}  # fmt: skip
+PLAUSIBLE = {
+    **{n: (0.0 if n in ("b1", "b2", "bt") else v / 1e3, v * 1e3) for n, v in _TABLE1.items()},
+    "noise_variance": (0.0, 1e12),
+}
 
 
 @FAST
@@ -179,16 +202,42 @@ def test_a_rejected_plant_change_names_the_field_and_keeps_the_old_model(name, v
     non_negative = name in ("b1", "b2", "bt", "noise_variance")
     number = not isinstance(value, bool) and isinstance(value, (int, float))
     ok = number and math.isfinite(value) and (value >= 0 if non_negative else value > 0)
+    low, high = PLAUSIBLE[name]
+    plausible = ok and low <= value <= high
     try:
         after = before.replace(**{name: value})
     except ParameterError as exc:
-        assert not ok
+        assert not plausible
         text = str(exc)
-        assert text.startswith(f"{name}: must be"), text
-        assert any(r in text for r in ("real number", "finite and > 0", "finite and >= 0"))
+        assert text.startswith(f"{name}: must"), text
+        rules = ("real number", "finite and > 0", "finite and >= 0", "must lie in [")
+        assert any(r in text for r in rules), text
+        if ok:  # a finite number of the right sign, outside its plausible range
+            assert f"must lie in [{low:g}, {high:g}]" in text, text
         assert before == NOMINAL.replace(k12=2e4)  # frozen: the old model is intact
     else:
-        assert ok and getattr(after, name) == float(value)
+        assert plausible and getattr(after, name) == float(value)
+
+
+@FAST
+@given(
+    name=st.sampled_from(NUMERIC_FIELDS),
+    exponent=st.floats(-300.0, 300.0),
+)
+def test_plant_values_are_accepted_exactly_within_their_plausible_range(name, exponent):
+    """Issue 13: a model value far from Table 1 (m1 = 1e-300, k0 = 1e300) is refused, so
+    that no accepted model breaks a computation; every accepted one gives finite poles."""
+    value = 10.0**exponent
+    low, high = PLAUSIBLE[name]
+    try:
+        p = NOMINAL.replace(**{name: value})
+    except ParameterError as exc:
+        assert not low <= value <= high, exc
+        assert str(exc).startswith(f"{name}: must lie in [{low:g}, {high:g}]"), exc
+    else:
+        assert low <= value <= high
+        poles = closed_loop_poles(p, 5e-8, 5e-7, "deployed", TS, 1).poles
+        assert np.all(np.isfinite(poles))
 
 
 @FAST
@@ -382,12 +431,22 @@ def test_samples_never_give_a_bad_command_and_bad_ones_change_nothing(events, lo
     sup.setpoint_pa = 1e4
     newest = None  # newest stamp answered in order
     recent: dict[int, object] = {}  # the latest stepped answers, by stamp
+    rejected = False  # a dropped sample is reported with the next stepped answer
     for move, pressure in events:
         k = 0 if newest is None else newest // TS_NS
         k = {"next": k + 1, "same": k, "skip": k + 3, "back": max(k - 2, 1), "zero": 0}[move]
         stamp = k * TS_NS
         integral = sup.pi.integral_v
         out = sup.on_sample(stamp, pressure)
+        if (
+            stamp == 0
+            and newest is not None
+            and not (stamp in recent and recent[stamp].measurement_pa == pressure)
+        ):
+            # no trial handshake: a stamp-0 sample is dropped, the law untouched (issue 13)
+            assert out is None and sup.pi.integral_v == integral
+            rejected = True
+            continue
         assert math.isfinite(out.command_v) and out.stamp_ns == stamp
         if stamp in recent and recent[stamp].measurement_pa == pressure:
             assert out == recent[stamp]  # retransmission: the same answer, the law not stepped
@@ -405,11 +464,12 @@ def test_samples_never_give_a_bad_command_and_bad_ones_change_nothing(events, lo
             what = "went backwards" if stamp < newest else "repeated with another value"
             assert what in out.fault_text
             continue
-        if stamp == 0:
-            recent.clear()  # a new episode
         assert not out.safe
         skipped = newest is not None and stamp > newest + TS_NS
-        if lockstep and skipped:
+        if rejected:
+            assert out.fault_code == FAULT_SAMPLE_REJECTED and "stamped 0" in out.fault_text
+            rejected = False
+        elif lockstep and skipped:
             gap = (stamp - newest) // TS_NS - 1
             assert out.fault_code == FAULT_STAMP_ORDER
             assert f"measurement stamp skipped {gap} sample(s)" in out.fault_text
