@@ -37,6 +37,8 @@ from sftb_controller.supervisor import (
 )
 from sftb_sim.contracts import ACTUATOR_LIMITS_V, DEFAULT_DELAY, DEFAULT_PERIOD_S, SAFE_COMMAND_V
 from sftb_sim.rosutil import (
+    UNKNOWN_NODE,
+    publisher_nodes,
     reject_unknown_parameters,
     run_node,
     sample_qos,
@@ -63,7 +65,6 @@ GRAPH_CHECK_PERIOD_S = 0.5
 MODEL_PENDING_S = 5.0
 PENDING_RETRY_S = 0.02
 #: The name given to an endpoint whose node the graph does not know yet.
-UNKNOWN_NODE = "(unnamed yet)"
 _LOOP_TOPICS = ("load_cell", "command", "plant_parameters", "chain_parameters")
 #: Gains that are safe on the default model, for examples (GM 21.7 dB, PM 83 deg, 1e-4 s).
 EXAMPLE_GAINS = (5e-8, 5e-7)
@@ -454,15 +455,7 @@ class ControllerNode:
         log.info(f"model {self.model_source} on {topic}: gains in force pass: {verdict}")
 
     def _publisher_names(self, topic: str) -> list[str]:
-        """Fully qualified names of the nodes publishing ``topic`` (one per publisher;
-        :data:`UNKNOWN_NODE` for an endpoint whose node the graph does not name yet)."""
-        infos = self.node.get_publishers_info_by_topic(self.node.resolve_topic_name(topic))
-        return sorted(
-            UNKNOWN_NODE
-            if i.node_name == "_NODE_NAME_UNKNOWN_"
-            else _fqn(i.node_namespace, i.node_name)
-            for i in infos
-        )
+        return publisher_nodes(self.node, topic)
 
     def _retry_pending(self) -> None:
         """Model messages whose publishers the graph did not name yet: judged again."""
@@ -580,10 +573,6 @@ class ControllerNode:
         st.fault_text = out.fault_text
         st.rejected_samples = self.sup.rejected_samples
         self.pub_state.publish(st)
-
-
-def _fqn(namespace: str, name: str) -> str:
-    return f"{namespace.rstrip('/')}/{name}"
 
 
 def _load_model_file(path: str, node_fqn: str):

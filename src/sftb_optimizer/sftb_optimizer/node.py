@@ -62,6 +62,7 @@ from sftb_sim.rosutil import (
     apply_network_defaults,
     message_to_dict,
     parameter_type_reason,
+    publisher_nodes,
     reject_unknown_parameters,
 )
 
@@ -293,8 +294,7 @@ class OptimizerNode:
 
     def _publishers(self, name: str) -> list[str]:
         """Full names of the nodes publishing the namespace's topic ``name``."""
-        infos = self.loop_node.get_publishers_info_by_topic(self._topic(name))
-        return [f"{i.node_namespace.rstrip('/')}/{i.node_name}" for i in infos]
+        return publisher_nodes(self.loop_node, self._topic(name))
 
     def _loop_publisher_problem(self, strict: bool = True) -> str:
         """A second (or, ``strict``, foreign) publisher on load_cell, command or the model

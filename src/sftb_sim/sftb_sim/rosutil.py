@@ -297,7 +297,32 @@ def sample_writer_qos(realtime: bool) -> Any:
 PUBLISHER_DISCOVERY_S = 5.0
 #: Unnamed publisher (node name not yet discovered): wait this much longer for its name [s].
 NODE_NAME_DISCOVERY_S = 2.0
-_UNKNOWN_NODE = "_NODE_NAME_UNKNOWN_"
+#: What :func:`publisher_nodes` lists for an endpoint whose node discovery has not named yet.
+UNKNOWN_NODE = "(a node not yet named)"
+_RMW_UNKNOWN_NODE = "_NODE_NAME_UNKNOWN_"
+
+
+def publisher_nodes(node: Any, topic: str) -> list[str]:
+    """Fully qualified names of the nodes publishing ``topic``, one per publisher, sorted.
+
+    The graph's word, the only attribution these wheels give (no DDS security, and the
+    EventsExecutor gives no sender per message): an endpoint whose node the graph does not
+    name yet is listed as :data:`UNKNOWN_NODE`.
+
+    Parameters
+    ----------
+    node
+        The rclpy node whose graph cache is asked.
+    topic
+        Topic name, relative to the node's namespace or absolute.
+    """
+    infos = node.get_publishers_info_by_topic(node.resolve_topic_name(topic))
+    return sorted(
+        UNKNOWN_NODE
+        if _RMW_UNKNOWN_NODE in i.node_name + i.node_namespace
+        else f"{i.node_namespace.rstrip('/')}/{i.node_name}"
+        for i in infos
+    )
 
 
 def other_publishers(
@@ -328,22 +353,20 @@ def other_publishers(
     """
     import time
 
-    name = node.resolve_topic_name(topic)
     me = f"{node.get_namespace().rstrip('/')}/{node.get_name()}"
     deadline = time.monotonic() + discovery_s
     named_by = None
     while True:
-        infos = node.get_publishers_info_by_topic(name)
-        names = [f"{i.node_namespace.rstrip('/')}/{i.node_name}" for i in infos]
+        names = publisher_nodes(node, topic)
         for _ in range(own):
             if me in names:
                 names.remove(me)
         now = time.monotonic()
         if names and named_by is None:
             named_by = now + NODE_NAME_DISCOVERY_S
-        unnamed = any(_UNKNOWN_NODE in n for n in names)
+        unnamed = UNKNOWN_NODE in names
         if (names and (not unnamed or now >= named_by)) or (not names and now >= deadline):
-            return sorted({"(a node not yet named)" if _UNKNOWN_NODE in n else n for n in names})
+            return sorted(set(names))
         time.sleep(0.05)
 
 

@@ -65,7 +65,14 @@ from sftb_sim.chain import (
 )
 from sftb_sim.contracts import ACTUATOR_LIMITS_V, SAFE_COMMAND_V
 from sftb_sim.plant import PARAMETER_NAMES, ParameterError, PlantParameters
-from sftb_sim.rosutil import reject_unknown_parameters, run_node, sample_qos, sample_writer_qos
+from sftb_sim.rosutil import (
+    UNKNOWN_NODE,
+    publisher_nodes,
+    reject_unknown_parameters,
+    run_node,
+    sample_qos,
+    sample_writer_qos,
+)
 from sftb_sim.twin_core import LOCKSTEP_MAX_IN_FLIGHT, DiscreteTwin
 
 MODES = ("lockstep", "realtime")
@@ -363,16 +370,15 @@ class TwinNode:
 
     def _other_load_cell_publishers(self) -> None:
         """Add the other nodes the graph lists on our load_cell topics to ``_suspects``."""
-        me = (self.node.get_name(), self.node.get_namespace())
+        me = f"{self.node.get_namespace().rstrip('/')}/{self.node.get_name()}"
         for channel in self.channels:
             topic = channel.pub_sample.topic_name
-            names = [(i.node_name, i.node_namespace)
-                     for i in self.node.get_publishers_info_by_topic(topic)]  # fmt: skip
+            names = publisher_nodes(self.node, topic)
             if me in names:
                 names.remove(me)  # our own publisher (another twin may share our name)
-            for n, ns in names:
-                if "_UNKNOWN_" not in n + ns:  # not yet named by discovery: next time
-                    self._suspects.setdefault(f"{ns.rstrip('/')}/{n}", topic)
+            for name in names:
+                if name != UNKNOWN_NODE:  # not yet named by discovery: next time
+                    self._suspects.setdefault(name, topic)
 
     def _refuse_live_others(self) -> None:
         """SystemExit naming the first suspect that answers a probe (each probed once)."""
