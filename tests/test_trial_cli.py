@@ -7,6 +7,7 @@ import re
 import signal
 import subprocess
 import time
+from pathlib import Path
 
 import pytest
 from conftest import spin_until
@@ -108,10 +109,16 @@ def test_optimize_progress_result_rejection_and_cancel(procs, ros_node, tmp_path
     out = run(procs, "sftb-optimize", "--mode", "controller", "--starts", "1", "--push",
               timeout=300)  # fmt: skip
     assert out.returncode == 0, out.stdout + out.stderr
-    progress = [ln for ln in out.stderr.splitlines() if " evaluations, best IAE " in ln]
+    # Not a terminal: a line per phase, then the closing totals.
+    progress = [ln for ln in out.stderr.splitlines()
+                if re.match(r"sftb-optimize: \w+: \d+ evaluations, best IAE ", ln)]  # fmt: skip
     assert progress and progress[0].startswith("sftb-optimize: searching: ")
     assert progress[-1].startswith("sftb-optimize: verifying: ")
     assert "converged" in out.stdout.splitlines()[0] and "  pushed: yes" in out.stdout
+    # The closing totals on stderr; the run's report, the file to open next, printed last.
+    assert re.match(r"sftb-optimize: converged after \d+ evaluations", out.stderr.splitlines()[-1])
+    report = Path(out.stdout.splitlines()[-1].removeprefix("report: "))
+    assert report.is_absolute() and report.is_file() and report.suffix == ".html"
     live, predicted = re.search(r"; live (\S+) vs predicted (\S+)", out.stdout).groups()
     assert live == predicted and "parameters: unchanged" in out.stdout
     kp = float(out.stdout.split("gains: kp ")[1].split(" -> ")[1].split()[0])

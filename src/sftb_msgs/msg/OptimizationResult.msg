@@ -30,3 +30,4 @@ uint64 evaluations               # objective evaluations [count]
 float64 wall_time_s              # wall time [s]
 bool pushed                      # gains were set on the controller
 string mcap_path                 # recording of the run
+string report_path               # the run's self-contained HTML report (loop views, constraints, verification)

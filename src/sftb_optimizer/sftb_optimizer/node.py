@@ -1171,7 +1171,8 @@ class OptimizerNode:
             "convergence": self.out_dir / f"{run_id}-convergence.png",
             "parametric sensitivities": self.out_dir / f"{run_id}-sensitivity.png",
         })  # fmt: skip
-        self.node.get_logger().info(f"optimize run {run_id}: report {report}")
+        out.report_path = str(Path(report).resolve())
+        self.node.get_logger().info(f"optimize run {run_id}: report {out.report_path}")
 
 
 #: Topics of an optimize-*.mcap file: one OptimizationStep per history entry, then the

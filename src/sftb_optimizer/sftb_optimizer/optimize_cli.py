@@ -4,7 +4,9 @@ Sends one sftb_msgs/Optimize goal: the optimizer co-designs from the live design
 plant, the controller's gains) on the deployed loop, verifies the result by a live chirp
 trial and, with ``--push``, leaves the gains on the controller if the design holds its
 margins at the controller's period and delay and the live trial matches the prediction.
-Progress from the action's feedback goes to stderr, one line per feedback; Ctrl-C cancels
+Progress from the action's feedback goes to stderr: on a terminal one updating line (phase,
+evaluations, best index, elapsed and ETA), otherwise a line per phase; a closing line gives
+the totals (also after a cancel). Ctrl-C cancels
 the goal (the optimizer reports the best design so far and pushes nothing), a second Ctrl-C
 stops waiting. The result goes to stdout (``--json``: the whole
 sftb_msgs/OptimizationResult).
@@ -127,6 +129,78 @@ def progress_line(fb: Any, objective: str, elapsed_s: float) -> str:
     )
 
 
+class ProgressView:
+    """The goal's progress on ``stream``: one updating line on a terminal (tqdm), a line per
+    phase otherwise, and a closing line with the totals (what was done, not 100 %, after a
+    cancel; the elapsed time up to the result, not to the last feedback).
+
+    Parameters
+    ----------
+    objective
+        Name of the index ``best_iae`` holds.
+    stream
+        Where the progress goes (stderr).
+    terminal
+        Whether ``stream`` is a terminal (default: ask it).
+    """
+
+    def __init__(self, objective: str, stream: Any = None, terminal: bool | None = None) -> None:
+        self.objective = objective
+        self.stream = sys.stderr if stream is None else stream
+        self.terminal = self.stream.isatty() if terminal is None else terminal
+        self.started = time.monotonic()
+        self.last: Any = None
+        self._phase = ""
+        self._bar: Any = None  # drawn from the first feedback on (after the goal's messages)
+
+    def update(self, fb: Any) -> None:
+        """Show one sftb_msgs/Optimize feedback."""
+        self.last = fb
+        if self.terminal:
+            if self._bar is None:
+                from tqdm import tqdm
+
+                self._bar = tqdm(
+                    total=100, file=self.stream, leave=True,
+                    bar_format="{desc} {percentage:3.0f}%|{bar:20}| {elapsed}<{remaining} "
+                    "{postfix}",
+                )  # fmt: skip
+            best = f"{fb.best_iae:.6g}" if math.isfinite(fb.best_iae) else "-"
+            self._bar.set_description_str(f"{PROG}: {fb.phase}", refresh=False)
+            self._bar.set_postfix_str(
+                f"{fb.evaluations} evaluations, best {self.objective.upper()} {best}",
+                refresh=False,
+            )
+            self._bar.n = round(100.0 * min(max(fb.progress, 0.0), 1.0))
+            self._bar.refresh()
+        elif fb.phase != self._phase:
+            elapsed = time.monotonic() - self.started
+            print(progress_line(fb, self.objective, elapsed), file=self.stream, flush=True)
+        self._phase = fb.phase
+
+    def end_line(self) -> None:
+        """End the updating line where it stopped (before other messages)."""
+        if self._bar is not None:
+            self._bar.close()
+
+    def close(self, status: str) -> str:
+        """End the view; print and return the closing line for the run's ``status``."""
+        self.end_line()
+        elapsed = time.monotonic() - self.started
+        fb = self.last
+        if fb is None:
+            line = f"{PROG}: {status} after {elapsed:.1f} s (no progress was reported)"
+        else:
+            best = f"{fb.best_iae:.6g}" if math.isfinite(fb.best_iae) else "-"
+            line = (
+                f"{PROG}: {status} after {fb.evaluations} evaluations, best "
+                f"{self.objective.upper()} {best}, {fb.progress:.0%} of the planned work done, "
+                f"{elapsed:.1f} s"
+            )
+        print(line, file=self.stream, flush=True)
+        return line
+
+
 def _changes(initial: Any, final: Any) -> str:
     """The plant parameters that differ between two sftb_msgs/PlantParameters."""
     names = [n for n in final.get_fields_and_field_types() if n not in ("header", "model")]
@@ -191,6 +265,8 @@ def summary(result: Any, push: bool) -> str:
         f"  {result.evaluations} evaluations, {result.wall_time_s:.1f} s; recording: "
         f"{result.mcap_path or '-'}",
     ]
+    if result.report_path:  # last: the file a person opens next
+        lines.append(f"report: {result.report_path}")
     return "\n".join(lines)
 
 
@@ -211,11 +287,10 @@ def _run(node: Any, client: Any, goal: Any, args: argparse.Namespace, node_name:
     executor = SingleThreadedExecutor(context=node.context)
     executor.add_node(node)
     deadline = time.monotonic() + args.timeout
-    started = time.monotonic()
+    view = ProgressView(args.objective)
 
     def feedback(msg: Any) -> None:
-        line = progress_line(msg.feedback, args.objective, time.monotonic() - started)
-        print(line, file=sys.stderr, flush=True)
+        view.update(msg.feedback)
 
     interrupts: list[int] = []
     previous = signal.signal(signal.SIGINT, lambda *_: interrupts.append(1))
@@ -257,7 +332,9 @@ def _run(node: Any, client: Any, goal: Any, args: argparse.Namespace, node_name:
             executor.spin_once(timeout_sec=0.1)
     finally:
         signal.signal(signal.SIGINT, previous)
+        view.end_line()
     res = result.result().result.result
+    view.close(res.status)
     if res.status == OptimizationResult.STATUS_CANCELED:
         print(f"{PROG}: goal canceled", file=sys.stderr)
     elif cancel_sent:
