@@ -113,11 +113,21 @@ class Peer:
             cmd.header = msg.header
             cmd.command_v = cmd.unsaturated_v = command_for(len(self.sent))
             self.sent.append(cmd.command_v)
-        self.pub.publish(cmd)
+            pub = self.pub
+        pub.publish(cmd)
 
     def _on_state(self, msg) -> None:
         with self.lock:
             self.states.append(msg)
+
+    def stop_answering(self) -> None:
+        """Leave the commands to a real controller: stop answering and remove the command
+        publisher (a controller takes a second publisher on its command topic for a rogue
+        one and holds its safe value while it exists)."""
+        with self.lock:
+            self.answering = False
+            pub, self.pub = self.pub, None
+        self.node.destroy_publisher(pub)
 
     def count(self) -> int:
         with self.lock:
@@ -464,7 +474,7 @@ def test_real_controller_cannot_tell_the_rig_from_the_twin(procs, peer):
     from sftb_msgs.msg import ControllerState
 
     ns = peer.node.get_namespace()
-    peer.answering = False  # the real controller answers
+    peer.stop_answering()  # the real controller answers
     loop = UdpLoop(procs, ns)
     controller = procs.start(
         shutil.which("sftb-controller"), "--namespace", ns, "--ros-args",

@@ -541,31 +541,29 @@ def kill_everything_in_turn(
     return quiet
 
 
-def victims_of(ns: str, tmp_path: Path, optimizer: bool) -> dict[str, tuple[tuple, str, str]]:
+def victims_of(ns: str, tmp_path: Path) -> dict[str, tuple[tuple, str, str]]:
     """The processes a round kills before the twin: an observer (receiving), a recorder
     (subscribed to the loop's topics), the optimizer (up; idle, it reads controller_state)."""
-    victims = {
+    return {
         "observer": ((sys.executable, str(OBSERVER), "--namespace", ns), "stdout", "ready"),
         "recorder": (
             ("sftb-mcap", "record", "--namespace", ns, "--out", str(tmp_path / "rec.mcap")),
             "stdout",
             f"subscribed to {ns}/controller_state",
         ),
-    }
-    if optimizer:
-        victims["optimizer"] = (
+        "optimizer": (
             ("sftb-optimizer", "--namespace", ns, "--ros-args", "-p", f"out_dir:={tmp_path}"),
             "stderr",
             "optimizer up",
-        )
-    return victims
+        ),
+    }
 
 
 @pytest.mark.slow
 def test_lockstep_safe_command_on_time_after_20_rounds_of_kills(procs, ros_node, tmp_path):
     controller = procs.start(*controller_args())
     watch = CommandWatch(ros_node, "/sftb")
-    victims = victims_of("/sftb", tmp_path, optimizer=True)
+    victims = victims_of("/sftb", tmp_path)
     free_twin = ("sftb-twin",)  # runs freely from its start (TWIN_ARGS holds until a trial)
     kill_everything_in_turn(procs, watch, controller, free_twin, victims, LOCKSTEP_WATCHDOG_FLOOR_S)
 
@@ -577,7 +575,7 @@ def test_realtime_safe_command_on_time_after_20_rounds_of_kills(procs, ros_node,
     watch = CommandWatch(ros_node, ns)
     twin = ("sftb-twin", "--namespace", ns, "--ros-args", "-p", "mode:=realtime",
             "-p", f"period:={PERIOD_S}")  # fmt: skip
-    victims = victims_of(ns, tmp_path, optimizer=False)
+    victims = victims_of(ns, tmp_path)
     kill_everything_in_turn(procs, watch, controller, twin, victims, WATCHDOG_PERIODS * PERIOD_S)
 
 
