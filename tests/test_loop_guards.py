@@ -46,14 +46,23 @@ def request_trial(node, trial_id: str, duration_s: float = 0.2):
     return client.call_async(req)
 
 
-def under_way(node, states: list) -> None:
-    """Spin until ``states`` (controller_state messages) show a trial past 1 ms."""
+def under_way(node, states: list, future=None) -> None:
+    """Spin until ``states`` (controller_state messages) show a trial past 1 ms; with the
+    trial's ``future``, fail saying why if the trial ended first."""
+
+    def ended() -> bool:
+        return future is not None and future.done()
+
     spin_until(
         node,
-        lambda: any(s.header.stamp.nanosec > 1_000_000 for s in states),
+        lambda: ended() or any(s.header.stamp.nanosec > 1_000_000 for s in states),
         60,
         what="a trial under way",
     )
+    if ended():
+        result = future.result().result
+        pytest.fail(f"trial {result.trial_id} ended before it ran: {result.status}: "
+                    f"{result.message}")  # fmt: skip
 
 
 def run_trial(node, trial_id: str, duration_s: float = 0.2, timeout_s: float = 60.0):
@@ -128,7 +137,7 @@ def test_a_rogue_command_writer_is_named_and_the_loop_put_to_rest(procs, ros_nod
     ros_node.create_subscription(ControllerState, "/sftb/controller_state", states.append, 100)
     # A rogue node of our own starts publishing on the command topic during a trial.
     future = request_trial(ros_node, "rogue", duration_s=2.0)
-    under_way(ros_node, states)
+    under_way(ros_node, states, future)
     rogue = rclpy.create_node("node", namespace="/rogue", context=ros_node.context)
     pub = rogue.create_publisher(ActuatorCommand, "/sftb/command", sample_qos())
     try:
@@ -156,7 +165,7 @@ def test_a_rogue_command_writer_is_named_and_the_loop_put_to_rest(procs, ros_nod
     # rest, and SIGCONT does not resume the aborted chirp.
     states.clear()
     future = request_trial(ros_node, "stopped", duration_s=2.0)
-    under_way(ros_node, states)
+    under_way(ros_node, states, future)
     twin.send_signal(signal.SIGSTOP)
     try:
         spin_until(ros_node, future.done, 60, what="the stalled trial's end")
