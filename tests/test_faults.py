@@ -487,11 +487,16 @@ def test_controller_restarted_mid_trial_the_trial_is_aborted_not_misreported(
     assert result.status == "aborted", result.message
     # Either the new controller's states differ from the profile, or its first state went
     # out before the optimizer's subscription had matched it (volatile: lost), which ends
-    # as a stall at that sample. Never "ok".
+    # as a stall at that sample, or the new controller holds its safe value until it has
+    # judged the gains on the twin's model (a fault the trial names). Never "ok".
     assert (
-        "reference differs from the trial's profile" in result.message
-        and "restarted during the trial?" in result.message
-    ) or "the loop stalled" in result.message, result.message
+        (
+            "reference differs from the trial's profile" in result.message
+            and "restarted during the trial?" in result.message
+        )
+        or "the loop stalled" in result.message
+        or "controller fault FAULT_GAINS_UNSAFE" in result.message
+    ), result.message
     check_mcap(result.mcap_path)  # still a complete recording of what happened
 
 

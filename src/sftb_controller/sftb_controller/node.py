@@ -53,7 +53,6 @@ PERIOD_RANGE_S = (1e-5, 1.0)
 #: Most command delay [samples] (the loop models grow with it).
 MAX_DELAY = 1000
 #: The twin's default node name: the controller's model comes only from this node.
-DEFAULT_TWIN_NODE = "/sftb/twin"
 #: A first model that arrives this soon after start [s] is the start-up model (a running
 #: twin's latched model; discovery takes seconds on a loaded machine): launch gains that fail
 #: on it end the node (exit 1), as gains failing on ``model_file`` do.
@@ -91,8 +90,9 @@ def build_parser() -> argparse.ArgumentParser:
         f"mode {'|'.join(MODES)}; read-only: actuator_limits [V] (default "
         f"{list(ACTUATOR_LIMITS_V)}), safe_command_v [V] (default {SAFE_COMMAND_V:g}), "
         f"min_gain_margin_db (default {MIN_GAIN_MARGIN_DB:g}), min_phase_margin_deg (default "
-        f"{MIN_PHASE_MARGIN_DEG:g}), twin_node (the only model source, default "
-        f"{DEFAULT_TWIN_NODE}), model_file (a rig's model: a params file as sftb-calibrate "
+        f"{MIN_PHASE_MARGIN_DEG:g}), twin_node (the only model source; default: the node "
+        "'twin' of the controller's namespace, or of the one above for a chain rig's channel "
+        "namespace), model_file (a rig's model: a params file as sftb-calibrate "
         "writes it, or 'nominal' for Table 1; without any model the gain checks are "
         "envelope-only).",
     )
@@ -129,7 +129,7 @@ class ControllerNode:
             "gain_envelope": GainEnvelope().as_list(), "mode": "lockstep",
             "actuator_limits": list(ACTUATOR_LIMITS_V), "safe_command_v": SAFE_COMMAND_V,
             "min_gain_margin_db": MIN_GAIN_MARGIN_DB, "min_phase_margin_deg": MIN_PHASE_MARGIN_DEG,
-            "twin_node": DEFAULT_TWIN_NODE, "model_file": "",
+            "twin_node": "", "model_file": "",
             SOURCE_PARAMETER: "",
         }  # fmt: skip
         p = {
@@ -248,7 +248,8 @@ class ControllerNode:
         if not 0.0 < pm < 180.0:
             raise ValueError(f"min_phase_margin_deg: must lie in (0, 180) deg (got {pm:g})")
         self.floors = (gm, pm)
-        self.twin_node = "/" + str(p["twin_node"]).strip("/")
+        self._twin_choices = twin_candidates(self.node.get_namespace(), str(p["twin_node"]))
+        self.twin_node = self._twin_choices[0]  # pinned by the first model it sends
 
     def _model_from_file(self, spec: str):
         """The model of ``model_file``: (None, reason) without one, Table 1 for ``nominal``."""
@@ -399,6 +400,8 @@ class ControllerNode:
             if self.sup.unsafe_reason is not None:
                 self.sup.unsafe_reason = None  # the doubt is resolved below, either way
         from_file = self.model_source.startswith("model_file")
+        if not from_file and len(set(publishers)) == 1 and publishers[0] in self._twin_choices:
+            self.twin_node, self._twin_choices = publishers[0], (publishers[0],)  # paired
         if from_file or set(publishers) != {self.twin_node}:
             why = (
                 "the controller uses model_file"
@@ -486,10 +489,11 @@ class ControllerNode:
         found = []
         cell = names("load_cell")
         if len(cell) > 1:
-            others = [n for n in cell if n != self.twin_node] if self.twin_node in cell else cell
+            twins = [n for n in cell if n in self._twin_choices][:1]
+            others = [n for n in cell if n not in twins]
             found.append(f"load_cell has {len(cell)} publishers ({', '.join(others)} foreign)")
         for topic in ("plant_parameters", "chain_parameters"):
-            alien = [n for n in names(topic) if n != self.twin_node]
+            alien = [n for n in names(topic) if n not in self._twin_choices]
             if alien:
                 found.append(f"{topic} published by {', '.join(alien)} (not {self.twin_node})")
         commanders = [n for n in names("command") if n != own]
@@ -573,6 +577,25 @@ class ControllerNode:
         st.fault_text = out.fault_text
         st.rejected_samples = self.sup.rejected_samples
         self.pub_state.publish(st)
+
+
+def twin_candidates(namespace: str, twin_node: str) -> tuple[str, ...]:
+    """The nodes whose model a controller in ``namespace`` takes: ``twin_node`` when given,
+    else the node ``twin`` of its namespace or of the one above (a chain rig's channel
+    controller in ``/sftb/left`` pairs with ``/sftb/twin``), the first to send a model.
+
+    Parameters
+    ----------
+    namespace
+        The controller's namespace (absolute).
+    twin_node
+        The ``twin_node`` parameter ("" for the default).
+    """
+    if twin_node.strip("/"):
+        return ("/" + twin_node.strip("/"),)
+    ns = namespace.rstrip("/")
+    parent = ns.rsplit("/", 1)[0]
+    return tuple(dict.fromkeys((f"{ns}/twin", f"{parent}/twin")))
 
 
 def _load_model_file(path: str, node_fqn: str):

@@ -698,10 +698,11 @@ class LoopClient:
                 f"(start {program} in {self._ns or '/'})"
             ) from None
 
-    def require_partners(self) -> None:
-        """The twin's reset and the controller's profile service, each within
-        :data:`PARTNER_S` (:meth:`require_service`)."""
-        self.require_service(self._reset, "twin", "sftb-twin")
+    def require_partners(self, twin: bool = True) -> None:
+        """The twin's reset (``twin``: a rig has none) and the controller's profile service,
+        each within :data:`PARTNER_S` (:meth:`require_service`)."""
+        if twin:
+            self.require_service(self._reset, "twin", "sftb-twin")
         self.require_service(self._profile, "controller", "sftb-controller")
 
     def rest(self, loops: list[tuple[object, _StateCollector, ChirpProfile]]) -> None:

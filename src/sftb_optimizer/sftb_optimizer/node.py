@@ -364,7 +364,7 @@ class OptimizerNode:
             check_duration(profile.duration_s)
             self.out_dir.mkdir(parents=True, exist_ok=True)
             check_new_trial_id(self.out_dir, trial_id)
-            self.client.require_partners()
+            self.client.require_partners(twin=self.source == "twin")
             self._require_one_loop()
         except (TrialRequestError, LiveLoopError, OSError) as exc:
             result.status = (
