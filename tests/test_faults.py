@@ -65,6 +65,7 @@ from sftb_optimizer.mcap_io import (
 from sftb_optimizer.simulate import simulate_trial
 from sftb_sim.plant import PlantParameters
 from sftb_sim.rosutil import FASTDDS_PROFILES, sample_qos, watchdog_check_period
+from sftb_sim.twin_core import LOCKSTEP_MAX_IN_FLIGHT
 
 pytestmark = pytest.mark.ros
 
@@ -198,7 +199,6 @@ class LoopWatch:
 
         self.node = node
         self.clock_ns = -1
-        self.clock_wall = 0.0  # monotonic time the last /clock arrived [s]
         # (sent [ns, the twin's clock], /clock [ns]) of the latest /clock messages.
         self.clock_sent: collections.deque[tuple[int, int]] = collections.deque(maxlen=5000)
         node.create_subscription(Clock, "/clock", self._on_clock, sample_qos())
@@ -207,7 +207,6 @@ class LoopWatch:
 
     def _on_clock(self, msg, info) -> None:
         self.clock_ns = msg.clock.sec * 1_000_000_000 + msg.clock.nanosec
-        self.clock_wall = time.monotonic()
         self.clock_sent.append((info["source_timestamp"], self.clock_ns))
 
     def loop_rate(self, window_s: float = 0.1) -> float:
@@ -218,14 +217,6 @@ class LoopWatch:
             (p for p in self.clock_sent if sent_end - p[0] <= window_s * 1e9), self.clock_sent[0]
         )
         return (clock_end - clock) / max(sent_end - sent, 1)
-
-    def held_clock_ns(self, quiet_s: float = 0.3) -> int:
-        """The last /clock of a held loop: spin until none has come for ``quiet_s`` [s] (the
-        test's subscriber may run behind the loop, which is faster than it)."""
-        self.clock_wall = time.monotonic()
-        spin_until(self.node, lambda: time.monotonic() - self.clock_wall > quiet_s, 30,
-                   "the held loop's last /clock")  # fmt: skip
-        return self.clock_ns
 
     def wait_for_optimizer(self) -> None:
         """Wait until a (restarted) optimizer process can take a ``run_trial`` request.
@@ -340,11 +331,16 @@ def test_optimizer_sigkilled_while_recording_loses_at_most_the_last_chunk(
         # The controller's watchdog answers after 0.5 s of silence; by then the recorder
         # has long taken every sample (and takes the safe command too).
         rate = watch.loop_rate()  # before anything else arrives
-        watch.commands.next_safe(
+        safe, _ = watch.commands.next_safe(
             n, stopped_at, LOCKSTEP_WATCHDOG_FLOOR_S, "twin SIGSTOPped", controller.pid
         )
-        last_ns = watch.held_clock_ns()
         kill(optimizer)
+        # The held loop's last sample, from its partner: the lockstep safe answer carries the
+        # stamp of the last sample the controller got, and the twin has published at most
+        # LOCKSTEP_MAX_IN_FLIGHT samples past it (the test's own /clock reader can lag the
+        # loop by far more, and a stopped twin repairs nothing it missed).
+        last_ns = safe.header.stamp.sec * 1_000_000_000 + safe.header.stamp.nanosec
+        ahead_ns = LOCKSTEP_MAX_IN_FLIGHT * LOCKSTEP_PERIOD_NS
     finally:
         os.kill(twin.pid, signal.SIGCONT)
     cut = tmp_path / "crash.mcap"
@@ -365,7 +361,7 @@ def test_optimizer_sigkilled_while_recording_loses_at_most_the_last_chunk(
         )
         assert samples == list(range(len(samples))), topic  # the trial from sample 0, no gap
         lost_ns = last_ns - samples[-1] * LOCKSTEP_PERIOD_NS
-        assert 0 <= lost_ns <= bound_ns, (topic, lost_ns, bound_ns)
+        assert -ahead_ns <= lost_ns <= bound_ns, (topic, lost_ns, bound_ns)
         lost_s[topic] = lost_ns * 1e-9
     print(f"optimizer SIGKILL at sample {last_ns // LOCKSTEP_PERIOD_NS}: lost {lost_s} s "
           f"(bound {bound_ns * 1e-9:.4f} s at {rate:.3f} s of loop per s)")  # fmt: skip

@@ -108,15 +108,17 @@ def test_unstable_gains_never_end_ok_and_a_second_twin_exits(procs, ros_node, tm
         meta = read_metadata(str(path))
         meta = next(iter(meta.values())) if "status" not in meta else meta
         assert meta["status"] == "unstable"
-    else:  # a controller that re-checks its gains on the twin's model faults first
+    elif ctl.poll() is None:  # a controller that re-checks its gains on the model faults
         assert "FAULT_GAINS_UNSAFE" in result["message"], result
+    else:  # the twin's model came within the controller's start-up: its gains refused, exit 1
+        assert ctl.wait(timeout=10) == 1
+        assert "sftb-controller" in ctl.stderr.read()
 
     # A second twin in the namespace refuses to start, naming the first.
     second = procs.start(*TWIN)
     _, err = second.communicate(timeout=60)
     assert second.returncode == 1, err
     assert "another node publishes /sftb/load_cell: /sftb/twin" in err
-    assert ctl.poll() is None
 
 
 def test_a_rogue_command_writer_is_named_and_the_loop_put_to_rest(procs, ros_node, tmp_path):
