@@ -80,7 +80,7 @@ SHORT = dataclasses.replace(THESIS, duration_s=0.3)
 #: The chirp stretched over 5 s: a trial a test kills long before its end.
 LONG = dataclasses.replace(THESIS, duration_s=5.0)
 #: Stable gains at the real-time period 2e-3 s.
-RT_KP, RT_KI = 3e-8, 3e-7
+RT_KP, RT_KI = 1e-8, 1e-7  # GM 14.2 dB, PM 102 deg at 2e-3 s: pass the floors on the twin
 
 
 def safe_within(watchdog_s: float) -> float:

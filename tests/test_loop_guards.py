@@ -162,6 +162,17 @@ def test_a_rogue_command_writer_is_named_and_the_loop_put_to_rest(procs, ros_nod
         pub.publish(ActuatorCommand(command_v=1e6))
     finally:
         rogue.destroy_node()
+    # The controller holds its safe value while the graph lists the rogue, and looks every
+    # GRAPH_CHECK_PERIOD_S: the loop runs again once the rogue is gone and it has looked.
+    spin_until(
+        ros_node,
+        lambda: "node" not in {i.node_name for i in ros_node.get_publishers_info_by_topic(
+            "/sftb/command")},
+        30,
+        what="the rogue off the graph",
+    )  # fmt: skip
+    spin_until(ros_node, lambda: any(s.fault_code == 0 for s in states[-5:]), 30,
+               what="the controller healthy again")  # fmt: skip
 
     # A twin stopped (SIGSTOP) during a trial: the trial aborts (stalled), the loop is put to
     # rest, and SIGCONT does not resume the aborted chirp.

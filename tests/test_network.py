@@ -151,7 +151,7 @@ def test_no_shared_memory_port_and_a_killed_nodes_segment_is_removed_at_start_up
         return shm_locks_held_by(proc.pid)
 
     first = procs.start("sftb-twin")
-    other = procs.start("sftb-controller", "--ros-args", "-p", "kp:=1e-7", "-p", "ki:=1e-6")
+    other = procs.start("sftb-controller", "--ros-args", "-p", "kp:=7e-8", "-p", "ki:=7e-7")
     held = wait_locks(first)
     assert not [n for n in held | wait_locks(other) if n.startswith("fastrtps_port")], held
     first.kill()

@@ -277,6 +277,7 @@ def rig_trial_from_states(states: list, profile: ChirpProfile) -> LiveTrial:
             y=np.array([m.measurement_pa for m in window]),
             e=np.array([m.error_pa for m in window]),
             u=np.array([m.command_v for m in window]),
+            saturated=np.array([bool(m.saturated) for m in window]),
             faults=0,
         )
     raise LiveLoopError(
