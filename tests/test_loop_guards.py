@@ -11,6 +11,7 @@ import time
 import numpy as np
 import pytest
 from conftest import spin_until
+from test_bridge_node import Lines, wait_for
 
 pytestmark = pytest.mark.ros
 
@@ -129,7 +130,7 @@ def test_a_rogue_command_writer_is_named_and_the_loop_put_to_rest(procs, ros_nod
     from sftb_sim.rosutil import sample_qos
 
     twin = procs.start(*TWIN)
-    procs.start(*controller(*SAFE))
+    ctl_log = Lines(procs.start(*controller(*SAFE)).stderr)
     procs.start(*optimizer(tmp_path))
     assert run_trial(ros_node, "before").status == "ok"
 
@@ -171,8 +172,8 @@ def test_a_rogue_command_writer_is_named_and_the_loop_put_to_rest(procs, ros_nod
         30,
         what="the rogue off the graph",
     )  # fmt: skip
-    spin_until(ros_node, lambda: any(s.fault_code == 0 for s in states[-5:]), 30,
-               what="the controller healthy again")  # fmt: skip
+    wait_for(lambda: "foreign publishers gone" in ctl_log.text(), 30,
+             "the controller's word that the rogue is gone")  # fmt: skip
 
     # A twin stopped (SIGSTOP) during a trial: the trial aborts (stalled), the loop is put to
     # rest, and SIGCONT does not resume the aborted chirp.
