@@ -205,6 +205,9 @@ def test_a_trial_is_recorded_once_per_sample_on_its_own_clock(ros_node, tmp_path
     spin_until(ros_node, lambda: recorder.matched(["/clock", "/t16/load_cell", "/t16/gains"]),
                what="the recorder's subscriptions")  # fmt: skip
     spin_until(ros_node, lambda: samples.get_subscription_count() > 0, what="a match")
+    # The latched gains in force at the trial's start have reached the recorder (a matched
+    # subscription gets the transient-local history a moment later).
+    spin_until(ros_node, lambda: "/t16/gains" in recorder._pending, what="the latched gains")
     for k in (5, 6, 7):  # the previous episode's tail
         samples.publish(sample(k, -1.0))
     recorder.begin()
