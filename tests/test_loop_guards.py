@@ -83,7 +83,7 @@ def test_unstable_gains_never_end_ok_and_a_second_twin_exits(procs, ros_node, tm
         lambda: ("controller", "/sftb") in ros_node.get_node_names_and_namespaces(),
         what="the controller",
     )
-    procs.start(*TWIN)
+    first = procs.start(*TWIN)
     procs.start(*optimizer(tmp_path))
 
     proc, out, err = trial_cli(procs, "--duration", "0.2", "--trial-id", "thesis", "--json")
@@ -115,11 +115,13 @@ def test_unstable_gains_never_end_ok_and_a_second_twin_exits(procs, ros_node, tm
         assert ctl.wait(timeout=10) == 1
         assert "sftb-controller" in ctl.stderr.read()
 
-    # A second twin in the namespace refuses to start, naming the first.
+    # A second twin in the namespace refuses to start, naming the first; the first (still
+    # within its own 10-s watch for a second loop) keeps running.
     second = procs.start(*TWIN)
     _, err = second.communicate(timeout=60)
     assert second.returncode == 1, err
     assert "another node publishes /sftb/load_cell: /sftb/twin" in err
+    assert first.poll() is None, "the running twin was stopped by the newcomer"
 
 
 def test_a_rogue_command_writer_is_named_and_the_loop_put_to_rest(procs, ros_node, tmp_path):

@@ -22,7 +22,8 @@ a description: a shipped name (``rftb``) or the path of a YAML file
 Both serve ``reset`` (sftb_msgs/ResetTwin) and, in lockstep, publish ``/clock``.
 
 One loop per namespace, commands from the controller only: a twin that finds another
-publisher of its ``load_cell`` at start refuses to start (exit 1, naming it). It takes
+publisher of its ``load_cell`` at start refuses to start (exit 1, naming it); of two twins
+that find each other, the later one (read-only parameter ``start_time_ns``) refuses. It takes
 commands only while the sole publisher of ``command`` is its controller (read-only parameter
 ``controller``, default ``controller``: the node ``<namespace>/controller``, for a chain
 twin ``<namespace>/<channel>/controller``; an absolute name is taken as is); while another
@@ -205,6 +206,10 @@ class TwinNode:
             else None
         )
         self._started = time.monotonic()
+        # Of two twins that find each other, the later one refuses: each tells its start.
+        self.start_time_ns = node.declare_parameter(
+            "start_time_ns", time.time_ns(), fixed, ignore_override=True
+        ).value
         self._suspects: dict[str, str] = {}  # other node -> the load_cell topic it publishes
         self._probed: set[str] = set()
         self._refuse_second_loop()
@@ -360,7 +365,7 @@ class TwinNode:
         """Exit (SystemExit naming it) if another live node publishes a load_cell of this twin.
 
         DDS lists a killed process for ~20 s: a listed publisher counts only if its node
-        answers a parameter probe (:meth:`_answers`), so a twin restarted after a kill starts.
+        answers a parameter probe (:meth:`_probe`), so a twin restarted after a kill starts.
         """
         deadline = time.monotonic() + ONE_LOOP_DISCOVERY_S
         while time.monotonic() < deadline:
@@ -381,26 +386,42 @@ class TwinNode:
                     self._suspects.setdefault(name, topic)
 
     def _refuse_live_others(self) -> None:
-        """SystemExit naming the first suspect that answers a probe (each probed once)."""
+        """SystemExit naming the first suspect that answers a probe and started before this
+        twin (each suspect probed once): of two twins, the newcomer refuses."""
         for other, topic in self._suspects.items():
             if other in self._probed:
                 continue
             self._probed.add(other)
-            if self._answers(other):
+            answered, other_start_ns = self._probe(other)
+            if not answered:
+                self.node.get_logger().warning(
+                    f"{other} is listed as a publisher of {topic} but does not answer (a "
+                    "process that was killed: DDS lists it for ~20 s); starting"
+                )
+            elif other_start_ns is not None and other_start_ns > self.start_time_ns:
+                self.node.get_logger().warning(
+                    f"{other} also publishes {topic}; it started after this twin, so it is "
+                    "the one that refuses"
+                )
+            else:
                 raise SystemExit(
                     f"sftb-twin: another node publishes {topic}: {other}; one loop per "
                     "namespace (stop it, or start this twin in another namespace with "
                     "--namespace)"
                 )
-            self.node.get_logger().warning(
-                f"{other} is listed as a publisher of {topic} but does not answer (a process "
-                "that was killed: DDS lists it for ~20 s); starting"
-            )
 
-    def _answers(self, node_name: str) -> bool:
-        """Whether ``node_name`` answers a parameter probe within ``PROBE_S`` (from a probe
-        node of our own: this twin may have the same name and must not answer itself)."""
+    def _probe(self, node_name: str) -> tuple[bool, int | None]:
+        """Ask ``node_name`` for its ``start_time_ns`` (from a probe node of our own: this
+        twin may have the same name and must not answer itself).
+
+        Returns
+        -------
+        tuple
+            Whether it answered within ``PROBE_S``, and its start [ns since the epoch]
+            (None when it is not a twin: it has no such parameter).
+        """
         import rclpy
+        from rcl_interfaces.msg import ParameterType
         from rcl_interfaces.srv import GetParameters
         from rclpy.executors import SingleThreadedExecutor
 
@@ -415,10 +436,17 @@ class TwinNode:
             while time.monotonic() < deadline and not any(f.done() for f in futures):
                 # Resent every 0.5 s: a first request can precede the match of our replies.
                 if client.service_is_ready() and time.monotonic() - sent > 0.5:
-                    futures.append(client.call_async(GetParameters.Request(names=[])))
+                    request = GetParameters.Request(names=["start_time_ns"])
+                    futures.append(client.call_async(request))
                     sent = time.monotonic()
                 executor.spin_once(timeout_sec=0.05)
-            return any(f.done() for f in futures)
+            done = [f.result() for f in futures if f.done()]
+            if not done:
+                return False, None
+            values = done[0].values
+            if values and values[0].type == ParameterType.PARAMETER_INTEGER:
+                return True, values[0].integer_value
+            return True, None
         finally:
             executor.remove_node(probe)
             probe.destroy_node()
