@@ -254,8 +254,8 @@ def test_rogue_samples_and_rogue_publishers_cannot_drive_the_loop(procs, ros_nod
                 held = out
         assert held is not None, "no FAULT_FOREIGN_PUBLISHER within 30 s"
         assert held.command_v == 0.0 and "/sftb/rogue" in held.fault_text, held.fault_text
-        assert "plant_parameters published by /sftb/rogue" in held.fault_text
-        assert "load_cell has 2 publishers (/sftb/rogue foreign)" in held.fault_text
+        assert "second publisher on /sftb/plant_parameters: /sftb/rogue (" in held.fault_text
+        assert "second publisher on /sftb/load_cell: /sftb/rogue (" in held.fault_text
         send((k + 5) * TS_NS, 1e6, rogue_cell)  # the rogue's sample gets no unsafe command
         # the rogue's model was not taken: the thesis pair is still unstable on the twin's
         req = SetParametersAtomically.Request(

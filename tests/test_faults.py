@@ -451,6 +451,7 @@ def test_each_node_restarted_rejoins_the_lockstep_loop(procs, ros_node, tmp_path
     }
     offline = simulate_trial(PlantParameters(), KP, KI, SHORT).metrics  # the deployed loop
     watch = LoopWatch(ros_node)
+    controller_log = Lines(running["controller"].stderr)
     for name in ("twin", "controller", "optimizer"):
         others = {k: p.pid for k, p in running.items() if k != name}
         began = time.monotonic()
@@ -465,6 +466,10 @@ def test_each_node_restarted_rejoins_the_lockstep_loop(procs, ros_node, tmp_path
         print(f"{name} SIGKILLed and restarted: trial ok after {time.monotonic() - began:.1f} s")
         assert {k: p.pid for k, p in running.items() if k != name} == others
         assert all(p.poll() is None for p in running.values()), name
+        if name == "twin":
+            # DDS lists the killed twin for ~20 s beside the new one (same name): that is its
+            # predecessor, not a second loop; the controller must not hold the loop for it.
+            assert "foreign publisher" not in controller_log.text()
 
 
 @pytest.mark.slow

@@ -17,12 +17,12 @@ from sftb_optimizer.trial_checks import (
     check_new_trial_id,
     check_starts,
     floors_at_least,
-    publisher_problem,
     start_violations,
     trial_verdict,
     validate_trial_id,
 )
 from sftb_sim.plant import PlantParameters
+from sftb_sim.rosutil import publisher_problem
 
 THESIS_GAINS = (1.4e-6, 3.3e-5)
 SAFE_GAINS = (5e-8, 5e-7)  # GM 21.7 dB, PM 83 deg on the deployed loop

@@ -39,6 +39,7 @@ from sftb_sim.contracts import ACTUATOR_LIMITS_V, DEFAULT_DELAY, DEFAULT_PERIOD_
 from sftb_sim.rosutil import (
     UNKNOWN_NODE,
     publisher_nodes,
+    publisher_problem,
     reject_unknown_parameters,
     run_node,
     sample_qos,
@@ -486,20 +487,25 @@ class ControllerNode:
                 self.node.destroy_subscription(sub)
         if any(UNKNOWN_NODE in names(t) for t in _LOOP_TOPICS):
             return  # an endpoint the graph cannot name yet: judged on the next check
-        found = []
-        cell = names("load_cell")
-        if len(cell) > 1:
-            twins = [n for n in cell if n in self._twin_choices][:1]
-            others = [n for n in cell if n not in twins]
-            found.append(f"load_cell has {len(cell)} publishers ({', '.join(others)} foreign)")
-        for topic in ("plant_parameters", "chain_parameters"):
-            alien = [n for n in names(topic) if n not in self._twin_choices]
-            if alien:
-                found.append(f"{topic} published by {', '.join(alien)} (not {self.twin_node})")
-        commanders = [n for n in names("command") if n != own]
-        if commanders:
-            found.append(f"command also published by {', '.join(commanders)}")
-        text = "; ".join(found)
+        resolve = self.node.resolve_topic_name
+        topics = ("load_cell", "plant_parameters", "chain_parameters", "command")
+        publishers = {resolve(t): names(t) for t in topics}
+        # The twin is the candidate the graph lists (a chain channel's may be in the parent
+        # namespace); listed twice, it is its killed predecessor, which DDS keeps listing
+        # for ~20 s (a twin refuses to start beside a live namesake), not a second loop.
+        twin = next((n for n in publishers[resolve("load_cell")] if n in self._twin_choices),
+                    None)  # fmt: skip
+        model_twin = next(
+            (n for t in topics[1:3] for n in publishers[resolve(t)] if n in self._twin_choices),
+            self.twin_node,
+        )
+        expected = {
+            resolve("load_cell"): twin,  # None on a rig: the bridge, any one node
+            resolve("plant_parameters"): model_twin,
+            resolve("chain_parameters"): model_twin,
+            resolve("command"): own,
+        }
+        text = publisher_problem(publishers, expected)
         if text == self._foreign_text:
             return
         self._foreign_text = text

@@ -52,7 +52,6 @@ from sftb_optimizer.trial_checks import (
     check_new_trial_id,
     check_starts,
     floors_at_least,
-    publisher_problem,
     start_violations,
     trial_verdict,
 )
@@ -63,6 +62,7 @@ from sftb_sim.rosutil import (
     message_to_dict,
     parameter_type_reason,
     publisher_nodes,
+    publisher_problem,
     reject_unknown_parameters,
 )
 

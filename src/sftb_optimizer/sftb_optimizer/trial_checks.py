@@ -220,48 +220,6 @@ def trial_verdict(
     return TrialVerdict(status, "; ".join(reasons), fraction, diverged, limit)
 
 
-def publisher_problem(
-    publishers: dict[str, list[str]], expected: dict[str, str | None], *, strict: bool = True
-) -> str:
-    """What is wrong with the publishers of a loop's topics ("" when nothing).
-
-    Parameters
-    ----------
-    publishers : dict
-        Topic -> full names of the nodes publishing it (one entry per publisher).
-    expected : dict
-        Topic -> the node that must be its only publisher (None: any one node).
-    strict : bool
-        Also refuse a sole publisher that is not the expected node (False: only a second
-        publisher is a problem, e.g. while a node's name is not yet known to the graph).
-
-    Returns
-    -------
-    str
-        E.g. ``"second publisher on /sftb/command: /rogue/node (besides /sftb/controller)"``,
-        one clause per topic, joined by ``"; "``.
-    """
-    problems = []
-    for topic, names in publishers.items():
-        want = expected.get(topic)
-        if want in names:
-            # The expected node listed more than once is its killed predecessor, which DDS
-            # lists for ~20 s after a restart (the twin and controller refuse to start next to
-            # a live namesake), not a second loop.
-            names = [want, *(n for n in names if n != want)]
-        if len(names) > 1:
-            keep = want if want in names else names[0]
-            others = list(names)
-            others.remove(keep)  # one occurrence: a second node may share its name
-            problems.append(
-                f"second publisher on {topic}: {', '.join(others)} (besides {keep}); one "
-                "loop per namespace"
-            )
-        elif strict and names and want is not None and names[0] != want:
-            problems.append(f"foreign publisher on {topic}: {names[0]} (expected {want})")
-    return "; ".join(problems)
-
-
 def start_violations(
     initial: dict, min_gm_db: float, min_pm_deg: float, ceilings: dict[str, float], band: str
 ) -> list[str]:
