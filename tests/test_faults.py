@@ -566,12 +566,6 @@ def victims_of(ns: str, tmp_path: Path) -> dict[str, tuple[tuple, str, str]]:
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=False,
-    reason="known: after the controller's graph checks were merged, 2 of 40 lockstep rounds "
-    "sent the safe command 60 ms and 1.17 s past W + 2 check periods; cause not yet found "
-    "(issue 19 stays open). The real-time rounds hold the bound.",
-)
 def test_lockstep_safe_command_on_time_after_20_rounds_of_kills(procs, ros_node, tmp_path):
     controller = procs.start(*controller_args())
     watch = CommandWatch(ros_node, "/sftb")
