@@ -2,7 +2,9 @@
 
 Subscribes to the loop's streams under a namespace (``load_cell``, ``command``,
 ``controller_state``, and ``/clock``) with a plain reliable depth-10 QoS, the ROS default
-(a user's plotting script, rqt), and prints ``ready`` once every subscription is matched.
+(a user's plotting script, rqt). Prints ``ready`` once its load_cell and command
+subscriptions are matched (a held lockstep loop sends nothing until a trial), then
+``receiving`` at its first message.
 Used by tests/test_faults.py: SIGKILLed or SIGSTOPped, it must not delay the loop.
 """
 
@@ -46,13 +48,16 @@ def main() -> int:
         node.create_subscription(Clock, "/clock", count, 10),
     ]
     deadline = time.monotonic() + TIMEOUT_S
-    while not all(s.get_publisher_count() > 0 for s in subs[:2]) or got["n"] == 0:
+    while not all(s.get_publisher_count() > 0 for s in subs[:2]):
         if stop.is_set():
             return 0
         if time.monotonic() > deadline:
             sys.exit("observer: no loop to observe")
         rclpy.spin_once(node, timeout_sec=0.05)
     print("ready", flush=True)
+    while got["n"] == 0 and not stop.is_set():
+        rclpy.spin_once(node, timeout_sec=0.05)
+    print("receiving", flush=True)
     try:
         while not stop.is_set():
             rclpy.spin_once(node, timeout_sec=0.2)

@@ -551,7 +551,7 @@ def victims_of(ns: str, tmp_path: Path) -> dict[str, tuple[tuple, str, str]]:
     """The processes a round kills before the twin: an observer (receiving), a recorder
     (subscribed to the loop's topics), the optimizer (up; idle, it reads controller_state)."""
     return {
-        "observer": ((sys.executable, str(OBSERVER), "--namespace", ns), "stdout", "ready"),
+        "observer": ((sys.executable, str(OBSERVER), "--namespace", ns), "stdout", "receiving"),
         "recorder": (
             ("sftb-mcap", "record", "--namespace", ns, "--out", str(tmp_path / "rec.mcap")),
             "stdout",
@@ -589,25 +589,22 @@ def test_realtime_safe_command_on_time_after_20_rounds_of_kills(procs, ros_node,
 OBSERVER_STOP_S = 10.0
 
 
-def start_observer(procs, ns: str) -> subprocess.Popen:
-    """The test's own observer process (tests/observer.py), once it receives."""
+def start_observer(procs, ns: str) -> tuple[subprocess.Popen, Lines]:
+    """The test's own observer process (tests/observer.py), once matched to the loop's
+    publishers; with its stdout (``receiving`` at its first message)."""
     observer = procs.python(str(OBSERVER), "--namespace", ns)
-    wait_line(Lines(observer.stdout), "ready", 60, "the observer receiving")
-    return observer
+    out = Lines(observer.stdout)
+    wait_line(out, "ready", 60, "the observer matched to the loop")
+    return observer, out
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=False,
-    reason="known: failed once in the session's last fresh-clone run (passed in 4 earlier "
-    "runs); not yet diagnosed (issue 13 item 4 stays open)",
-)
 def test_a_stopped_observer_changes_nothing_in_lockstep_trials(procs, ros_node, tmp_path):
     """Trials of the thesis chirp back to back while an observer is stopped (from 0.3 s
     into the first, for 10 s or the first trial, whichever is longer): each with every
     sample and the offline figure (a trial stalled for 5 s would end ``aborted``)."""
     start(procs, tmp_path)
-    observer = start_observer(procs, "/sftb")
+    observer, observer_out = start_observer(procs, "/sftb")  # the loop holds: no data yet
     offline = simulate_trial(PlantParameters(), KP, KI, THESIS).metrics
     watch = LoopWatch(ros_node)
     spin_until(ros_node, watch.run_trial.service_is_ready, 30, "the run_trial service")
@@ -622,6 +619,7 @@ def test_a_stopped_observer_changes_nothing_in_lockstep_trials(procs, ros_node, 
     watch.clock_ns = -1
     future = watch.run_trial.call_async(trial_request("observed-0"))
     spin_until(ros_node, lambda: watch.clock_ns >= 0.3e9, 60, "the trial at 0.3 s")
+    wait_line(observer_out, "receiving", 10, "the observer receiving the trial")
     stopped_at = time.monotonic()
     kill(observer, signal.SIGSTOP)
     trials = 1
@@ -666,7 +664,7 @@ def test_a_stopped_observer_causes_no_stall_in_real_time(procs, ros_node):
     states = controller_states(ros_node, ns)
     watch = CommandWatch(ros_node, ns)
     watch.wait_running("the real-time loop")
-    observer = start_observer(procs, ns)
+    observer, _ = start_observer(procs, ns)
 
     def window(seconds: float) -> tuple[float, float, float]:
         """(share of the samples missing, share of deadline misses, longest gap between two
