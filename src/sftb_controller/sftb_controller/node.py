@@ -244,10 +244,18 @@ class ControllerNode:
             )
         gm = finite_float("min_gain_margin_db", p["min_gain_margin_db"])
         pm = finite_float("min_phase_margin_deg", p["min_phase_margin_deg"])
-        if gm <= 0.0:
-            raise ValueError(f"min_gain_margin_db: must be > 0 dB (got {gm:g})")
-        if not 0.0 < pm < 180.0:
-            raise ValueError(f"min_phase_margin_deg: must lie in (0, 180) deg (got {pm:g})")
+        # A launch may raise the floors (a cautious lab), never lower them below the
+        # project's, which the optimizer and the CLIs use too.
+        if gm < MIN_GAIN_MARGIN_DB:
+            raise ValueError(
+                f"min_gain_margin_db: must be >= {MIN_GAIN_MARGIN_DB:g} dB, the project's floor "
+                f"(got {gm:g})"
+            )
+        if not MIN_PHASE_MARGIN_DEG <= pm < 180.0:
+            raise ValueError(
+                f"min_phase_margin_deg: must lie in [{MIN_PHASE_MARGIN_DEG:g}, 180) deg, from "
+                f"the project's floor (got {pm:g})"
+            )
         self.floors = (gm, pm)
         self._twin_choices = twin_candidates(self.node.get_namespace(), str(p["twin_node"]))
         self.twin_node = self._twin_choices[0]  # pinned by the first model it sends

@@ -2,7 +2,7 @@
 
 The bridge stands where the twin stands in the loop: it publishes ``load_cell``
 (sensor_msgs/FluidPressure [Pa], ``variance`` [Pa^2]) and subscribes ``command``
-(sftb_msgs/ActuatorCommand [V]), both reliable with depth 100 as the twin, so the
+(sftb_msgs/ActuatorCommand [V]), both with the twin's sample QoS (``rosutil.sample_qos``), so the
 controller cannot tell twin from rig.  It runs in real time: a reader thread publishes
 each valid sample from the rig stamped with its receive time (node clock); each command is
 calibrated, range-checked and sent to the rig from the executor thread.  Malformed frames
