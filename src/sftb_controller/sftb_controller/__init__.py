@@ -1,1 +1,1 @@
-"""sftb_controller: see DESIGN.md."""
+"""sftb_controller: see docs/design.md in the repository."""

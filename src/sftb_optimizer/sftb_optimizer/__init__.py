@@ -1,1 +1,1 @@
-"""sftb_optimizer: see DESIGN.md."""
+"""sftb_optimizer: see docs/design.md in the repository."""

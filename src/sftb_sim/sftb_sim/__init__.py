@@ -1,1 +1,1 @@
-"""sftb_sim: see DESIGN.md."""
+"""sftb_sim: see docs/design.md in the repository."""
