@@ -4,7 +4,10 @@ A clone has no ``../shared``: no page may mention it. Every relative Markdown li
 name a file of the repository (and, with ``#anchor``, a heading of that file, slugged as
 GitHub does), and every repository path quoted in backticks (``src/...``, ``tests/...``,
 ``bench/...``, ``docs/...``, ``ros_ws/...``) must exist, unless it is a git-ignored
-build product such as ``ros_ws/.venv``. Pure: reads files only.
+build product such as ``ros_ws/.venv``. So must every package-relative file
+(``sftb_sim/plant.py``), message type (``sftb_msgs/PIGains``) and dotted name
+(``sftb_controller.margins.loop_margins``: the module, and the name in its source): a page
+that names what a refactoring moved fails here. Pure: reads files only.
 """
 
 from __future__ import annotations
@@ -20,6 +23,9 @@ ROOT = Path(__file__).resolve().parents[1]
 PAGES = sorted([ROOT / "README.md", ROOT / "bench" / "README.md", *(ROOT / "docs").glob("*.md")])
 _LINK = re.compile(r"\[[^\]]*\]\(([^)\s]+)\)")
 _QUOTED_PATH = re.compile(r"`((?:src|tests|bench|docs|ros_ws)/[^`\s]*)`")
+_PACKAGE_FILE = re.compile(r"`(sftb_(?:sim|controller|optimizer)/[^`\s]*\.\w+)`")
+_MESSAGE_TYPE = re.compile(r"`sftb_msgs/(\w+)`")
+_DOTTED = re.compile(r"`(sftb_(?:sim|controller|optimizer)(?:\.\w+)+)")
 _HEADING = re.compile(r"^#{1,6}\s+(.*?)\s*#*\s*$")
 _FENCE = re.compile(r"^\s*(```|~~~)")
 
@@ -112,3 +118,48 @@ def test_the_slug_rule_on_headings_this_repository_links_to():
         "the-sensitivity-tables-tables-3-and-8"
     )
     assert github_slug("Faults: what the system guarantees") == "faults-what-the-system-guarantees"
+
+
+def dotted_name_problem(dotted: str) -> str:
+    """Why ``dotted`` (``package.module[.name]``) names nothing in ``src/``, or ""."""
+    parts = dotted.split(".")
+    path = ROOT / "src" / parts[0] / parts[0]
+    i = 1
+    while i < len(parts) and (path / parts[i]).is_dir():
+        path, i = path / parts[i], i + 1
+    if i < len(parts) and (path / f"{parts[i]}.py").is_file():
+        module, i = path / f"{parts[i]}.py", i + 1
+    else:
+        module = path / "__init__.py"
+    if not module.is_file():
+        return f"{dotted}: no module {module.relative_to(ROOT)}"
+    if i < len(parts) and not re.search(rf"\b{re.escape(parts[i])}\b", module.read_text()):
+        return f"{dotted}: no {parts[i]} in {module.relative_to(ROOT)}"
+    return ""
+
+
+@pytest.mark.parametrize("page", PAGES, ids=lambda p: str(p.relative_to(ROOT)))
+def test_every_quoted_module_file_and_message_type_exists(page):
+    text = page.read_text(encoding="utf-8")
+    problems = [
+        f"{quoted}: no such file"
+        for quoted in _PACKAGE_FILE.findall(text)
+        if not (ROOT / "src" / quoted.split("/")[0] / quoted).exists()
+    ]
+    interfaces = ROOT / "src" / "sftb_msgs"
+    problems += [
+        f"sftb_msgs/{name}: no such message, service or action"
+        for name in _MESSAGE_TYPE.findall(text)
+        if not any(
+            (interfaces / kind / f"{name}.{kind}").is_file() for kind in ("msg", "srv", "action")
+        )
+    ]
+    problems += [p for p in map(dotted_name_problem, _DOTTED.findall(text)) if p]
+    assert not problems, f"{page.relative_to(ROOT)} names what does not exist: {problems}"
+
+
+def test_a_stale_name_is_caught():
+    assert dotted_name_problem("sftb_controller.margins.loop_margins") == ""
+    assert dotted_name_problem("sftb_sim.bridge.codec") == ""
+    assert "no no_such_module in" in dotted_name_problem("sftb_optimizer.no_such_module.f")
+    assert "no no_such_function" in dotted_name_problem("sftb_sim.plant.no_such_function")
