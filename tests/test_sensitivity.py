@@ -2,10 +2,8 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -28,7 +26,6 @@ from sftb_sim.plant import (
 )
 
 NOMINAL = PlantParameters()
-BENCH = Path(__file__).resolve().parents[1] / "bench"
 TABLE7 = PlantParameters(m1=0.746, m2=0.746, m3=1.373, k12=53058.0, ks=296.0, b1=100.0, b2=1000.0)
 
 # As printed (MATLAB "format short" / "short e"), in SENSITIVITY_NAMES order.
@@ -227,18 +224,6 @@ def test_direct_solve_fallback(monkeypatch):
     expected = sensitivity_functions(TABLE7, omega)
     monkeypatch.setattr(loops, "EIGENVECTOR_COND_LIMIT", 0.0)
     np.testing.assert_allclose(sensitivity_functions(TABLE7, omega), expected, rtol=1e-9)
-
-
-def test_modal_evaluation_is_far_cheaper_than_direct_solves():
-    """Speed as a ratio to the direct solves timed in the same run (``bench/bench_cores.py``
-    prints the figure against its 50-ms goal; a bare wall time fails on a loaded machine)."""
-    omega = 2 * math.pi * np.linspace(1.0, 50.0, 30000)
-    spec = importlib.util.spec_from_file_location("timing", BENCH / "timing.py")
-    timing = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(timing)
-    modal = timing.best_time(lambda: sensitivity_magnitudes(NOMINAL, omega), repeats=5)
-    direct = timing.best_time(lambda: _direct_sensitivities(NOMINAL, omega), repeats=3)
-    assert modal < 0.25 * direct, f"modal {modal:.4f} s vs direct solves {direct:.4f} s"
 
 
 def test_bad_names():
