@@ -68,10 +68,46 @@ def run_trial(node, seed: int = SEED, gains=None):
     return call(node, client, req).result
 
 
+def watch_send_times(node, topic: str, type_) -> tuple[object, dict[bytes, set[int]]]:
+    """A raw subscription of the test's own whose callback takes the message info (served by
+    a SingleThreadedExecutor, conftest.spin_until): CDR -> the DDS source timestamps [ns]
+    it was sent with."""
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+    sent: dict[bytes, set[int]] = {}
+
+    def on_message(data: bytes, info) -> None:
+        sent.setdefault(data, set()).add(info["source_timestamp"])
+
+    qos = QoSProfile(depth=20_000, reliability=ReliabilityPolicy.RELIABLE)
+    return node.create_subscription(type_, topic, on_message, qos, raw=True), sent
+
+
+def check_publish_times_are_send_times(path, topic: str, sent: dict[bytes, set[int]]) -> None:
+    """In the file (read with mcap's own reader), every message of ``topic`` has publish time
+    = the send time the test's subscriber saw for it (rosbag2: publish_time is the source
+    timestamp), never its log time (the sample stamp)."""
+    from mcap.reader import make_reader
+
+    n = 0
+    with open(path, "rb") as f:
+        for _, _, message in make_reader(f).iter_messages(topics=[topic]):
+            assert message.publish_time in sent.get(message.data, ()), message.log_time
+            assert message.publish_time != message.log_time
+            n += 1
+    assert n >= 10001
+
+
 def test_run_trial_reproduces_the_offline_figure_and_records_it(procs, ros_node, tmp_path):
+    from sftb_msgs.msg import ControllerState
+
     start(procs, tmp_path)
+    watch, sent = watch_send_times(ros_node, "/sftb/controller_state", ControllerState)
+    spin_until(ros_node, lambda: watch.get_publisher_count() > 0, what="the controller's state")
     result = run_trial(ros_node)
     assert result.status == "ok", result.message
+    ros_node.destroy_subscription(watch)
+    check_publish_times_are_send_times(result.mcap_path, "/sftb/controller_state", sent)
     offline = subprocess.run(
         ["sftb-codesign", "evaluate", "--seed", str(SEED), "--set", f"kp={KP}",
          "--set", f"ki={KI}", "--json"], capture_output=True, text=True, timeout=120,

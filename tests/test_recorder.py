@@ -269,3 +269,52 @@ def test_messages_delivered_after_close_are_dropped(ros_node, tmp_path):
     assert recorder.discover() == []  # nor does a late discovery subscribe again
     assert [m.message.data for m in read_messages(tmp_path / "late.mcap")] == ["before"]
     ros_node.destroy_publisher(pub)
+
+
+def test_a_trial_whose_recording_fails_its_check_says_so_in_the_file(
+    procs, ros_node, tmp_path, monkeypatch
+):
+    """The optimizer checks a trial's recording against the states its indices used; when a
+    state is missing from the file the trial fails, and the file's metadata (read with mcap's
+    own reader) gives that verdict, not the one before the check."""
+    import rclpy
+    from mcap.reader import make_reader
+
+    from sftb_controller.chirp import thesis_chirp
+    from sftb_optimizer.node import OptimizerNode
+
+    procs.start("sftb-twin", "--ros-args", "-p", "run_steps:=1")
+    procs.start("sftb-controller", "--ros-args", "-p", "kp:=7e-8", "-p", "ki:=7e-7")
+    dropped_ns = 5000 * PERIOD_NS
+    # The optimizer in this process (its node on the domain ros_node's fixture set), so that
+    # its recorder can lose one message on the way to the file.
+    rclpy.init(args=["sftb-optimizer", "--ros-args", "-p", f"out_dir:={tmp_path}"])
+    try:
+        opt = OptimizerNode("optimizer", "/sftb")
+        make_recorder = opt._trial_recorder
+
+        def losing_one(rec):
+            recorder = make_recorder(rec)
+            write = recorder._write
+
+            def write_but_one(topic, type_name, data, log_ns, publish_ns):
+                if not (topic == "/sftb/controller_state" and log_ns == dropped_ns):
+                    write(topic, type_name, data, log_ns, publish_ns)
+
+            recorder._write = write_but_one
+            return recorder
+
+        monkeypatch.setattr(opt, "_trial_recorder", losing_one)
+        opt.client.wait_ready()
+        result, trial = opt.run_trial(thesis_chirp(noise_seed=3), None, "lossy")
+    finally:
+        rclpy.shutdown()
+    assert trial is not None and result.status == "failed", result.message
+    assert result.message == (
+        "the recording lacks 1 and differs in 0 of 10001 controller states on "
+        "/sftb/controller_state"
+    )
+    with open(result.mcap_path, "rb") as f:
+        records = [m.metadata for m in make_reader(f).iter_metadata() if m.name == "sftb_trial"]
+    verdicts = [(r["status"], r["message"]) for r in records if "status" in r]
+    assert verdicts == [("failed", result.message)]

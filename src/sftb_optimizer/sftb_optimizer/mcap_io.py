@@ -29,6 +29,8 @@ the installed ``.msg`` files (``share/<pkg>/msg/<Name>.msg`` under ``AMENT_PREFI
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import os
 import re
@@ -816,17 +818,34 @@ class RecordedMessage:
     """Decoded by ``mcap_ros2``: attributes named as the message fields."""
 
 
+class _Unseekable(io.RawIOBase):
+    """A file read as a stream (mcap's stream reader: no summary, no footer needed)."""
+
+    def __init__(self, f) -> None:
+        self._f = f
+
+    def readable(self) -> bool:
+        return True
+
+    def readinto(self, buffer) -> int:
+        return self._f.readinto(buffer)
+
+
 def read_messages(
-    path: str | os.PathLike[str], topics: Iterable[str] | None = None
+    path: str | os.PathLike[str], topics: Iterable[str] | None = None, *, written: bool = False
 ) -> list[RecordedMessage]:
     """Decode the messages of a recording with ``mcap`` and ``mcap_ros2``.
 
     Parameters
     ----------
     path
-        A complete MCAP file.
+        A complete MCAP file, or with ``written`` one still being written.
     topics
         Only these topics (all when None).
+    written
+        Read what the file holds so far, up to its last complete record (a recording whose
+        writer has been flushed, :meth:`McapWriter.flush`, and is not closed yet: no summary,
+        no footer), as a stream.
 
     Returns
     -------
@@ -836,29 +855,41 @@ def read_messages(
     Raises
     ------
     McapFormatError
-        If the file is not a complete MCAP file or cannot be decoded.
+        If the file is not a complete MCAP file (unless ``written``) or cannot be decoded.
     """
+    from mcap.exceptions import EndOfFile
     from mcap_ros2.decoder import DecoderFactory
 
     path = Path(path)
-    _check_file(path)
+    if not written:
+        _check_file(path)
     wanted = None if topics is None else list(topics)
+    out: list[RecordedMessage] = []
     try:
         with open(path, "rb") as f:
-            reader = make_reader(f, decoder_factories=[DecoderFactory()])
-            return [
-                RecordedMessage(
-                    channel.topic,
-                    schema.name if schema else "",
-                    message.log_time,
-                    message.publish_time,
-                    message.sequence,
-                    decoded,
-                )
-                for schema, channel, message, decoded in reader.iter_decoded_messages(wanted)
-            ]
+            stream = _Unseekable(f) if written else f
+            reader = make_reader(stream, decoder_factories=[DecoderFactory()])
+            # A stream: file order, sorted below (stable); one cut short raises at its end.
+            cut = contextlib.suppress(EndOfFile) if written else contextlib.nullcontext()
+            with cut:
+                for schema, channel, message, decoded in reader.iter_decoded_messages(
+                    wanted, log_time_order=not written
+                ):
+                    out.append(
+                        RecordedMessage(
+                            channel.topic,
+                            schema.name if schema else "",
+                            message.log_time,
+                            message.publish_time,
+                            message.sequence,
+                            decoded,
+                        )
+                    )
     except (McapError, ValueError, KeyError, struct.error) as exc:
         raise McapFormatError(f"{path}: cannot decode: {exc}") from exc
+    if written:
+        out.sort(key=lambda m: m.log_time_ns)
+    return out
 
 
 def read_metadata(path: str | os.PathLike[str]) -> dict[str, dict[str, str]]:

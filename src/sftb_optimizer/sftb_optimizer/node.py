@@ -174,6 +174,8 @@ class OptimizerNode:
         # A second node for the loop: its clients and the recorder are spun by the thread
         # that runs a trial, while this node keeps serving goals, cancels and feedback.
         self.loop_node = rclpy.node.Node(f"{name}_loop", namespace=namespace)
+        # The trial recorder's subscriptions: served by their own executor and thread.
+        self.record_node = rclpy.node.Node(f"{name}_recorder", namespace=namespace)
         self.client = LoopClient(self.loop_node, namespace, cfg["twin"], cfg["controller"])
         if self.source == "rig":
             self.client.drop_state_stream()  # rig trials subscribe for their duration
@@ -433,6 +435,11 @@ class OptimizerNode:
                     self.client.destroy_subscriptions([])
             if trial is not None:
                 self._judge(result, trial, profile)
+                # The recording is checked as written (flushed) before the verdict goes into
+                # its metadata, so the file says what the user is told.
+                rec.flush()
+                check = self._check_rig_recording if rig else self._check_recording
+                check(result, trial, path)
             rec.add_metadata(
                 rec.metadata_name,
                 {
@@ -448,21 +455,19 @@ class OptimizerNode:
                     "diverged": str(result.diverged),
                 },
             )
-        if trial is not None:
-            check = self._check_rig_recording if self.source == "rig" else self._check_recording
-            check(result, trial, path)
         result.header.stamp = self.node.get_clock().now().to_msg()
         self.pub_trial.publish(result)
         return result, trial
 
     def _trial_recorder(self, rec):
         """A recorder of the namespace for one trial's file: lockstep trials on their
-        samples' stamps, rig trials on the wall clock (one time base per file)."""
-        from sftb_optimizer.recorder import Recorder
+        samples' stamps, rig trials on the wall clock (one time base per file); on the
+        recorder's node, in a thread of its own (publish time = the sender's stamp)."""
+        from sftb_optimizer.recorder import RecorderThread
 
         twin = self.source == "twin"
-        return Recorder(
-            self.loop_node,
+        return RecorderThread(
+            self.record_node,
             rec,
             namespace=self.namespace,
             clock=twin,  # a rig's loop has no /clock
@@ -525,8 +530,9 @@ class OptimizerNode:
     def _check_recording(
         self, result, trial: LiveTrial, path: Path, topic: str = "controller_state"
     ) -> None:
-        """Fail ``result`` unless the closed recording holds every sample the indices used
-        (``topic``: the controller's state topic, relative to the namespace)."""
+        """Fail ``result`` unless the recording as written so far (flushed, not closed) holds
+        every sample the indices used (``topic``: the controller's state topic, relative to
+        the namespace)."""
         from sftb_optimizer.mcap_io import read_messages
 
         topic = f"{self.namespace.rstrip('/')}/{topic}"
@@ -535,7 +541,9 @@ class OptimizerNode:
         # and a twin held at sample 0 answered again and again, after it the watchdog's safe
         # answer to sample 0 when the loop stalls there (both seen in CI). In the episode, the
         # first state per stamp, as the trial took it.
-        received = sorted(read_messages(path, [topic]), key=lambda m: m.publish_time_ns)
+        received = sorted(
+            read_messages(path, [topic], written=True), key=lambda m: m.publish_time_ns
+        )
         first = float(trial.e[0])
 
         def trials_own(e: float) -> bool:
@@ -552,14 +560,14 @@ class OptimizerNode:
         _compare_recorded(result, trial, recorded, topic)
 
     def _check_rig_recording(self, result, trial: LiveTrial, path: Path) -> None:
-        """Fail ``result`` unless the closed recording holds every controller state of the
-        rig trial (keyed by its wall-clock stamp: logged when received) with the error the
+        """Fail ``result`` unless the recording as written so far holds every controller state
+        of the rig trial (keyed by its wall-clock stamp: logged when received) with the error the
         indices used."""
         from sftb_optimizer.mcap_io import read_messages
 
         topic = f"{self.namespace.rstrip('/')}/controller_state"
         recorded: dict[int, float] = {}
-        for m in read_messages(path, [topic]):
+        for m in read_messages(path, [topic], written=True):
             stamp = m.message.header.stamp
             recorded.setdefault(stamp.sec * 1_000_000_000 + stamp.nanosec, m.message.error_pa)
         _compare_recorded(result, trial, recorded, topic)

@@ -18,9 +18,12 @@ time (the latest sample's stamp, or its receive time); latched ones in force whe
 recording's first sample arrives are logged at that sample's time. With ``trial=True``
 nothing is recorded before :meth:`Recorder.begin` (and in lockstep each stamped topic starts
 at its episode's stamp-0 sample), so a trial's file spans the trial. Publish time = the send
-time (DDS source timestamp) when the callbacks take the message info (``message_info=True``,
-wait-set executors only: rclpy's EventsExecutor fails on such callbacks, measured), else the
-receive time.
+time (DDS source timestamp, as rosbag2's MCAP storage writes it) when the callbacks take the
+message info (``message_info=True``, wait-set executors only: rclpy's EventsExecutor fails on
+such callbacks, measured), else the receive time. :class:`RecorderThread` is a recorder on a
+node of its own served by a ``SingleThreadedExecutor`` in its own thread, so a process whose
+nodes an EventsExecutor spins (the optimizer's trial recordings) still records send times;
+``sftb-mcap record`` spins its node with a ``SingleThreadedExecutor`` itself.
 
 Each sample once: a sample stamped before the topic's last recorded one, or again at that
 stamp with the same bytes (a retransmission, a held twin's repeated sample), is counted
@@ -49,6 +52,7 @@ counts with the publishers', or checks that the stamps of a lockstep topic are c
 from __future__ import annotations
 
 import importlib
+import threading
 import time
 from collections import deque
 from collections.abc import Iterable, Sequence
@@ -72,6 +76,7 @@ __all__ = [
     "SAMPLE_TOPICS",
     "TIME_BASES",
     "Recorder",
+    "RecorderThread",
     "TopicStats",
 ]
 
@@ -260,6 +265,9 @@ class Recorder:
         self._subscriptions: list = []
         self._skipped: set[str] = set()
         self._closed = False
+        # Callbacks, discovery and the public methods may run in different threads
+        # (:class:`RecorderThread`): one lock, re-entrant (matched() discovers).
+        self._lock = threading.RLock()
         self._group = MutuallyExclusiveCallbackGroup()
         self._timer = node.create_timer(
             discovery_period_s, self.discover, callback_group=self._group
@@ -289,6 +297,10 @@ class Recorder:
         list of str
             Topics subscribed by this call.
         """
+        with self._lock:
+            return self._discover()
+
+    def _discover(self) -> list[str]:
         new = []
         if self._closed:
             return new
@@ -352,19 +364,20 @@ class Recorder:
         with_info = self.message_info
 
         def on_message(data: bytes, info: dict | None = None) -> None:
-            # rclpy's EventsExecutor can still deliver events queued before close().
-            if self._closed:
-                return
-            take(data, info)
-            if self.batch == 1:
-                return
-            handle, msg_type = holder[0].handle, holder[0].msg_type
-            with handle:
-                for _ in range(self.batch - 1):
-                    taken = handle.take_message(msg_type, True)
-                    if taken is None:
-                        break
-                    take(taken[0], taken[1] if with_info else None)
+            with self._lock:
+                # rclpy's EventsExecutor can still deliver events queued before close().
+                if self._closed:
+                    return
+                take(data, info)
+                if self.batch == 1:
+                    return
+                handle, msg_type = holder[0].handle, holder[0].msg_type
+                with handle:
+                    for _ in range(self.batch - 1):
+                        taken = handle.take_message(msg_type, True)
+                        if taken is None:
+                            break
+                        take(taken[0], taken[1] if with_info else None)
 
         def on_message_with_info(data: bytes, info: dict) -> None:
             on_message(data, info)
@@ -586,14 +599,15 @@ class Recorder:
         at its episode's stamp-0 sample. Latched messages in force at that moment are
         logged at the first sample's log time, so the file spans the trial only.
         """
-        self._armed = True
-        self._open = True
-        self._started = False
-        self._pending = {t: v for t, v in self._pending.items() if self._latched.get(t, False)}
-        for stats in self.stats.values():
-            stats.last_stamp_ns = None
-        self._new_episode()
-        self._clock_pending.clear()
+        with self._lock:
+            self._armed = True
+            self._open = True
+            self._started = False
+            self._pending = {t: v for t, v in self._pending.items() if self._latched.get(t, False)}
+            for stats in self.stats.values():
+                stats.last_stamp_ns = None
+            self._new_episode()
+            self._clock_pending.clear()
 
     def matched(self, required: Iterable[str] = ()) -> bool:
         """Whether recording has caught up with the graph (a predicate to spin on).
@@ -614,12 +628,16 @@ class Recorder:
         bool
             True when messages published from now on will be recorded.
         """
-        self.discover()
-        if self._wanted is not None and not set(self._wanted) <= set(self.stats) | self._skipped:
-            return False
-        if not set(required) <= set(self.stats):
-            return False
-        return bool(self.stats) and all(s.get_publisher_count() > 0 for s in self._subscriptions)
+        with self._lock:
+            self._discover()
+            if self._wanted is not None and not set(self._wanted) <= set(self.stats) | set(
+                self._skipped
+            ):
+                return False
+            if not set(required) <= set(self.stats):
+                return False
+            subs = list(self._subscriptions)
+        return bool(subs) and all(s.get_publisher_count() > 0 for s in subs)
 
     def behind(self, topics: Iterable[str], log_time_ns: int) -> list[str]:
         """The ``topics`` whose latest recorded message is logged before ``log_time_ns``.
@@ -638,13 +656,14 @@ class Recorder:
             The topics behind, in the order given (empty when every one has reached it).
         """
         behind = []
-        for topic in topics:
-            stats = self.stats.get(topic)
-            reached = stats and (
-                stats.last_stamp_ns if stats.last_stamp_ns is not None else stats.last_log_ns
-            )
-            if reached is None or reached is False or reached < log_time_ns:
-                behind.append(topic)
+        with self._lock:
+            for topic in topics:
+                stats = self.stats.get(topic)
+                reached = stats and (
+                    stats.last_stamp_ns if stats.last_stamp_ns is not None else stats.last_log_ns
+                )
+                if reached is None or reached is False or reached < log_time_ns:
+                    behind.append(topic)
         return behind
 
     # --- results ----------------------------------------------------------------------------
@@ -679,12 +698,82 @@ class Recorder:
         Messages an executor delivers afterwards (events queued before) are dropped, so the
         writer may be closed right after.
         """
-        for flush in self._flushers:
-            flush()
-        if not self._started and not self._armed and self._pending:
-            self._start_at(0)  # no sample at all: the loop's time before its first
-        self._closed = True
+        with self._lock:
+            for flush in self._flushers:
+                flush()
+            if not self._started and not self._armed and self._pending:
+                self._start_at(0)  # no sample at all: the loop's time before its first
+            self._closed = True
         for sub in self._subscriptions:
             self.node.destroy_subscription(sub)
         self._subscriptions.clear()
         self.node.destroy_timer(self._timer)
+
+
+class RecorderThread(Recorder):
+    """A :class:`Recorder` on a node of its own, spun in a thread of its own.
+
+    A ``SingleThreadedExecutor`` (a wait-set executor) serves the node, so the callbacks take
+    each message's info: publish time = the DDS source timestamp (the sender's clock when it
+    published), log time as :class:`Recorder` says; and each callback takes up to ``batch``
+    queued messages. The process's own executor (rclpy's EventsExecutor, whose callbacks get
+    no message info) keeps serving the loop meanwhile. The public methods may be called from
+    any thread.
+
+    Parameters
+    ----------
+    node
+        A node no other executor spins (e.g. ``<optimizer>_recorder``).
+    writer
+        Where messages go; never closed here.
+    batch
+        Most messages one callback takes [count] (see :class:`Recorder`).
+    spin_period_s
+        Longest wait of one spin [s] (how soon :meth:`close` stops the thread).
+    **kwargs
+        The other arguments of :class:`Recorder` (``message_info`` is always on).
+    """
+
+    def __init__(
+        self,
+        node,
+        writer: McapWriter,
+        topics: Sequence[tuple[str, str]] | None = None,
+        *,
+        batch: int = 1000,
+        spin_period_s: float = 0.05,
+        **kwargs,
+    ) -> None:
+        from rclpy.executors import SingleThreadedExecutor
+
+        kwargs["message_info"] = True
+        self._executor = SingleThreadedExecutor(context=node.context)
+        self._executor.add_node(node)
+        try:
+            super().__init__(node, writer, topics, batch=batch, **kwargs)
+        except BaseException:
+            self._executor.remove_node(node)
+            self._executor.shutdown()
+            raise
+        self._spin_period_s = spin_period_s
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._spin, name="sftb-recorder", daemon=True)
+        self._thread.start()
+
+    def _spin(self) -> None:
+        try:
+            while not self._stop.is_set():
+                self._executor.spin_once(timeout_sec=self._spin_period_s)
+        except Exception as exc:  # the recording stops here: a trial then reports it short
+            self.node.get_logger().error(f"recorder: stopped recording: {exc!r}")
+
+    def close(self) -> None:
+        """Stop the thread, then the recording (:meth:`Recorder.close`): messages not taken
+        by then are not recorded (wait with :meth:`behind` first)."""
+        if self._stop.is_set():
+            return
+        self._stop.set()
+        self._thread.join()
+        super().close()
+        self._executor.remove_node(self.node)
+        self._executor.shutdown()
