@@ -13,6 +13,15 @@ Run from the repository root, with the workspace environment::
    lockstep loop's rate) for a few seconds; a :class:`Recorder` in this process records them
    under each executor configuration. Goal: no loss (recorded == published on every topic).
    Anchor: the publisher's own counts and achieved rate. Higher rates probe the headroom.
+3. A trial's recording: real ``sftb-twin`` + ``sftb-controller``, 1-s lockstep chirp trials
+   driven by :class:`LoopClient` as the optimizer drives them, recorded (a) not at all (the
+   anchor), (b) by a :class:`Recorder` on the client's node, spun by its EventsExecutor
+   between the loop's callbacks (no message info: publish time = receive time), (c) by a
+   :class:`RecorderThread` (own node, SingleThreadedExecutor, own thread: publish time = the
+   send time; the optimizer's trial recordings). Configurations alternate trial by trial
+   (the machine's load drifts). Figures: steps/s (median), ratio to (a), and whether every
+   sample of each loop topic is in the file. Recording costs CPU on the loop's cores, so (b)
+   is the floor to keep: goal (c) / (b) >= 0.95 and nothing lost.
 """
 
 from __future__ import annotations
@@ -21,6 +30,7 @@ import argparse
 import json
 import os
 import random
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -227,10 +237,105 @@ def bench_dds() -> None:
                   f"DDS-reported lost {lost}{goal}")  # fmt: skip
 
 
+# ------------------------------------------------------------------------------ trial recording
+
+TRIAL_CONFIGS = {
+    "none": "no recorder (anchor)",
+    "inline": "Recorder on the client's node (EventsExecutor)",
+    "thread": "RecorderThread (own node and thread, message info)",
+}
+LOOP_SAMPLE_TOPICS = ["/clock", "/sftb/load_cell", "/sftb/command", "/sftb/controller_state"]
+
+
+def trial_once(client, record_node, how: str, seed: int) -> tuple[float, bool]:
+    """One trial recorded as ``how`` (:data:`TRIAL_CONFIGS`); returns (steps/s, whether every
+    sample of each loop topic is in the file)."""
+    from sftb_controller.chirp import thesis_chirp
+    from sftb_optimizer.mcap_io import TrialRecording, read_messages
+    from sftb_optimizer.recorder import Recorder, RecorderThread
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "trial.mcap"
+        with TrialRecording(path, {"trial_id": f"bench-{how}"}) as rec:
+            recorder = None
+            if how == "inline":
+                recorder = Recorder(client.node, rec, namespace="/sftb", trial=True)
+            elif how == "thread":
+                recorder = RecorderThread(record_node, rec, namespace="/sftb", trial=True)
+            if recorder is not None:
+                client.spin_until(lambda: recorder.matched(LOOP_SAMPLE_TOPICS), 10.0, "match")
+                recorder.begin()
+            t0 = time.perf_counter()
+            trial = client.run_trial(thesis_chirp(noise_seed=seed), period_s=PERIOD_NS * 1e-9)
+            rate = trial.t.size / (time.perf_counter() - t0)
+            if recorder is not None:
+                last = int(trial.stamps_ns[-1])
+                give_up = time.monotonic() + 10.0
+                while recorder.behind(LOOP_SAMPLE_TOPICS, last) and time.monotonic() < give_up:
+                    client.drain(0.05)
+                recorder.close()
+        complete = True
+        if recorder is not None:
+            want = {int(s) for s in trial.stamps_ns}
+            for topic in LOOP_SAMPLE_TOPICS:
+                complete &= want <= {m.log_time_ns for m in read_messages(path, [topic])}
+    return rate, complete
+
+
+def bench_trials(trials: int) -> None:
+    import rclpy
+    from rclpy.context import Context
+
+    from sftb_optimizer.live import LoopClient
+    from sftb_sim.rosutil import apply_network_defaults
+
+    apply_network_defaults()
+    procs = [
+        subprocess.Popen(["sftb-twin"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL),
+        subprocess.Popen(["sftb-controller", "--ros-args", "-p", "kp:=7e-8", "-p", "ki:=7e-7"],
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL),
+    ]  # fmt: skip
+    context = Context()
+    rclpy.init(context=context)
+    rates: dict[str, list[float]] = {how: [] for how in TRIAL_CONFIGS}
+    complete = dict.fromkeys(TRIAL_CONFIGS, True)
+    try:
+        node = rclpy.create_node("bench_trial_client", namespace="/sftb", context=context)
+        record_node = rclpy.create_node("bench_trial_recorder", namespace="/sftb",
+                                        context=context)  # fmt: skip
+        client = LoopClient(node)
+        client.wait_ready()
+        for k in range(trials + 1):  # round 0 warms caches up
+            for how in TRIAL_CONFIGS:
+                rate, ok = trial_once(client, record_node, how, seed=k)
+                if k:
+                    rates[how].append(rate)
+                    complete[how] &= ok
+    finally:
+        for proc in procs:
+            proc.terminate()
+        for proc in procs:
+            proc.wait(timeout=10)
+        rclpy.shutdown(context=context)
+    anchor = statistics.median(rates["none"])
+    print(f"3. trial recording: 1-s lockstep trials at Ts = 1e-4 s, {trials} per configuration, "
+          "alternating; ratio = steps/s / the anchor's")  # fmt: skip
+    for how, label in TRIAL_CONFIGS.items():
+        med = statistics.median(rates[how])
+        runs = ", ".join(f"{r:.0f}" for r in rates[how])
+        lost = "" if how == "none" else f", every sample recorded: {complete[how]}"
+        print(f"   {label}: {med:.0f} steps/s ({runs}), ratio {med / anchor:.3f}{lost}")
+    ratio = statistics.median(rates["thread"]) / statistics.median(rates["inline"])
+    print(f"   RecorderThread / Recorder on the client's node: ratio {ratio:.3f} -> goal >= 0.95 "
+          f"and nothing lost: {verdict(ratio >= 0.95 and complete['thread'])}")  # fmt: skip
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--publish", nargs=2, type=float, metavar=("RATE", "SECONDS"),
                         help=argparse.SUPPRESS)  # fmt: skip
+    parser.add_argument("--trials", type=int, default=5, help="trials per configuration (3.)")
+    parser.add_argument("--only", choices=("writer", "dds", "trials"), help="one benchmark")
     args = parser.parse_args()
     if args.publish:
         publish(*args.publish)
@@ -238,8 +343,12 @@ def main() -> None:
     os.environ.setdefault("ROS_DOMAIN_ID", str(random.Random(os.getpid()).randrange(200, 230)))
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     print(f"bench_recorder: {os.cpu_count()} CPUs, ROS_DOMAIN_ID {os.environ['ROS_DOMAIN_ID']}")
-    bench_writer()
-    bench_dds()
+    if args.only in (None, "writer"):
+        bench_writer()
+    if args.only in (None, "dds"):
+        bench_dds()
+    if args.only in (None, "trials"):
+        bench_trials(args.trials)
 
 
 if __name__ == "__main__":

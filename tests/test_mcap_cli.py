@@ -264,3 +264,47 @@ def test_a_recorder_stopped_behind_a_burst_records_every_sample(procs, ros_node,
     assert rec.wait(timeout=30) == 0
     stamps = sorted(m.log_time_ns for m in read_messages(out, [topic]))
     assert stamps == [k * PERIOD_NS for k in range(n)], f"{len(stamps)} of {n} recorded"
+
+
+@pytest.mark.ros
+def test_record_gives_each_message_its_send_time_as_publish_time(procs, ros_node, tmp_path):
+    """As rosbag2's MCAP storage: publish_time = the DDS source timestamp (the sender's clock
+    when it published), log_time = the receive time (``--time-base wall``). The oracle is a
+    subscriber of the test's own whose callback takes the message info, served by a
+    SingleThreadedExecutor (conftest.spin_until); read back with mcap's own reader."""
+    from conftest import spin_until
+    from mcap.reader import make_reader
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import FluidPressure
+
+    topic, n = "/sent/load_cell", 200
+    qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+    sent: dict[bytes, set[int]] = {}
+
+    def on_message(data: bytes, info) -> None:
+        sent.setdefault(data, set()).add(info["source_timestamp"])
+
+    watch = ros_node.create_subscription(FluidPressure, topic, on_message, qos, raw=True)
+    pub = ros_node.create_publisher(FluidPressure, topic, qos)
+    out = tmp_path / "sent.mcap"
+    rec = procs.start("sftb-mcap", "record", "--namespace", "/sent", "--out", str(out),
+                      "--time-base", "wall")  # fmt: skip
+    read_until_subscribed(rec, [topic])
+    spin_until(ros_node, lambda: pub.get_subscription_count() == 2, 30, "both subscribers")
+    msg = FluidPressure()
+    for k in range(n):
+        msg.header.stamp.nanosec = k * PERIOD_NS
+        msg.fluid_pressure = float(k)
+        pub.publish(msg)
+        time.sleep(0.001)  # distinct send times
+    spin_until(ros_node, lambda: sum(map(len, sent.values())) == n, 30, "the test's copies")
+    time.sleep(1.0)  # the recorder's copies
+    os.kill(rec.pid, signal.SIGINT)
+    assert rec.wait(timeout=30) == 0
+    ros_node.destroy_subscription(watch)
+    with open(out, "rb") as f:
+        recorded = [m for _, _, m in make_reader(f).iter_messages(topics=[topic])]
+    assert len(recorded) == n
+    for m in recorded:
+        assert m.publish_time in sent[m.data]
+        assert m.publish_time < m.log_time  # sent before received, on the same system clock

@@ -634,7 +634,8 @@ class McapWriter:
         log_time_ns
             Log time [ns]: the sample's stamp for stamped messages.
         publish_time_ns
-            Publish (receive) time [ns]; ``log_time_ns`` when omitted.
+            Publish time [ns]: the send time (the DDS source timestamp, as rosbag2 writes
+            it) where known; ``log_time_ns`` when omitted.
         sequence
             Sequence number of the message (e.g. the DDS publication sequence number),
             modulo 2**32.
@@ -812,7 +813,8 @@ class RecordedMessage:
     log_time_ns: int
     """Log time [ns] (the sample stamp for stamped messages)."""
     publish_time_ns: int
-    """Receive time [ns]."""
+    """Publish time [ns]: the message's send time (DDS source timestamp, system clock) in the
+    project's recordings; a file written without message info holds the receive time."""
     sequence: int
     message: Any
     """Decoded by ``mcap_ros2``: attributes named as the message fields."""
