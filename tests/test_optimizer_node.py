@@ -71,16 +71,23 @@ def run_trial(node, seed: int = SEED, gains=None):
 def watch_send_times(node, topic: str, type_) -> tuple[object, dict[bytes, set[int]]]:
     """A raw subscription of the test's own whose callback takes the message info (served by
     a SingleThreadedExecutor, conftest.spin_until): CDR -> the DDS source timestamps [ns]
-    it was sent with."""
+    it was sent with. Each callback also takes what is queued (one message per wait would
+    make this reader the loop's slowest, measured: a 1-s trial took 43 s instead of ~5)."""
     from rclpy.qos import QoSProfile, ReliabilityPolicy
 
     sent: dict[bytes, set[int]] = {}
+    holder: list = []
 
     def on_message(data: bytes, info) -> None:
         sent.setdefault(data, set()).add(info["source_timestamp"])
+        handle = holder[0].handle
+        with handle:
+            while (taken := handle.take_message(type_, True)) is not None:
+                sent.setdefault(taken[0], set()).add(taken[1]["source_timestamp"])
 
     qos = QoSProfile(depth=20_000, reliability=ReliabilityPolicy.RELIABLE)
-    return node.create_subscription(type_, topic, on_message, qos, raw=True), sent
+    holder.append(node.create_subscription(type_, topic, on_message, qos, raw=True))
+    return holder[0], sent
 
 
 def check_publish_times_are_send_times(path, topic: str, sent: dict[bytes, set[int]]) -> None:
