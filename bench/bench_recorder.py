@@ -247,9 +247,10 @@ TRIAL_CONFIGS = {
 LOOP_SAMPLE_TOPICS = ["/clock", "/sftb/load_cell", "/sftb/command", "/sftb/controller_state"]
 
 
-def trial_once(client, record_node, how: str, seed: int) -> tuple[float, bool]:
-    """One trial recorded as ``how`` (:data:`TRIAL_CONFIGS`); returns (steps/s, whether every
-    sample of each loop topic is in the file)."""
+def trial_once(client, record_node, how: str, seed: int) -> tuple[float, float, bool]:
+    """One trial recorded as ``how`` (:data:`TRIAL_CONFIGS`); returns (steps/s, this
+    process's CPU time per step [s], whether every sample of each loop topic is in the
+    file)."""
     from sftb_controller.chirp import thesis_chirp
     from sftb_optimizer.mcap_io import TrialRecording, read_messages
     from sftb_optimizer.recorder import Recorder, RecorderThread
@@ -265,7 +266,7 @@ def trial_once(client, record_node, how: str, seed: int) -> tuple[float, bool]:
             if recorder is not None:
                 client.spin_until(lambda: recorder.matched(LOOP_SAMPLE_TOPICS), 10.0, "match")
                 recorder.begin()
-            t0 = time.perf_counter()
+            t0, cpu0 = time.perf_counter(), time.process_time()
             trial = client.run_trial(thesis_chirp(noise_seed=seed), period_s=PERIOD_NS * 1e-9)
             rate = trial.t.size / (time.perf_counter() - t0)
             if recorder is not None:
@@ -274,12 +275,13 @@ def trial_once(client, record_node, how: str, seed: int) -> tuple[float, bool]:
                 while recorder.behind(LOOP_SAMPLE_TOPICS, last) and time.monotonic() < give_up:
                     client.drain(0.05)
                 recorder.close()
+            cpu = (time.process_time() - cpu0) / trial.t.size
         complete = True
         if recorder is not None:
             want = {int(s) for s in trial.stamps_ns}
             for topic in LOOP_SAMPLE_TOPICS:
                 complete &= want <= {m.log_time_ns for m in read_messages(path, [topic])}
-    return rate, complete
+    return rate, cpu, complete
 
 
 def bench_trials(trials: int) -> None:
@@ -298,6 +300,7 @@ def bench_trials(trials: int) -> None:
     context = Context()
     rclpy.init(context=context)
     rates: dict[str, list[float]] = {how: [] for how in TRIAL_CONFIGS}
+    cpus: dict[str, list[float]] = {how: [] for how in TRIAL_CONFIGS}
     complete = dict.fromkeys(TRIAL_CONFIGS, True)
     try:
         node = rclpy.create_node("bench_trial_client", namespace="/sftb", context=context)
@@ -307,9 +310,10 @@ def bench_trials(trials: int) -> None:
         client.wait_ready()
         for k in range(trials + 1):  # round 0 warms caches up
             for how in TRIAL_CONFIGS:
-                rate, ok = trial_once(client, record_node, how, seed=k)
+                rate, cpu, ok = trial_once(client, record_node, how, seed=k)
                 if k:
                     rates[how].append(rate)
+                    cpus[how].append(cpu)
                     complete[how] &= ok
     finally:
         for proc in procs:
@@ -324,8 +328,16 @@ def bench_trials(trials: int) -> None:
         med = statistics.median(rates[how])
         runs = ", ".join(f"{r:.0f}" for r in rates[how])
         lost = "" if how == "none" else f", every sample recorded: {complete[how]}"
-        print(f"   {label}: {med:.0f} steps/s ({runs}), ratio {med / anchor:.3f}{lost}")
-    ratio = statistics.median(rates["thread"]) / statistics.median(rates["inline"])
+        cpu_us = statistics.median(cpus[how]) * 1e6
+        print(f"   {label}: {med:.0f} steps/s ({runs}), ratio {med / anchor:.3f}; "
+              f"this process {cpu_us:.0f} us CPU/step{lost}")  # fmt: skip
+    # Paired by round (adjacent trials share the machine's load of the moment).
+    paired = [t / i for t, i in zip(rates["thread"], rates["inline"], strict=True)]
+    print(
+        f"   per round, RecorderThread / Recorder on the client's node: "
+        f"{', '.join(f'{r:.2f}' for r in paired)}"
+    )
+    ratio = statistics.median(paired)
     print(f"   RecorderThread / Recorder on the client's node: ratio {ratio:.3f} -> goal >= 0.95 "
           f"and nothing lost: {verdict(ratio >= 0.95 and complete['thread'])}")  # fmt: skip
 
