@@ -277,6 +277,8 @@ def test_a_trial_whose_recording_fails_its_check_says_so_in_the_file(
     """The optimizer checks a trial's recording against the states its indices used; when a
     state is missing from the file the trial fails, and the file's metadata (read with mcap's
     own reader) gives that verdict, not the one before the check."""
+    import dataclasses
+
     import rclpy
     from mcap.reader import make_reader
 
@@ -285,7 +287,8 @@ def test_a_trial_whose_recording_fails_its_check_says_so_in_the_file(
 
     procs.start("sftb-twin", "--ros-args", "-p", "run_steps:=1")
     procs.start("sftb-controller", "--ros-args", "-p", "kp:=7e-8", "-p", "ki:=7e-7")
-    dropped_ns = 5000 * PERIOD_NS
+    profile = dataclasses.replace(thesis_chirp(noise_seed=3), duration_s=0.3)  # 3001 samples
+    dropped_ns = 1500 * PERIOD_NS
     # The optimizer in this process (its node on the domain ros_node's fixture set), so that
     # its recorder can lose one message on the way to the file.
     rclpy.init(args=["sftb-optimizer", "--ros-args", "-p", f"out_dir:={tmp_path}"])
@@ -306,13 +309,12 @@ def test_a_trial_whose_recording_fails_its_check_says_so_in_the_file(
 
         monkeypatch.setattr(opt, "_trial_recorder", losing_one)
         opt.client.wait_ready()
-        result, trial = opt.run_trial(thesis_chirp(noise_seed=3), None, "lossy")
+        result, trial = opt.run_trial(profile, None, "lossy")
     finally:
         rclpy.shutdown()
     assert trial is not None and result.status == "failed", result.message
     assert result.message == (
-        "the recording lacks 1 and differs in 0 of 10001 controller states on "
-        "/sftb/controller_state"
+        "the recording lacks 1 and differs in 0 of 3001 controller states on /sftb/controller_state"
     )
     with open(result.mcap_path, "rb") as f:
         records = [m.metadata for m in make_reader(f).iter_metadata() if m.name == "sftb_trial"]
