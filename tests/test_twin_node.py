@@ -155,13 +155,14 @@ def test_commands_beyond_the_actuator_envelope_are_clipped_and_counted(procs, ro
     procs.start("sftb-twin", "--ros-args", "-p", "run_steps:=1",
                 "-p", f"controller:={ros_node.get_fully_qualified_name()}")  # fmt: skip
     pub = ros_node.create_publisher(ActuatorCommand, "/sftb/command", sample_qos())
-    answer = {"u": 0.0}
+    answer = {"u": 0.0, "starts": 0}
     got: dict[int, float] = {}
 
     def on_sample(msg) -> None:
         stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
         if stamp == 0:
             got.clear()  # a new episode (the reset's sample 0)
+            answer["starts"] += 1
         if stamp in got:
             return
         got[stamp] = msg.fluid_pressure
@@ -174,17 +175,31 @@ def test_commands_beyond_the_actuator_envelope_are_clipped_and_counted(procs, ro
     spin_until(ros_node, reset.service_is_ready, what="the twin's reset")
     spin_until(ros_node, lambda: pub.get_subscription_count() > 0, what="the twin")
 
-    def episode(u: float) -> tuple[list[float], str]:
+    def episode(u: float, request_id: int = 0) -> tuple[list[float], str]:
         answer["u"] = u
-        future = reset.call_async(ResetTwin.Request(reseed=True, noise_seed=0, run_steps=n + 1))
+        request = ResetTwin.Request(reseed=True, noise_seed=0, run_steps=n + 1)
+        request.request_id = request_id
+        future = reset.call_async(request)
         spin_until(ros_node, future.done, what="the reset")
         spin_until(ros_node, lambda: len(got) == n + 1, what=f"{n + 1} samples")
         return [got[k] for k in sorted(got)], future.result().message
 
     beyond, _ = episode(1e6)
     edge, said = episode(ACTUATOR_LIMITS_V[1])
-    inside, _ = episode(5.0)
+    inside, first = episode(5.0, request_id=77)
     assert beyond == edge and beyond != inside
     # The answers to samples 0 .. n - 1, and to sample n unless the reset overtook it.
     clipped = re.search(r"(\d+) command\(s\) clipped to the actuator envelope", said)
     assert clipped and int(clipped.group(1)) in (n, n + 1), said
+
+    # The same reset again (a client that heard no answer resends it): answered as before,
+    # not applied, so no new episode starts.
+    before = answer["starts"]
+    again = ResetTwin.Request(reseed=True, noise_seed=0, run_steps=n + 1)
+    again.request_id = 77
+    future = reset.call_async(again)
+    spin_until(ros_node, future.done, what="the resent reset")
+    assert future.result().success and future.result().message == first
+    ros_node.create_timer(1.0, lambda: answer.__setitem__("waited", True))
+    spin_until(ros_node, lambda: answer.get("waited", False), what="a second")
+    assert answer["starts"] == before, "a resent reset restarted the episode"

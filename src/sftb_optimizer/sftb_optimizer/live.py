@@ -24,6 +24,7 @@ disturbance signals, and every channel's ``controller_state`` is collected.
 from __future__ import annotations
 
 import contextlib
+import secrets
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -42,7 +43,8 @@ STALL_S = 5.0
 #: A request still unanswered after this long is sent again [s]. A server that has just
 #: restarted can miss it: until DDS notices that its killed predecessor is gone (about
 #: 20 s), the service looks ready and a request can reach only the dead one. Every request
-#: of this module may arrive twice (parameters, profile, reset: the trial restarts).
+#: of this module may arrive twice (parameters and profile are set again; the twin's reset
+#: carries a request id, so a second copy is answered and not applied).
 RESEND_S = 2.0
 #: Longest wait for the twin's and the controller's trial services to appear and answer
 #: [s]: a partner that is gone is reported within this, not at the trial's timeout.
@@ -68,6 +70,12 @@ def abort_fault_codes() -> dict[int, str]:
     names = {"FAULT_GAINS_UNSAFE": FAULT_GAINS_UNSAFE,
              "FAULT_FOREIGN_PUBLISHER": FAULT_FOREIGN_PUBLISHER}  # fmt: skip
     return {int(getattr(ControllerState, n, v)): n for n, v in names.items()}
+
+
+def request_id() -> int:
+    """A fresh id for a request that :func:`call_until_answered` may send twice (the twin's
+    reset applies one id once): 64 random bits, never 0."""
+    return secrets.randbits(64) or 1
 
 
 class LiveLoopError(RuntimeError):
@@ -716,7 +724,9 @@ class LoopClient:
         from sftb_msgs.srv import ResetTwin, SetProfile
 
         requests = [(client, SetProfile.Request(profile=ProfileMsg())) for client, *_ in loops]
-        requests.append((self._reset, ResetTwin.Request(reseed=False, run_steps=1)))
+        requests.append(
+            (self._reset, ResetTwin.Request(reseed=False, run_steps=1, request_id=request_id()))
+        )
         for client, request in requests:
             with contextlib.suppress(LiveLoopError):
                 if client.service_is_ready():
@@ -760,8 +770,9 @@ class LoopClient:
         next_guard = [time.monotonic()]
         try:
             reset = ResetTwin.Request(
-                reseed=True, noise_seed=noise_seed, run_steps=n + 1, disturbances=disturbances
-            )
+                reseed=True, noise_seed=noise_seed, run_steps=n + 1, disturbances=disturbances,
+                request_id=request_id(),
+            )  # fmt: skip
             answer = self._call(self._reset, reset, PARTNER_S)
             if not answer.success:
                 raise LiveLoopError(f"twin refused the reset: {answer.message}")

@@ -19,7 +19,8 @@ a description: a shipped name (``rftb``) or the path of a YAML file
     The read-only parameter ``channels`` lists the channels. A trial's disturbance signals
     come with ``reset`` (none until then).
 
-Both serve ``reset`` (sftb_msgs/ResetTwin) and, in lockstep, publish ``/clock``.
+Both serve ``reset`` (sftb_msgs/ResetTwin; a resent request, same ``request_id``, is
+answered again and not applied twice) and, in lockstep, publish ``/clock``.
 
 One loop per namespace, commands from the controller only: a twin that finds another
 publisher of its ``load_cell`` at start refuses to start (exit 1, naming it); of two twins
@@ -212,6 +213,7 @@ class TwinNode:
         ).value
         self._suspects: dict[str, str] = {}  # other node -> the load_cell topic it publishes
         self._probed: set[str] = set()
+        self._last_reset: tuple[int, tuple[bool, str]] = (0, (False, ""))  # id, answer
         self._refuse_second_loop()
         node.create_service(ResetTwin, "~/reset", self._on_reset)
         node.create_timer(PUBLISHER_CHECK_S, self._check_command_publishers)
@@ -479,6 +481,17 @@ class TwinNode:
             channel.foreign = foreign
 
     def _on_reset(self, request, response):
+        if request.request_id and request.request_id == self._last_reset[0]:
+            # A client that heard no answer sends its reset again: answered, not applied twice
+            # (a second reset would restart the trial under way).
+            response.success, response.message = self._last_reset[1]
+            return response
+        self._reset_once(request, response)
+        if response.success:
+            self._last_reset = (request.request_id, (True, response.message))
+        return response
+
+    def _reset_once(self, request, response) -> None:
         try:
             signals = signals_from_msgs(request.disturbances)
             if self.chain is None and signals:
@@ -494,7 +507,7 @@ class TwinNode:
         except DescriptionError as exc:
             response.success, response.message = False, f"reset refused: {exc}"
             self.node.get_logger().warning(response.message)
-            return response
+            return
         self.remaining = int(request.run_steps) or -1
         for channel in self.channels:
             channel.command_v = SAFE_COMMAND_V
@@ -515,7 +528,6 @@ class TwinNode:
         self.node.get_logger().info(response.message)
         if self.mode == "lockstep":
             self._start_lockstep()
-        return response
 
     # --- samples ------------------------------------------------------------------------------
 
