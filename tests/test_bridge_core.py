@@ -106,6 +106,55 @@ def test_restarted_sender_is_accepted_after_the_rig_watchdog():
 # --- commands -------------------------------------------------------------------------------
 
 
+def stamps_of(core: BridgeCore, arrivals: list[tuple[int | None, int]]) -> list[int]:
+    """Feed (sequence, arrival ns) pairs; the stamps of the accepted samples [ns]."""
+    out = []
+    for seq, arrival_ns in arrivals:
+        if core.on_reading(ok(1.0, seq), arrival_ns * 1e-9) is not None:
+            out.append(core.sample_stamp_ns(arrival_ns))
+    return out
+
+
+def test_sequenced_samples_are_stamped_on_the_rigs_clock_with_gaps_for_lost_ones():
+    core = make_core()
+    p = 1_000_000  # the period [ns]
+    t0 = 5_000_000_000
+    # Arrival jitter up to 0.4 periods; sequence 3 never arrives.
+    jitter = [300_000, 0, 400_000, None, 100_000, 250_000]
+    arrivals = [(k, t0 + k * p + j) for k, j in enumerate(jitter) if j is not None]
+    stamps = stamps_of(core, arrivals)
+    # Oracle: the grid of the least-delayed sample so far (k=1 arrived exactly on time; the
+    # first sample is stamped before a better one is known: at its arrival).
+    assert stamps == [t0 + 300_000] + [t0 + k * p for k in (1, 2, 4, 5)]
+    assert all(s <= a for s, (_, a) in zip(stamps, arrivals, strict=True))  # never after arrival
+    assert core.stats()["samples_lost"] == 1
+    assert core.stats()["stamp_lag_max_s"] == pytest.approx(400e-6)
+
+
+def test_a_queued_burst_at_start_is_not_stamped_after_its_arrival():
+    core = make_core()
+    p = 1_000_000
+    # Samples 0..4 queued in the socket and read at once at 10 ms; then on time.
+    arrivals = [(k, 10_000_000 + k * 1000) for k in range(5)]
+    arrivals += [(k, 6_000_000 + k * p) for k in range(5, 8)]
+    stamps = stamps_of(core, arrivals)
+    assert all(s <= a for s, (_, a) in zip(stamps, arrivals, strict=True))
+    assert stamps[5:] == [6_000_000 + k * p for k in range(5, 8)]
+    assert stamps == sorted(stamps)
+
+
+def test_stamps_reanchor_at_a_reset_and_far_behind_the_grid_and_not_without_a_sequence():
+    core = make_core()  # rig watchdog 10 periods
+    p = 1_000_000
+    assert stamps_of(core, [(0, 0), (1, p)]) == [0, p]
+    # The rig's period is twice the bridge's: samples fall behind their grid time until the
+    # lag passes the rig watchdog time, then the stamps are re-anchored at the arrival.
+    late = stamps_of(core, [(k, 2 * k * p) for k in range(2, 14)])
+    assert core.stats()["stamp_resyncs"] == 1 and late[-1] > 20 * p
+    assert stamps_of(core, [(2**32 - 100, 50 * p)]) == [50 * p]  # a restarted sender
+    assert stamps_of(core, [(None, 51 * p + 7)]) == [51 * p + 7]  # no sequence: arrival
+
+
 def test_commands_are_converted_clipped_rejected():
     cal = Calibration(command_gain=2.0, command_offset=1.0, command_raw_min=-5.0)
     core = BridgeCore(cal, PERIOD_S)

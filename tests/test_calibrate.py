@@ -3,6 +3,7 @@ made from the twin with known perturbed parameters and noise, written with mcap_
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import subprocess
@@ -44,8 +45,8 @@ def record(path: Path, params: PlantParameters, seed: int, **options) -> None:
     = position * period), ``earlier`` (an episode of another trial written first: its seed
     and its sample indices in the order received), ``topics`` (which of load_cell, command,
     controller_state to write), ``lag`` (per topic, how many periods later the recorder takes
-    it, as a recorder that takes each topic in bursts). The metadata give the period and the
-    delay.
+    it, as a recorder that takes each topic in bursts), ``shift`` (stamp offsets [ns] by
+    sample index). The metadata give the period and the delay.
     """
     from rclpy.serialization import serialize_message
     from sensor_msgs.msg import FluidPressure
@@ -71,7 +72,7 @@ def record(path: Path, params: PlantParameters, seed: int, **options) -> None:
     with TrialRecording(path, {"period_s": "0.0001", "delay": "1"}) as rec:
         for sim, stamps in episodes:
             for k in stamps:
-                stamp = k * 100_000
+                stamp = k * 100_000 + options.get("shift", {}).get(k, 0)
                 for msg in (sample, command, state):
                     msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp, 10**9)
                 sample.fluid_pressure = float(sim.y_measured_pa[k])
@@ -224,6 +225,24 @@ def test_each_topic_is_cut_at_its_own_reset(tmp_path, earlier, lag):
     np.testing.assert_allclose(residual, math.sqrt(3.0) * unit_noise(1, 5001), atol=1e-9)
 
 
+def test_a_gap_holds_the_last_command_and_skips_the_missing_samples(tmp_path, capsys):
+    # Samples 100 and 101 never arrived (lost datagrams, or a rig that skipped them): nothing
+    # answered them, so the rig held the command answering sample 99 over their periods.
+    gap, whole = tmp_path / "gap.mcap", tmp_path / "whole.mcap"
+    record(gap, TRUE, 1, stamps=[*range(100), *range(102, 300)])
+    record(whole, TRUE, 1, stamps=range(300))
+    trial, full = read_trial(gap), read_trial(whole)
+    assert (trial.samples, trial.missing, trial.gaps) == (298, 2, 1)
+    held = full.command_v.copy()
+    held[100:102] = held[99]
+    expected = predict_load_cell(TRUE, dataclasses.replace(full, command_v=held))
+    present = np.r_[0:100, 102:300]
+    np.testing.assert_array_equal(predict_load_cell(TRUE, trial), expected[present])
+    np.testing.assert_array_equal(trial.load_cell_pa, full.load_cell_pa[present])
+    assert main([str(gap), "--fit", "b1"]) in (0, 1)
+    assert "2 of 300 samples missing in 1 gap(s)" in capsys.readouterr().err
+
+
 def test_errors(tmp_path, recordings, capsys):
     with pytest.raises(CalibrationError, match=r"cannot be fitted"):
         calibrate([], ["noise_variance"])
@@ -234,8 +253,8 @@ def test_errors(tmp_path, recordings, capsys):
     with pytest.raises(CalibrationError, match=r"no such file"):
         read_trial(tmp_path / "none.mcap")
     gap = tmp_path / "gap.mcap"
-    record(gap, TRUE, 1, stamps=[*range(100), *range(101, 200)])
-    with pytest.raises(CalibrationError, match=r"not evenly spaced at 100000 ns: 200000 ns"):
+    record(gap, TRUE, 1, stamps=[*range(100), *range(101, 200)], shift={150: 40_000})
+    with pytest.raises(CalibrationError, match=r"not on a grid of 100000 ns: 140000 ns"):
         read_trial(gap)
     lonely = tmp_path / "lonely.mcap"
     record(lonely, TRUE, 1, stamps=range(50), topics=("load_cell",))

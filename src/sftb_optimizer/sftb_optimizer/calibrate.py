@@ -15,10 +15,18 @@ takes each topic in bursts): in receive order, its episode starts at the last me
 stamp went back (a twin reset) to one that is not a retransmission, or that repeats the
 episode's only stamp with other content (an episode that never passed its first sample).
 Retransmissions (the same content at one of the last ``LOCKSTEP_MAX_IN_FLIGHT`` stamps: the
-pipelined twin repeats every unanswered sample) count once. The samples must be evenly
-spaced (within 10 % of the period); the period is the recording's ``sftb_trial`` metadata
-``period_s`` (else the median spacing) and the command delay its ``delay`` (else ``--delay``,
-default 1).
+pipelined twin repeats every unanswered sample) count once. The samples must lie on the
+period's grid: each spacing a whole number of periods (within 10 % of the period); the period
+is the recording's ``sftb_trial`` metadata ``period_s`` (else the median spacing) and the
+command delay its ``delay`` (else ``--delay``, default 1).
+
+Gaps. A spacing of several periods is a gap: samples the rig skipped or a datagram lost on
+the way (the bridge stamps sequenced samples on the rig's sample clock, so a lost sample
+leaves a hole, never a shifted sample). The controller answered nothing there, so the rig
+held the last command: the model holds it over the gap (or uses a command recorded at a
+missing sample's grid time) and the residual skips the missing samples. A command stamped
+inside the trial but off the grid (e.g. the controller's safe answer to a silent rig) is a
+command the model cannot place: such a recording is refused, naming the stamp.
 
 Model. The twin's sampled plant (:func:`sftb_sim.twin_core.discrete_matrices`: the plant with
 its load cell, zero-order hold at the period), started at rest at the trial's first sample
@@ -187,11 +195,25 @@ class RecordedTrial:
     """Command delay [samples]."""
     declared_noise_variance_pa2: float = 0.0
     """Noise variance the load-cell messages declare (their ``variance``, largest) [Pa^2]."""
+    grid_index: np.ndarray | None = field(default=None, repr=False)
+    """Each sample's place on the period grid from the first sample (None: 0, 1, 2, ...)."""
+    grid_command_v: np.ndarray | None = field(default=None, repr=False)
+    """The command over every grid period (held over gaps) [V] (None: ``command_v``)."""
 
     @property
     def samples(self) -> int:
         """Number of samples."""
         return int(self.t_s.size)
+
+    @property
+    def missing(self) -> int:
+        """Samples missing in gaps between the first and the last [count]."""
+        return 0 if self.grid_index is None else int(self.grid_index[-1]) + 1 - self.samples
+
+    @property
+    def gaps(self) -> int:
+        """Gaps (runs of missing samples) [count]."""
+        return 0 if self.grid_index is None else int(np.count_nonzero(np.diff(self.grid_index) > 1))
 
 
 def _stamp_ns(message: Any) -> int:
@@ -304,13 +326,16 @@ def read_trial(
         if "period_s" in metadata
         else int(np.median(spacing))
     )
-    uneven = np.flatnonzero(np.abs(spacing - period_ns) > _JITTER * period_ns)
+    periods = np.maximum(np.rint(spacing / period_ns).astype(np.int64), 1)
+    uneven = np.flatnonzero(np.abs(spacing - periods * period_ns) > _JITTER * period_ns)
     if uneven.size:
         k = int(uneven[0])
         raise CalibrationError(
-            f"{path}: samples not evenly spaced at {period_ns} ns: {spacing[k]} ns between the "
+            f"{path}: samples not on a grid of {period_ns} ns: {spacing[k]} ns between the "
             f"samples stamped {stamps[k]} and {stamps[k + 1]} ns"
         )
+    grid_index = np.concatenate([[0], np.cumsum(periods)])
+    grid_command = _grid_commands(path, stamps, grid_index, commands, period_ns)
     if delay is None:
         delay = int(json.loads(metadata["delay"])) if "delay" in metadata else 1
     if delay < 0:
@@ -329,7 +354,41 @@ def read_trial(
         declared_noise_variance_pa2=max(
             (float(samples[int(s)].variance) for s in stamps), default=0.0
         ),
+        grid_index=grid_index if grid_index[-1] + 1 > stamps.size else None,
+        grid_command_v=grid_command if grid_index[-1] + 1 > stamps.size else None,
     )
+
+
+def _grid_commands(
+    path: str | Path,
+    stamps: np.ndarray,
+    grid_index: np.ndarray,
+    commands: dict[int, Any],
+    period_ns: int,
+) -> np.ndarray:
+    """The command over every grid period [V]: the one answering each sample, in a gap the one
+    recorded at a missing sample's grid time, else the last one held (see the module
+    docstring); refuses a command stamped inside the trial off the grid."""
+    out = np.full(int(grid_index[-1]) + 1, np.nan)
+    out[grid_index] = [commands[int(s)].command_v for s in stamps]
+    gaps = np.flatnonzero(np.diff(grid_index) > 1)
+    inside = np.array(sorted(c for c in commands if stamps[0] < c < stamps[-1]), dtype=np.int64)
+    known = np.isin(inside, stamps)
+    for c in inside[~known]:
+        k = int(np.searchsorted(stamps, c)) - 1  # the sample before it
+        slot = round((int(c) - int(stamps[k])) / period_ns)
+        if k not in gaps or abs(int(c) - int(stamps[k]) - slot * period_ns) > _JITTER * period_ns:
+            raise CalibrationError(
+                f"{path}: a command stamped {int(c)} ns is at no sample's grid time (between "
+                f"the samples stamped {int(stamps[k])} and {int(stamps[k + 1])} ns): the "
+                "controller answered something the recording does not hold (its safe answer "
+                "to a silent rig?); calibrate on trials that ran without faults"
+            )
+        out[int(grid_index[k]) + slot] = commands[int(c)].command_v
+    for i in range(1, out.size):  # the rig holds the last command over a gap
+        if math.isnan(out[i]):
+            out[i] = out[i - 1]
+    return out
 
 
 def _check_model(path: str | Path, metadata: dict[str, str]) -> None:
@@ -371,9 +430,10 @@ def _predict(ad_t, bd, c, delay, commands, out):
 
 
 def _simulate(matrices: tuple[np.ndarray, ...], trial: RecordedTrial) -> np.ndarray:
-    out = np.empty(trial.samples)
-    _predict(*matrices, trial.delay, np.ascontiguousarray(trial.command_v), out)
-    return out
+    commands = trial.command_v if trial.grid_command_v is None else trial.grid_command_v
+    out = np.empty(commands.size)
+    _predict(*matrices, trial.delay, np.ascontiguousarray(commands), out)
+    return out if trial.grid_index is None else out[trial.grid_index]
 
 
 def predict_load_cell(params: PlantParameters, trial: RecordedTrial) -> np.ndarray:
@@ -567,11 +627,19 @@ def noise_level(trials: Sequence[RecordedTrial]) -> float:
         The larger of the declared noise std and the fourth-difference estimate [Pa].
     """
     declared = max((t.declared_noise_variance_pa2 for t in trials), default=0.0)
-    d4 = np.concatenate(
-        [np.convolve(t.load_cell_pa, _D4, mode="valid") for t in trials] or [np.zeros(1)]
-    )
+    d4 = np.concatenate([_fourth_differences(t) for t in trials] or [np.zeros(1)])
     shown = float(np.median(np.abs(d4))) / (_MAD_NORMAL * math.sqrt(float(_D4 @ _D4)))
     return max(math.sqrt(max(declared, 0.0)), shown)
+
+
+def _fourth_differences(trial: RecordedTrial) -> np.ndarray:
+    """Fourth differences of the recorded load cell [Pa], none across a gap."""
+    if trial.grid_index is None:
+        return np.convolve(trial.load_cell_pa, _D4, mode="valid")
+    full = np.full(int(trial.grid_index[-1]) + 1, np.nan)
+    full[trial.grid_index] = trial.load_cell_pa
+    d4 = np.convolve(full, _D4, mode="valid")
+    return d4[np.isfinite(d4)]
 
 
 def _check_names(names: Sequence[str], start: PlantParameters) -> tuple[str, ...]:
@@ -836,6 +904,15 @@ def main(argv: list[str] | None = None) -> int:
             )
         _check_names(names, start)  # before the (slow) reading
         trials = [read_trial(p, args.namespace, args.delay) for p in args.trials]
+        for trial in trials:
+            if trial.missing:
+                print(
+                    f"sftb-calibrate: note: {trial.path}: {trial.missing} of "
+                    f"{trial.samples + trial.missing} samples missing in {trial.gaps} gap(s) (lost "
+                    "on the way or skipped by the rig): the command is held over them, the "
+                    "residual skips them",
+                    file=sys.stderr,
+                )
         if args.plot is not None and not args.plot.parent.is_dir():
             raise CalibrationError(f"--plot: folder {args.plot.parent} does not exist")
         result = calibrate(

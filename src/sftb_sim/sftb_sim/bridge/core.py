@@ -5,6 +5,18 @@ with the controller's commands, and passes the wall time [s] of a monotonic cloc
 every call; the core answers what to publish and what to send, and keeps the counters.
 It is not thread-safe: the node serialises calls with a lock.
 
+Stamps.  A sample that carries the rig's sequence number (the UDP datagram's counter, a CAN
+frame's counter field) is stamped on the rig's sample clock, not on its arrival:
+``stamp = anchor + n * period`` with ``n`` the sequence numbers since the anchor (lost ones
+included, so a lost sample is a gap of whole periods in the stamps, never a shifted
+sample).  The anchor is the first sample's arrival [ns, the node clock], moved earlier
+whenever a sample arrives before its grid time (a sample is never stamped after it
+arrived: the first ones may have queued in the socket while the bridge started), and
+re-taken at a sequence reset, after the rig was silent, and when a sample arrives more than
+the rig watchdog time after its grid time (the rig's clock or period is not the bridge's
+``period``: counted in ``stamp_resyncs``).  Samples without a sequence number are stamped
+on arrival.
+
 Watchdogs.  A *sample* is a reading that passed every check (well-formed, in sequence,
 finite, within ``[p_min, p_max]``); garbage does not feed the rig watchdog.  With no sample
 for ``rig_watchdog_periods`` periods the fault :attr:`Fault.RIG_SILENT` becomes active;
@@ -37,6 +49,7 @@ COUNTERS = (
     "out_of_order",  # sequence number behind the latest (late datagram)
     "samples_lost",  # gaps in the sequence numbers
     "sequence_resets",  # sender restarted its sequence
+    "stamp_resyncs",  # sample far behind its grid time: stamps re-anchored at its arrival
     "read_errors",  # the transport failed to read
     "commands",  # commands received from the controller
     "commands_rejected",  # non-finite command
@@ -201,6 +214,10 @@ class BridgeCore:
         self._latency_sum_s = 0.0
         self._latency_n = 0
         self._latency_max_s = 0.0
+        self.period_ns = max(1, round(period_s * 1e9))
+        self._index: int | None = None  # sequence numbers since the anchor (None: on arrival)
+        self._anchor_ns: int | None = None  # node-clock time of index 0 (None: take the next)
+        self._stamp_lag_max_s = 0.0
 
     # --- state ------------------------------------------------------------------------------
 
@@ -231,12 +248,14 @@ class BridgeCore:
         """Every counter of :data:`COUNTERS` [count], the active faults and the latency.
 
         ``latency_mean_s`` and ``latency_max_s`` [s] are the delays between a sample's
-        stamp and the arrival of the controller's command answering it.
+        stamp and the arrival of the controller's command answering it; ``stamp_lag_max_s``
+        [s] the largest delay from a sequenced sample's stamp to its arrival.
         """
         out: dict[str, int | float | list[str]] = dict(self._counts)
         out["faults"] = sorted(f.value for f in self._active)
         out["latency_mean_s"] = self._latency_sum_s / self._latency_n if self._latency_n else 0.0
         out["latency_max_s"] = self._latency_max_s
+        out["stamp_lag_max_s"] = self._stamp_lag_max_s
         return out
 
     @staticmethod
@@ -278,7 +297,9 @@ class BridgeCore:
         if reading.status is not Status.OK:
             self._counts[reading.status.value] += 1
             return None
-        if reading.sequence is not None:
+        if reading.sequence is None:
+            self._index = None
+        else:
             if Fault.RIG_SILENT in self._active:
                 self.sequence.reset()
             verdict, lost = self.sequence.update(reading.sequence)
@@ -288,6 +309,10 @@ class BridgeCore:
             if verdict == "reset":
                 self._counts["sequence_resets"] += 1
             self._counts["samples_lost"] += lost
+            if verdict == "next" and self._index is not None:
+                self._index += lost + 1
+            else:  # the first number, a restarted sender, or after silence: a new anchor
+                self._index, self._anchor_ns = 0, None
         pressure = self.calibration.pressure_pa(reading.raw)
         if not (math.isfinite(reading.raw) and math.isfinite(pressure)):
             self._counts["non_finite"] += 1
@@ -299,6 +324,32 @@ class BridgeCore:
         self._last_sample_s = now_s
         self._set(Fault.RIG_SILENT, False, "samples from the rig resumed: watchdog cleared")
         return pressure
+
+    def sample_stamp_ns(self, arrival_ns: int) -> int:
+        """The stamp of the sample :meth:`on_reading` just accepted (see the module docstring).
+
+        Parameters
+        ----------
+        arrival_ns : int
+            Its arrival on the node's clock [ns].
+
+        Returns
+        -------
+        int
+            ``anchor + n * period`` [ns] for a sequenced sample, else ``arrival_ns``.
+        """
+        arrival_ns = int(arrival_ns)
+        if self._index is None:
+            return arrival_ns
+        grid_ns = arrival_ns - self._index * self.period_ns  # index 0's time, were it on time
+        if self._anchor_ns is not None and grid_ns - self._anchor_ns > self.rig_watchdog_s * 1e9:
+            self._counts["stamp_resyncs"] += 1
+            self._anchor_ns = None
+        if self._anchor_ns is None or grid_ns < self._anchor_ns:
+            self._anchor_ns = grid_ns
+        stamp_ns = self._anchor_ns + self._index * self.period_ns
+        self._stamp_lag_max_s = max(self._stamp_lag_max_s, (arrival_ns - stamp_ns) * 1e-9)
+        return stamp_ns
 
     # --- commands ---------------------------------------------------------------------------
 

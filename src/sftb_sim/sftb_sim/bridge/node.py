@@ -4,7 +4,8 @@ The bridge stands where the twin stands in the loop: it publishes ``load_cell``
 (sensor_msgs/FluidPressure [Pa], ``variance`` [Pa^2]) and subscribes ``command``
 (sftb_msgs/ActuatorCommand [V]), both reliable with depth 100 as the twin, so the
 controller cannot tell twin from rig.  It runs in real time: a reader thread publishes
-each valid sample from the rig stamped with its receive time (node clock); each command is
+each valid sample from the rig stamped on the rig's sample clock when it carries a sequence
+number (see :mod:`sftb_sim.bridge.core`), else with its receive time (node clock); each command is
 calibrated, range-checked and sent to the rig from the executor thread.  Malformed frames
 and out-of-range or non-finite readings are counted and never published; the counters are
 logged every ``stats_period_s`` and at exit.  Watchdogs (see :mod:`sftb_sim.bridge.core`)
@@ -426,14 +427,16 @@ class BridgeNode:
                 self._stop.wait(READ_TIMEOUT_S)
                 continue
             for reading in readings:
-                stamp = clock.now()
+                arrival_ns = clock.now().nanoseconds
                 with self._lock:
                     pressure = self.core.on_reading(reading, time.monotonic())
+                    # On the rig's sample clock when the reading carries its sequence number.
+                    stamp_ns = self.core.sample_stamp_ns(arrival_ns) if pressure is not None else 0
                     changes = self.core.drain_changes()
                 self._log_changes(changes)
                 if pressure is not None:
                     msg = self._msg_type()
-                    msg.header.stamp = stamp.to_msg()
+                    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
                     msg.header.frame_id = self.params["header_frame_id"]
                     msg.fluid_pressure = pressure
                     msg.variance = self.params["noise_variance"]
