@@ -23,8 +23,10 @@ command delay its ``delay`` (else ``--delay``, default 1).
 Gaps. A spacing of several periods is a gap: samples the rig skipped or a datagram lost on
 the way (the bridge stamps sequenced samples on the rig's sample clock, so a lost sample
 leaves a hole, never a shifted sample). The controller answered nothing there, so the rig
-held the last command: the model holds it over the gap (or uses a command recorded at a
-missing sample's grid time) and the residual skips the missing samples. A command stamped
+held the last command: the model holds it over a gap of at most 10 samples
+(``MAX_GAP_PERIODS``; a longer one is refused) (or uses a command recorded at a
+missing sample's grid time) and the residual skips the missing samples; a rig's sample that
+no recorded command answers holds the command before it too. A command stamped
 inside the trial but off the grid (e.g. the controller's safe answer to a silent rig) is a
 command the model cannot place: such a recording is refused, naming the stamp.
 
@@ -34,6 +36,14 @@ and driven by the RECORDED commands with the recorded delay (the command stamped
 ``[t_{k+d}, t_{k+d+1})``), predicts the sensed pressure without noise, with the kernels of
 the twin itself. With the true parameters the residual ``measured - predicted`` is exactly
 the sensor noise, so the residual floor is the noise standard deviation.
+
+A rig trial (metadata ``source`` ``rig``) does not start at rest: there is no twin to reset,
+and the loop's integrator holds whatever command leaves the load cell, blind to DC, reading
+nothing. So the model starts it in the mechanism's equilibrium under the first recorded
+command (held for ``REST_PREROLL_S`` before the first sample: more than ten times the
+slowest mechanical time constant of Table 1, 43 ms), and adds the load cell's unknown state as
+``c exp(-sensor_pole t)``, ``c`` [Pa] fitted by linear least squares at every evaluation
+(one more fitted value per trial).
 
 Fit. ``scipy.optimize.least_squares`` (trust region, forward-difference Jacobian) on the
 natural logarithms of the chosen parameters (so they stay positive), bounded to a factor 1000
@@ -116,7 +126,9 @@ __all__ = [
     "CONFIDENCE_Z",
     "CORRELATION_FLAG",
     "FITTABLE",
+    "MAX_GAP_PERIODS",
     "RESIDUAL_RATIO",
+    "REST_PREROLL_S",
     "SINGULAR_RATIO",
     "TWIN_SETTINGS",
     "UNDETERMINED_STD",
@@ -165,6 +177,14 @@ _CHAIN_SCHEMA = "sftb_msgs/msg/ChainParameters"
 _D4 = np.array([1.0, -4.0, 6.0, -4.0, 1.0])  # fourth difference: white noise var x 70
 _MAD_NORMAL = 0.6744897501960817  # median |x| of a standard normal x
 
+MAX_GAP_PERIODS = 11
+"""Longest spacing of two samples in a usable recording [periods]: a gap of at most 10
+samples. A longer one may hide a watchdog's safe value the recording does not hold (the
+bridge's after ``command_watchdog_periods``, 20 by default); 10 leaves that margin."""
+
+REST_PREROLL_S = 0.5
+"""A rig trial's first command is held this long before its first sample [s] (see above)."""
+
 _JITTER = 0.1  # accepted deviation of a sample spacing from the period [fraction of a period]
 
 
@@ -199,6 +219,11 @@ class RecordedTrial:
     """Each sample's place on the period grid from the first sample (None: 0, 1, 2, ...)."""
     grid_command_v: np.ndarray | None = field(default=None, repr=False)
     """The command over every grid period (held over gaps) [V] (None: ``command_v``)."""
+    unanswered: int = 0
+    """A rig trial's samples no recorded command answers (the last command held) [count]."""
+    at_rest: bool = True
+    """Started at rest (a twin's trial); else in equilibrium under its first command with
+    an unknown load-cell state (a rig's trial, see the module docstring)."""
 
     @property
     def samples(self) -> int:
@@ -312,7 +337,8 @@ def read_trial(
         raise CalibrationError(f"{path}: no command answers the first sample ({stamps[0]} ns)")
     last = int(np.flatnonzero(answered)[-1])  # unanswered samples at the end are dropped
     missing = np.flatnonzero(~answered[: last + 1])
-    if missing.size:
+    rig = metadata.get("source") == '"rig"'
+    if missing.size and not rig:
         raise CalibrationError(
             f"{path}: no command answers the sample stamped {stamps[missing[0]]} ns "
             f"({missing.size} such samples)"
@@ -334,8 +360,17 @@ def read_trial(
             f"{path}: samples not on a grid of {period_ns} ns: {spacing[k]} ns between the "
             f"samples stamped {stamps[k]} and {stamps[k + 1]} ns"
         )
+    if (long := np.flatnonzero(periods > MAX_GAP_PERIODS)).size:
+        k = int(long[0])
+        raise CalibrationError(
+            f"{path}: a gap of {int(periods[k]) - 1} samples after the sample stamped "
+            f"{stamps[k]} ns (at most {MAX_GAP_PERIODS - 1}): the loop stalled there, and a "
+            "watchdog's safe value, which the recording does not hold, may have acted; "
+            "record the trial again"
+        )
     grid_index = np.concatenate([[0], np.cumsum(periods)])
     grid_command = _grid_commands(path, stamps, grid_index, commands, period_ns)
+    unanswered = int(missing.size)  # a rig's: the controller did not answer, the rig held
     if delay is None:
         delay = int(json.loads(metadata["delay"])) if "delay" in metadata else 1
     if delay < 0:
@@ -345,7 +380,7 @@ def read_trial(
         path=str(path),
         t_s=np.asarray(time_from_stamp_ns(stamps - stamps[0]), dtype=np.float64),
         load_cell_pa=np.array([samples[int(s)].fluid_pressure for s in stamps]),
-        command_v=np.array([commands[int(s)].command_v for s in stamps]),
+        command_v=grid_command[grid_index],
         reference_pa=np.array(
             [states[int(s)].reference_pa if int(s) in states else nan for s in stamps]
         ),
@@ -354,8 +389,10 @@ def read_trial(
         declared_noise_variance_pa2=max(
             (float(samples[int(s)].variance) for s in stamps), default=0.0
         ),
-        grid_index=grid_index if grid_index[-1] + 1 > stamps.size else None,
-        grid_command_v=grid_command if grid_index[-1] + 1 > stamps.size else None,
+        at_rest=not rig,
+        grid_index=grid_index if grid_index[-1] + 1 > stamps.size or unanswered else None,
+        grid_command_v=grid_command if grid_index[-1] + 1 > stamps.size or unanswered else None,
+        unanswered=unanswered,
     )
 
 
@@ -370,7 +407,7 @@ def _grid_commands(
     recorded at a missing sample's grid time, else the last one held (see the module
     docstring); refuses a command stamped inside the trial off the grid."""
     out = np.full(int(grid_index[-1]) + 1, np.nan)
-    out[grid_index] = [commands[int(s)].command_v for s in stamps]
+    out[grid_index] = [commands[int(s)].command_v if int(s) in commands else np.nan for s in stamps]
     gaps = np.flatnonzero(np.diff(grid_index) > 1)
     inside = np.array(sorted(c for c in commands if stamps[0] < c < stamps[-1]), dtype=np.int64)
     known = np.isin(inside, stamps)
@@ -429,15 +466,25 @@ def _predict(ad_t, bd, c, delay, commands, out):
         head = advance_kernel(ad_t, bd, x, work, delay_line, head, commands[k])
 
 
-def _simulate(matrices: tuple[np.ndarray, ...], trial: RecordedTrial) -> np.ndarray:
+def _simulate(
+    matrices: tuple[np.ndarray, ...], trial: RecordedTrial, sensor_pole: float
+) -> np.ndarray:
     commands = trial.command_v if trial.grid_command_v is None else trial.grid_command_v
+    preroll = 0 if trial.at_rest else math.ceil(REST_PREROLL_S / trial.period_s)
+    commands = np.concatenate([np.full(preroll, commands[0]), commands])
     out = np.empty(commands.size)
-    _predict(*matrices, trial.delay, np.ascontiguousarray(commands), out)
-    return out if trial.grid_index is None else out[trial.grid_index]
+    _predict(*matrices, trial.delay, commands, out)
+    out = out[preroll:] if trial.grid_index is None else out[preroll + trial.grid_index]
+    if not trial.at_rest:  # the load cell's unknown state: least squares for its offset c
+        g = np.exp(-sensor_pole * trial.t_s)
+        out += g * (float(g @ (trial.load_cell_pa - out)) / float(g @ g))
+    return out
 
 
 def predict_load_cell(params: PlantParameters, trial: RecordedTrial) -> np.ndarray:
-    """The twin's noise-free sensed pressure [Pa] for the trial's recorded commands.
+    """The twin's noise-free sensed pressure [Pa] for the trial's recorded commands (a rig
+    trial's: from equilibrium under its first command, with the load cell's offset fitted to
+    the recording, see the module docstring).
 
     Parameters
     ----------
@@ -451,7 +498,7 @@ def predict_load_cell(params: PlantParameters, trial: RecordedTrial) -> np.ndarr
     numpy.ndarray
         Predicted sensed pressure per sample [Pa].
     """
-    return _simulate(discrete_matrices(params, trial.period_s), trial)
+    return _simulate(discrete_matrices(params, trial.period_s), trial, params.sensor_pole)
 
 
 @dataclass(frozen=True)
@@ -720,7 +767,7 @@ def calibrate(
     def residual(x: np.ndarray) -> np.ndarray:
         params = plant(x)
         matrices = {period: discrete_matrices(params, period) for period in periods}
-        predicted = [_simulate(matrices[t.period_s], t) for t in trials]
+        predicted = [_simulate(matrices[t.period_s], t, params.sensor_pole) for t in trials]
         return np.concatenate(predicted) - measured
 
     r0 = residual(x0)
@@ -732,7 +779,7 @@ def calibrate(
         method="trf",
         max_nfev=max_evaluations,
     )
-    dof = measured.size - len(names)
+    dof = measured.size - len(names) - sum(not t.at_rest for t in trials)  # offsets c too
     variance = float(fit.fun @ fit.fun) / dof
     # Covariance of the log-parameters, s^2 (J^T J)^-1, through the SVD of J; a singular value
     # at the level of the forward differences' error means a direction the data do not see.
@@ -905,6 +952,12 @@ def main(argv: list[str] | None = None) -> int:
         _check_names(names, start)  # before the (slow) reading
         trials = [read_trial(p, args.namespace, args.delay) for p in args.trials]
         for trial in trials:
+            if trial.unanswered:
+                print(
+                    f"sftb-calibrate: note: {trial.path}: {trial.unanswered} sample(s) with no "
+                    "recorded answer: the command before is held over them",
+                    file=sys.stderr,
+                )
             if trial.missing:
                 print(
                     f"sftb-calibrate: note: {trial.path}: {trial.missing} of "
