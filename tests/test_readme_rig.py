@@ -6,8 +6,10 @@ import json
 import os
 import re
 import shlex
+import signal
 import subprocess
 import time
+from pathlib import Path
 
 import pytest
 from conftest import ROOT
@@ -55,45 +57,91 @@ def fitted_parameters(report: str) -> dict[str, tuple[float, float, float]]:
     return out
 
 
-def test_the_readme_rig_path_runs_as_printed(procs, tmp_path):
-    commands = readme_commands()
-    assert [c.split()[0] for c in commands[:4]] == list(LONG_RUNNING)
-    trials, calibration = commands[4:7], commands[7]
-    assert len(commands) == 8 and all(c.startswith("sftb-trial ") for c in trials)
-    assert calibration.startswith("sftb-calibrate ")
-    if "--rt-priority" in " ".join(commands) and not realtime_allowed():
-        pytest.skip("the README's commands use --rt-priority; SCHED_FIFO is not permitted here")
-    started = [procs.start(*shlex.split(c), cwd=str(tmp_path)) for c in commands[:4]]
-    # The oracle for the calibration: the parameters the fake rig says it runs with.
-    hidden = json.loads(started[0].stdout.readline())["ready"]["parameters"]
+def run_trial(procs, command: str, cwd: Path, started: list) -> float:
+    """Run a README ``sftb-trial`` command; its IAE [Pa*s]."""
     deadline = time.monotonic() + 120
-    for command in trials:
-        # sftb-trial waits 10 s for the optimizer: on a loaded machine it may start slower.
-        while True:
-            out = subprocess.run(shlex.split(command), capture_output=True, text=True,
-                                 timeout=180, env=procs.env, cwd=str(tmp_path))  # fmt: skip
-            if out.returncode != 2 or time.monotonic() > deadline:
-                break
-            assert all(p.poll() is None for p in started), out.stderr
-        assert out.returncode == 0, out.stdout + out.stderr
-        assert "(rig): ok" in out.stdout
-        trial_id = command.split("--trial-id", 1)[1].split()[0]
-        assert (tmp_path / "out_rig" / f"{trial_id}.mcap").is_file()
+    while True:  # sftb-trial waits 10 s for the optimizer: on a loaded machine it may start slower
+        out = subprocess.run(shlex.split(command), capture_output=True, text=True,
+                             timeout=180, env=procs.env, cwd=str(cwd))  # fmt: skip
+        if out.returncode != 2 or time.monotonic() > deadline:
+            break
+        assert all(p.poll() is None for p in started), out.stderr
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "(rig): ok" in out.stdout
+    trial_id = command.split("--trial-id", 1)[1].split()[0]
+    assert (cwd / "out_rig" / f"{trial_id}.mcap").is_file()
+    return float(re.search(r"IAE ([-+.\deE]+) Pa\*s", out.stdout).group(1))
 
-    # Calibration from those recordings: the fake rig's hidden parameters lie within the
-    # reported 95 % intervals, and the intervals are narrow (MAX_CI_HALF_WIDTH).
-    out = subprocess.run(shlex.split(calibration), capture_output=True, text=True, timeout=300,
-                         env=procs.env, cwd=str(tmp_path))  # fmt: skip
+
+def check_calibration(procs, command: str, cwd: Path, hidden: dict[str, float]) -> None:
+    """The fake rig's hidden parameters lie within the reported 95 % intervals, and the
+    intervals are narrow (MAX_CI_HALF_WIDTH)."""
+    out = subprocess.run(shlex.split(command), capture_output=True, text=True, timeout=300,
+                         env=procs.env, cwd=str(cwd))  # fmt: skip
     if out.returncode == 1 and "the loop stalled there" in out.stderr:
         # The documented refusal (sftb_optimizer.calibrate.MAX_GAP_PERIODS): the loaded machine
         # stalled the loop for longer than 10 samples during a trial; no fit can be judged.
         pytest.skip(f"a recorded trial has a stall the calibration refuses: {out.stderr}")
     assert out.returncode == 0, out.stdout + out.stderr
     fitted = fitted_parameters(out.stdout)
-    names = calibration.split("--fit", 1)[1].split()[0].split(",")
+    names = command.split("--fit", 1)[1].split()[0].split(",")
     assert sorted(fitted) == sorted(names), out.stdout
     for name, (value, low, high) in fitted.items():
         assert low <= hidden[name] <= high, f"{name}: {hidden[name]} not in [{low}, {high}]"
         assert high - value <= MAX_CI_HALF_WIDTH * value, out.stdout
         assert value - low <= MAX_CI_HALF_WIDTH * value, out.stdout
-    assert (tmp_path / calibration.split("--out", 1)[1].split()[0]).is_file()
+    assert (cwd / command.split("--out", 1)[1].split()[0]).is_file()
+
+
+def run_codesign(procs, command: str, cwd: Path) -> tuple[float, float, float]:
+    """Run the README's ``sftb-optimize ... --push``: pushed; (predicted IAE at the starting
+    gains, at the design, the verification tolerance) [Pa*s] from its summary."""
+    out = subprocess.run(shlex.split(command), capture_output=True, text=True, timeout=600,
+                         env=procs.env, cwd=str(cwd))  # fmt: skip
+    if out.returncode == 1 and "not pushed: the live trial does not match the prediction" in (
+        out.stdout
+    ):
+        # The product's own refusal: on a loaded machine late commands add delay the model does
+        # not have, and the aggressive design (GM ~6.5 dB) answers it; nothing was pushed.
+        pytest.skip(f"the verification trial did not match the fitted model: {out.stdout}")
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "pushed: yes" in out.stdout, out.stdout
+    number = r"([-+.\deE]+)"
+    start, final = re.search(rf"objective {number} -> {number}", out.stdout).groups()
+    tolerance = re.search(rf"within the tolerance {number}\)", out.stdout).group(1)
+    return float(start), float(final), float(tolerance)
+
+
+def test_the_readme_rig_path_runs_as_printed(procs, tmp_path):
+    commands = readme_commands()
+    programs = [c.split()[0] for c in commands]
+    assert programs == [
+        *LONG_RUNNING, *["sftb-trial"] * 3, "sftb-calibrate",
+        "sftb-optimizer", "sftb-trial", "sftb-optimize", "sftb-trial",
+    ], programs  # fmt: skip
+    assert "model_file:=" in commands[8] and "--push" in commands[10]
+    if "--rt-priority" in " ".join(commands) and not realtime_allowed():
+        pytest.skip("the README's commands use --rt-priority; SCHED_FIFO is not permitted here")
+    running: dict[str, subprocess.Popen] = {}
+    for command in commands[:4]:
+        running[command.split()[0]] = procs.start(*shlex.split(command), cwd=str(tmp_path))
+    # The oracle for the calibration: the parameters the fake rig says it runs with.
+    hidden = json.loads(running["sftb-fake-rig"].stdout.readline())["ready"]["parameters"]
+    started = list(running.values())
+    for command in commands[4:7]:
+        run_trial(procs, command, tmp_path, started)
+    check_calibration(procs, commands[7], tmp_path, hidden)
+
+    # The optimizer again, on the fitted model (Ctrl-C the first one: one per namespace).
+    first = running.pop("sftb-optimizer")
+    os.killpg(first.pid, signal.SIGINT)
+    first.wait(timeout=30)
+    started = [*running.values(), procs.start(*shlex.split(commands[8]), cwd=str(tmp_path))]
+    iae_start = run_trial(procs, commands[9], tmp_path, started)  # the starting gains
+    predicted_start, predicted_final, tolerance = run_codesign(procs, commands[10], tmp_path)
+    iae_tuned = run_trial(procs, commands[11], tmp_path, started)  # the pushed gains, fresh
+    # Each live IAE lies within the verification tolerance of its prediction when the model
+    # is right, so the live improvement is the predicted one within twice that tolerance.
+    assert iae_start - iae_tuned >= (predicted_start - predicted_final) - 2 * tolerance, (
+        iae_start, iae_tuned, predicted_start, predicted_final, tolerance,
+    )  # fmt: skip

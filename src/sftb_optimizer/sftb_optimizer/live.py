@@ -190,6 +190,13 @@ RIG_START_S = 2.0 * PUBLISHER_DISCOVERY_S
 """How long a rig trial waits for the loop's first controller state [s]: a bridge starts
 streaming only after its :data:`~sftb_sim.rosutil.PUBLISHER_DISCOVERY_S` watch."""
 
+RIG_SETTLE_S = 0.5
+"""How long a rig trial lets the loop run after its readers matched, before it sets the
+profile [s]: the loop's writers answer new readers (the trial's and the recorder's) with a
+burst of discovery traffic that made the controller's first chirp commands late (measured
+2026-12-18 on a loaded 2-core machine: 6 samples at the chirp's step, 80-900 Pa of misfit
+in the calibration)."""
+
 
 def rig_stall_s(period_s: float) -> float:
     """How long a rig trial waits for the next controller state before it aborts [s].
@@ -614,6 +621,8 @@ class LoopClient:
                 RIG_START_S,
                 "the rig loop to run (a controller state; are the bridge and the rig up?)",
             )
+            settled = time.monotonic() + RIG_SETTLE_S
+            self.spin_until(lambda: time.monotonic() >= settled, RIG_SETTLE_S + 1.0, "settling")
             req = SetProfile.Request(profile=profile.fill_msg(ProfileMsg()))
             answer = self._call(self._profile, req, timeout_s)
             if not answer.success:

@@ -940,6 +940,8 @@ class OptimizerNode:
             )
             profile = profile_from_msg(goal.profile)
             plant = self._live_plant()
+            if self.source == "rig":  # relative ceilings: this rig's maxima, not Table 1's
+                config = dataclasses.replace(config, reference=plant)
             kp0, ki0 = self._controller_gains()
         except (ValueError, ChirpError, LiveLoopError) as exc:
             out.status, out.message = OptimizationResult.STATUS_FAILED, str(exc)
