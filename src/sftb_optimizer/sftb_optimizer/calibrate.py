@@ -333,11 +333,14 @@ def read_trial(
         )
     stamps = np.array(sorted(samples), dtype=np.int64)
     answered = np.array([int(s) in commands for s in stamps])
+    rig = metadata.get("source") == '"rig"'
+    if rig and answered.any():  # a rig's recording starts mid-stream: from its first answer
+        first = int(np.argmax(answered))
+        stamps, answered = stamps[first:], answered[first:]
     if not answered[0]:
         raise CalibrationError(f"{path}: no command answers the first sample ({stamps[0]} ns)")
     last = int(np.flatnonzero(answered)[-1])  # unanswered samples at the end are dropped
     missing = np.flatnonzero(~answered[: last + 1])
-    rig = metadata.get("source") == '"rig"'
     if missing.size and not rig:
         raise CalibrationError(
             f"{path}: no command answers the sample stamped {stamps[missing[0]]} ns "
