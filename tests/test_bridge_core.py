@@ -320,6 +320,36 @@ def test_can_adapter_on_a_virtual_bus():
         rig.shutdown()
 
 
+def test_a_can_frames_sample_counter_is_the_readings_sequence_and_wraps_at_its_width():
+    from sftb_sim.bridge.node import DEFAULTS, BridgeConfigError, counter_from
+
+    load = FrameLayout(0x100, length=4, bits=16, scale=0.5)
+    params = {**DEFAULTS, "load_frame_counter_bits": 16, "load_frame_counter_byte_offset": 2}
+    counter = counter_from(params, load)
+    command = FrameLayout(0x200, length=2, bits=16)
+    channel = f"core-{time.monotonic_ns()}"
+    rig = can.Bus(interface="virtual", channel=channel)
+    bus = can.Bus(interface="virtual", channel=channel)
+    adapter = CanAdapter(load, command, lambda: bus, counter=counter)
+    adapter.open()
+    try:
+        # Oracle: the frame packed by hand (value 10 counts at byte 0, counter at byte 2).
+        for seq in (65535, 0):
+            data = struct.pack("<hH", 10, seq)
+            rig.send(can.Message(arbitration_id=0x100, is_extended_id=False, data=data))
+        assert adapter.read(1.0) == [Reading(Status.OK, 5.0, 65535), Reading(Status.OK, 5.0, 0)]
+    finally:
+        adapter.close()
+        rig.shutdown()
+    tracker = SequenceTracker(modulus=adapter.sequence_modulus)
+    assert [tracker.update(s) for s in (65534, 65535, 1)] == [("first", 0), ("next", 0),
+                                                             ("next", 1)]  # fmt: skip
+    with pytest.raises(BridgeConfigError, match=r"overlaps the load-cell field"):
+        counter_from({**params, "load_frame_counter_byte_offset": 1}, load)
+    with pytest.raises(BridgeConfigError, match=r"0, 8, 16 or 32"):
+        counter_from({**params, "load_frame_counter_bits": 12}, load)
+
+
 def test_can_adapter_open_failure_is_a_rig_error():
     def broken():
         raise can.CanInterfaceNotImplementedError("no such interface")

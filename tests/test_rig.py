@@ -107,9 +107,13 @@ def check_rig_recording(result: dict, duration_s: float) -> None:
         raise AssertionError("no state of the recording starts the trial's chirp")
     e = np.array([m.error_pa for m in window])
     assert len(window) == result["samples"]
-    # One state per sample, in order (stamps are the bridge's receive times: they jitter);
-    # samples a loaded machine loses are missing, never doubled.
+    # One state per sample, in order; samples a loaded machine loses are missing, never
+    # doubled.
     assert np.all(np.diff(t) > 0)
+    # Stamped on the rig's sample clock (its counter, UDP and CAN alike): whole periods apart,
+    # within the 10 % the bridge's anchor may move when a sample arrives early.
+    periods = np.diff(t) / PERIOD_S
+    assert np.all(np.abs(periods - np.rint(periods)) < 0.1), periods
     in_trial = {stamp_ns(m): m.fluid_pressure for m in samples
                 if 0 <= stamp_ns(m) - t0 <= duration_s * 1e9}  # fmt: skip
     assert {stamp_ns(m): m.measurement_pa for m in window} == in_trial  # every sample

@@ -191,8 +191,9 @@ class CanLayout:
     """Frame layouts of :class:`CanTransport` [ids, counts] and the matching bridge settings.
 
     Load cell: 8 bytes, int24 little-endian at byte 2, ``load_mv_per_count`` mV per count,
-    ``pressure_gain`` Pa per mV plus ``pressure_offset``; command: 4 bytes, int32 big-endian
-    at byte 0, ``command_v_per_count`` V per count.
+    ``pressure_gain`` Pa per mV plus ``pressure_offset``, and the sample counter (uint16
+    little-endian at byte 5, +1 per sample, wrapping at 2**16); command: 4 bytes, int32
+    big-endian at byte 0, ``command_v_per_count`` V per count.
     """
 
     load_id: int = 0x100
@@ -212,6 +213,8 @@ class CanLayout:
             "load_frame_signed": True,
             "load_frame_byte_order": "little",
             "load_frame_scale": self.load_mv_per_count,
+            "load_frame_counter_bits": 16,
+            "load_frame_counter_byte_offset": 5,
             "command_frame_id": self.command_id,
             "command_frame_length": 4,
             "command_frame_byte_offset": 0,
@@ -253,13 +256,19 @@ class CanTransport:
         return out
 
     def send(self, sequence: int, sensed_pa: float) -> None:
-        """Send the sensed pressure [Pa] as a load-cell frame (CAN frames carry no sequence)."""
+        """Send sample ``sequence`` (its counter mod 2**16) of the sensed pressure [Pa] as a
+        load-cell frame."""
         import can
 
         lay = self.layout
         mv = (sensed_pa - lay.pressure_offset) / lay.pressure_gain
         count = min(max(round(mv / lay.load_mv_per_count), self.INT24[0]), self.INT24[1])
-        data = bytes([0xA5, 0x5A]) + count.to_bytes(3, "little", signed=True) + bytes(3)
+        data = (
+            bytes([0xA5, 0x5A])
+            + count.to_bytes(3, "little", signed=True)
+            + (sequence % (1 << 16)).to_bytes(2, "little")
+            + bytes(1)
+        )
         self.bus.send(can.Message(arbitration_id=lay.load_id, is_extended_id=False, data=data))
 
     def close(self) -> None:

@@ -105,13 +105,15 @@ class SequenceTracker:
     ----------
     reorder_window : int
         A number at most this far behind the latest is a late datagram (dropped); further
-        behind, the sender restarted and the number becomes the new baseline.
+        behind, the sender restarted and the number becomes the new baseline (at most a
+        quarter of ``modulus``).
+    modulus : int
+        The counter wraps here: ``2**32`` (UDP), ``2**bits`` for a CAN frame's counter.
     """
 
-    MODULUS = 1 << 32
-
-    def __init__(self, reorder_window: int = 64) -> None:
-        self.reorder_window = int(reorder_window)
+    def __init__(self, reorder_window: int = 64, modulus: int = 1 << 32) -> None:
+        self.MODULUS = int(modulus)
+        self.reorder_window = min(int(reorder_window), self.MODULUS // 4)
         self.last: int | None = None
 
     def reset(self) -> None:
@@ -161,6 +163,8 @@ class BridgeCore:
         and mapping into the raw range without clipping.
     start_s : float
         Monotonic time at start [s]: both watchdogs count from here.
+    sequence_modulus : int
+        Where the rig's sample counter wraps (see :class:`SequenceTracker`).
 
     Raises
     ------
@@ -176,6 +180,7 @@ class BridgeCore:
         command_watchdog_periods: int = 20,
         safe_command_v: float = SAFE_COMMAND_V,
         start_s: float = 0.0,
+        sequence_modulus: int = 1 << 32,
     ) -> None:
         period_s = float(period_s)
         if not (math.isfinite(period_s) and period_s > 0.0):
@@ -205,7 +210,7 @@ class BridgeCore:
         self.rig_watchdog_s = int(rig_watchdog_periods) * period_s
         self.command_watchdog_s = int(command_watchdog_periods) * period_s
         self.safe = Outgoing(safe_raw, True)
-        self.sequence = SequenceTracker()
+        self.sequence = SequenceTracker(modulus=sequence_modulus)
         self._counts = dict.fromkeys(COUNTERS, 0)
         self._active: set[Fault] = set()
         self._changes: list[FaultChange] = []

@@ -5,7 +5,9 @@ Every adapter implements :class:`RigAdapter` (``open`` / ``read`` / ``write_comm
 
 ``can``
     python-can bus; load-cell frames decoded and commands encoded by a
-    :class:`~sftb_sim.bridge.codec.SignalCodec` (built-in layout or DBC signal).
+    :class:`~sftb_sim.bridge.codec.SignalCodec` (built-in layout or DBC signal); the built-in
+    load-cell frame may carry an unsigned sample counter (``load_frame_counter_bits``, +1 per
+    sample, wrapping at ``2**bits``), the sequence number of its readings.
 ``udp``
     a DAQ box that streams samples as datagrams (format below) and takes commands as
     datagrams; loopback by default.
@@ -51,7 +53,7 @@ from types import ModuleType
 
 import can
 
-from sftb_sim.bridge.codec import Reading, SignalCodec, Status, read_frame
+from sftb_sim.bridge.codec import FrameLayout, Reading, SignalCodec, Status, read_frame
 
 __all__ = [
     "ADAPTERS",
@@ -197,6 +199,9 @@ class CanAdapter(RigAdapter):
         Names the bus in messages (e.g. ``"socketcan can0"``).
     send_timeout_s : float
         Longest wait for room in the transmit queue [s].
+    counter : FrameLayout, optional
+        The load-cell frame's sample counter (unsigned, +1 per sample, wrapping at
+        ``2**bits``): the readings carry it as their sequence number.
     """
 
     def __init__(
@@ -206,8 +211,10 @@ class CanAdapter(RigAdapter):
         open_bus: Callable[[], can.BusABC],
         label: str = "CAN bus",
         send_timeout_s: float = 0.01,
+        counter: FrameLayout | None = None,
     ) -> None:
         self.label = label
+        self.counter = counter
         self.load = load
         self.command = command
         self._open_bus = open_bus
@@ -226,8 +233,13 @@ class CanAdapter(RigAdapter):
         except (can.CanError, OSError, ValueError, ImportError) as exc:
             raise RigError(f"{self.label}: {exc}") from None
 
+    @property
+    def sequence_modulus(self) -> int:
+        """Where the sample counter wraps (``2**32`` without one: unused)."""
+        return 1 << (self.counter.bits if self.counter is not None else 32)
+
     def _frame(self, msg: can.Message) -> Reading:
-        return read_frame(
+        reading = read_frame(
             self.load,
             msg.arbitration_id,
             msg.is_extended_id,
@@ -235,6 +247,9 @@ class CanAdapter(RigAdapter):
             msg.is_remote_frame,
             msg.is_error_frame,
         )
+        if self.counter is not None and reading.status is Status.OK:
+            return Reading(Status.OK, reading.raw, self.counter.decode_count(bytes(msg.data)))
+        return reading
 
     def read(self, timeout_s: float) -> list[Reading]:
         """Frames received within ``timeout_s`` [s] (the first one waited for, then the

@@ -121,6 +121,17 @@ PARAMETERS: tuple[tuple[str, Any, str], ...] = (
             ("offset", 0.0, "raw value of count 0 [raw]"),
         )
     ),
+    (
+        "load_frame_counter_bits",
+        0,
+        "built-in load frame: width of its unsigned sample counter (+1 per sample), 0 = none "
+        "(samples stamped on arrival), 8 | 16 | 32 [bits]",
+    ),
+    (
+        "load_frame_counter_byte_offset",
+        0,
+        "built-in load frame: first byte of the counter, in the frame's byte order [bytes]",
+    ),
     # UDP
     ("udp_bind_address", "127.0.0.1", "address the bridge receives samples on"),
     ("udp_bind_port", 15800, "port the bridge receives samples on"),
@@ -219,6 +230,36 @@ def codec_from(p: dict[str, Any], direction: str) -> SignalCodec:
     return FrameLayout(frame_id=kwargs.pop("id"), **kwargs)
 
 
+def counter_from(p: dict[str, Any], load: SignalCodec) -> FrameLayout | None:
+    """The built-in load frame's sample counter (None when ``load_frame_counter_bits`` is 0).
+
+    Raises
+    ------
+    BridgeConfigError
+        For a width other than 0, 8, 16, 32, a counter with a DBC signal, or one that
+        overlaps the load-cell field.
+    """
+    bits = p["load_frame_counter_bits"]
+    if bits == 0:
+        return None
+    if bits not in (8, 16, 32):
+        raise BridgeConfigError(f"load_frame_counter_bits: 0, 8, 16 or 32 (got {bits!r})")
+    if not isinstance(load, FrameLayout):
+        raise BridgeConfigError("load_frame_counter_bits: only with the built-in load frame")
+    offset = p["load_frame_counter_byte_offset"]
+    counter = FrameLayout(
+        frame_id=load.frame_id, length=load.length, byte_offset=offset, bits=bits,
+        signed=False, byte_order=load.byte_order, extended_id=load.extended_id,
+    )  # fmt: skip
+    field = range(load.byte_offset, load.byte_offset + load.bits // 8)
+    if any(b in field for b in range(offset, offset + bits // 8)):
+        raise BridgeConfigError(
+            f"load_frame_counter_byte_offset: a {bits}-bit counter at byte {offset} overlaps "
+            f"the load-cell field (bytes {field.start}..{field.stop - 1})"
+        )
+    return counter
+
+
 def adapter_from(p: dict[str, Any], can_bus: can.BusABC | None = None) -> RigAdapter:
     """The rig adapter selected by the parameters ``p``.
 
@@ -239,12 +280,14 @@ def adapter_from(p: dict[str, Any], can_bus: can.BusABC | None = None) -> RigAda
     kind = p["adapter"]
     if kind == "can":
         load, command = codec_from(p, "load"), codec_from(p, "command")
+        counter = counter_from(p, load)
         if can_bus is not None:
-            return CanAdapter(load, command, lambda: can_bus)
+            return CanAdapter(load, command, lambda: can_bus, counter=counter)
         fd = max(load.length, command.length) > 8
         bus = can_bus_factory(p["can_interface"], p["can_channel"], p["can_bitrate"], fd)
         rate = f" at {p['can_bitrate']} bit/s" if p["can_bitrate"] else ""
-        return CanAdapter(load, command, bus, f"CAN {p['can_interface']} {p['can_channel']}{rate}")
+        label = f"CAN {p['can_interface']} {p['can_channel']}{rate}"
+        return CanAdapter(load, command, bus, label, counter=counter)
     if kind == "udp":
         return UdpAdapter(
             p["udp_bind_address"], p["udp_bind_port"], p["udp_peer_address"], p["udp_peer_port"]
@@ -327,6 +370,7 @@ class BridgeNode:
                 p["command_watchdog_periods"],
                 p["safe_command_v"],
                 time.monotonic(),
+                getattr(self.adapter, "sequence_modulus", 1 << 32),
             )
         except (CodecConfigError, ValueError) as exc:
             node.destroy_node()

@@ -24,6 +24,9 @@
     #   load_frame_id: 0x100, load_frame_length: 8, load_frame_byte_offset: 0,
     #   load_frame_bits: 24, load_frame_signed: true, load_frame_byte_order: little,
     #   load_frame_scale: 0.01, load_frame_offset: 0.0
+    # and, when the frame carries the DAQ's sample counter (samples then stamped on the rig's
+    # sample clock, lost frames counted as gaps), e.g.
+    #   load_frame_counter_bits: 16, load_frame_counter_byte_offset: 5
     dbc_file: src/sftb_sim/sftb_sim/bridge/sftb_rig.dbc
     load_message: LoadCell        # name, or frame id such as "0x100"
     load_signal: LoadCellReading  # [mV]
