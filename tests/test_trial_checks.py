@@ -17,6 +17,7 @@ from sftb_optimizer.trial_checks import (
     check_new_trial_id,
     check_starts,
     floors_at_least,
+    rig_sample_problem,
     start_violations,
     trial_verdict,
     validate_trial_id,
@@ -161,3 +162,22 @@ def test_the_clis_refuse_out_of_bounds_requests_before_any_ros(main, args, rule,
     with pytest.raises(SystemExit) as exited:
         entry(args)
     assert exited.value.code == 2 and rule in capsys.readouterr().err
+
+
+def test_a_rig_trial_with_missing_samples_has_no_figure():
+    """A 1-s rig trial at 2e-3 s (501 samples on the rig's sample clock): whole, with a few
+    lost samples, with a long stall, and with most samples missing (the case seen: 200 of
+    501 states reported ok)."""
+    period_s = 2e-3
+    grid = np.arange(501, dtype=np.int64) * 2_000_000 + 10**18
+    assert rig_sample_problem(grid, period_s) == ""
+    assert rig_sample_problem(np.delete(grid, [10, 20, 30]), period_s) == ""  # 3 lost
+    stall = np.delete(grid, np.arange(100, 120))  # 20 in a row: a gap over 10 samples
+    assert rig_sample_problem(stall, period_s).startswith(
+        "the rig trial has a gap of 20 samples after 0.198 s (at most 10)"
+    )
+    sparse = grid[::5]  # every fifth sample (101 of 501): 4-sample gaps
+    problem = rig_sample_problem(sparse, period_s)
+    assert problem.startswith("the rig trial lacks 400 of 501 samples (79.8%; at most 5%)")
+    jittered = grid + np.random.default_rng(0).integers(-300_000, 300_000, grid.size)
+    assert rig_sample_problem(jittered, period_s) == ""  # arrival stamps (no counter): jitter

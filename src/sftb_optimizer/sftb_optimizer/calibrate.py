@@ -103,6 +103,7 @@ from sftb_optimizer.mcap_io import (
     read_metadata,
     summarize,
 )
+from sftb_optimizer.trial_checks import MAX_GAP_PERIODS
 from sftb_sim.plant import (
     PARAMETER_NAMES,
     ParameterError,
@@ -176,11 +177,6 @@ SFTB_MODEL = "sftb"
 _CHAIN_SCHEMA = "sftb_msgs/msg/ChainParameters"
 _D4 = np.array([1.0, -4.0, 6.0, -4.0, 1.0])  # fourth difference: white noise var x 70
 _MAD_NORMAL = 0.6744897501960817  # median |x| of a standard normal x
-
-MAX_GAP_PERIODS = 11
-"""Longest spacing of two samples in a usable recording [periods]: a gap of at most 10
-samples. A longer one may hide a watchdog's safe value the recording does not hold (the
-bridge's after ``command_watchdog_periods``, 20 by default); 10 leaves that margin."""
 
 REST_PREROLL_S = 0.5
 """A rig trial's first command is held this long before its first sample [s] (see above)."""

@@ -52,6 +52,7 @@ from sftb_optimizer.trial_checks import (
     check_new_trial_id,
     check_starts,
     floors_at_least,
+    rig_sample_problem,
     start_violations,
     trial_verdict,
 )
@@ -419,6 +420,8 @@ class OptimizerNode:
                 finally:
                     self.client.guard = None
                 result.message = self._await_recording(recorder, loop, int(trial.stamps_ns[-1]))
+                if rig and not result.message:
+                    result.message = rig_sample_problem(trial.stamps_ns, self.period_s)
                 result.status = (
                     TrialResult.STATUS_FAILED if result.message else TrialResult.STATUS_OK
                 )

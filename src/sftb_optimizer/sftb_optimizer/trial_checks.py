@@ -26,6 +26,13 @@ MAX_TRIAL_ID_CHARS = 100
 #: A trial whose command is saturated on more than this fraction of its samples is not the
 #: linear loop its gains and margins were designed for: it ends ``unstable`` [1].
 MAX_SATURATED_FRACTION = 0.05
+MAX_GAP_PERIODS = 11
+"""Longest spacing of two samples in a usable rig recording or trial [periods]: a gap of at
+most 10 samples. A longer one may hide a watchdog's safe value the recording does not hold
+(the bridge's after ``command_watchdog_periods``, 20 by default); 10 leaves that margin."""
+#: A rig trial that lacks more than this share of its samples (its loop did not keep the
+#: period) has no figure worth reporting [1].
+MAX_MISSING_FRACTION = 0.05
 #: Suffixes of the files a trial writes next to each other in ``out_dir``.
 TRIAL_FILE_SUFFIXES = (".mcap", ".png")
 
@@ -265,3 +272,42 @@ def start_violations(
                 f"(by {value / ceiling - 1.0:.1%})"
             )
     return out
+
+
+def rig_sample_problem(stamps_ns: np.ndarray, period_s: float) -> str:
+    """What makes a rig trial's samples unfit for its figures ("" when nothing).
+
+    A rig's samples are stamped on its sample clock (whole periods apart; a lost or skipped
+    sample is a gap), so the spacing of the trial's controller states says what is missing.
+
+    Parameters
+    ----------
+    stamps_ns
+        The trial's sample stamps [ns], increasing.
+    period_s
+        The rig loop's period [s].
+
+    Returns
+    -------
+    str
+        E.g. ``"the rig trial lacks 301 of 501 samples (60.1 %; at most 5 %) ..."``.
+    """
+    stamps = np.asarray(stamps_ns, dtype=np.int64)
+    if stamps.size < 2:
+        return f"the rig trial has {stamps.size} sample(s)"
+    periods = np.rint(np.diff(stamps) / (period_s * 1e9)).astype(np.int64)
+    missing = int(np.sum(np.maximum(periods - 1, 0)))
+    expected = stamps.size + missing
+    k = int(np.argmax(periods))
+    if periods[k] > MAX_GAP_PERIODS:
+        return (
+            f"the rig trial has a gap of {int(periods[k]) - 1} samples after "
+            f"{(stamps[k] - stamps[0]) * 1e-9:.3f} s (at most {MAX_GAP_PERIODS - 1}): the loop "
+            "stalled there, so its figures are not the loop's"
+        )
+    if missing > MAX_MISSING_FRACTION * expected:
+        return (
+            f"the rig trial lacks {missing} of {expected} samples ({missing / expected:.1%}; at "
+            f"most {MAX_MISSING_FRACTION:.0%}): the loop did not keep its period"
+        )
+    return ""
