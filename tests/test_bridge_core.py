@@ -456,3 +456,22 @@ def test_driver_whose_vendor_library_fails_to_load(monkeypatch):
     monkeypatch.setattr("importlib.import_module", fail)
     with pytest.raises(MissingDriverError, match="failed to load its vendor driver"):
         import_driver("labjack.ljm", "labjack-ljm", "labjack")
+
+
+def test_command_silence_before_any_command_is_routine_after_one_a_fault():
+    """At start the controller is not up yet: the command watchdog trips (safe value sent
+    all the same) but the change is routine (logged at INFO); once a command arrived, the
+    controller's silence is a fault (ERROR)."""
+    core = make_core(rig_watchdog_periods=1000)
+    assert core.check(0.020) == Outgoing(0.0, True)  # the safe value, routine or not
+    (change,) = core.drain_changes()
+    assert change.fault is Fault.CONTROLLER_SILENT and change.active and change.routine
+    assert change.message.startswith("no command from the controller for 0.02 s")
+    assert "no command received yet" in change.message
+    assert core.on_command(0.5, 0.021) == Outgoing(0.5, False)
+    (change,) = core.drain_changes()
+    assert not change.active
+    assert core.check(0.041) == Outgoing(0.0, True)
+    (change,) = core.drain_changes()
+    assert change.active and not change.routine
+    assert "no command received yet" not in change.message

@@ -32,7 +32,8 @@ LOCKSTEP_WATCHDOG_S = 0.5  # the controller's lockstep watchdog floor (20 period
 
 def gains(ros_env, node: str, kp: float, ki: float) -> subprocess.CompletedProcess:
     return subprocess.run(
-        ["sftb-gains", "--node", node, "--timeout", "30", "set", "--kp", str(kp), "--ki", str(ki)],
+        ["sftb-gains", "--controller", node, "--timeout", "30", "set",
+         "--kp", str(kp), "--ki", str(ki)],
         env=ros_env, text=True, capture_output=True, timeout=90,
     )  # fmt: skip
 

@@ -207,7 +207,7 @@ def test_channel_parameters_gains_and_signals_are_validated(procs, ros_node):
     # Each channel's controller checks gains against that channel's model.
     def gains(channel: str, kp: float, ki: float) -> subprocess.CompletedProcess:
         return subprocess.run(
-            ["sftb-gains", "--node", f"/sftb/{channel}/controller", "set",
+            ["sftb-gains", "--controller", f"/sftb/{channel}/controller", "set",
              "--kp", str(kp), "--ki", str(ki)],
             capture_output=True, text=True, timeout=60, env=procs.env,
         )  # fmt: skip

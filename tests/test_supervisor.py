@@ -299,3 +299,26 @@ def test_gain_check_accepts_only_finite_non_negative_gains_in_the_envelope(kp, k
         assert not ok
     else:
         assert ok
+
+
+def test_a_lockstep_twin_holding_after_the_trial_is_routine_a_silence_mid_trial_is_not():
+    """The watchdog's log level (INFO when routine, ERROR for a fault) follows the loop's
+    state: the lockstep twin holds after the trial profile's last sample (its run_steps) or
+    at sample 0 (reset, at rest); a silence mid-trial, without a profile or in real time is
+    a fault."""
+    from sftb_controller.chirp import thesis_chirp
+
+    period_ns = round(TS * 1e9)
+    sup = LoopSupervisor(PIConfig(kp=1e-6, ki=1e-5, period_s=TS), lockstep=True)
+    assert not sup.trip_is_routine(None, TS)  # nothing received yet: nothing tripped either
+    assert sup.trip_is_routine(0, TS)  # held at sample 0 (reset with run_steps 1)
+    assert not sup.trip_is_routine(5 * period_ns, TS)  # a free-running twin went silent
+    sup.profile = thesis_chirp()  # 1 s: samples 0 .. 10000
+    last_ns = 10_000 * period_ns
+    assert sup.trip_is_routine(last_ns, TS)  # the twin holds after the trial's last sample
+    assert not sup.trip_is_routine(last_ns - period_ns, TS)  # one sample short: lost
+    assert not sup.trip_is_routine(4_000 * period_ns, TS)  # the twin died mid-trial
+    realtime = LoopSupervisor(PIConfig(kp=1e-6, ki=1e-5, period_s=TS), lockstep=False)
+    realtime.profile = thesis_chirp()
+    assert not realtime.trip_is_routine(last_ns, TS)  # a rig's silence is always a fault
+    assert not realtime.trip_is_routine(0, TS)

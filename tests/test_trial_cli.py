@@ -60,7 +60,7 @@ def test_bad_input_exits_2_naming_the_field(ros_env):
 def test_without_an_optimizer_both_say_what_is_missing_quickly(procs):
     for command in ("sftb-trial", "sftb-optimize"):
         started = time.monotonic()
-        out = run(procs, command, "--timeout", "1", "--node", "/nowhere/optimizer")
+        out = run(procs, command, "--timeout", "1", "--optimizer", "/nowhere/optimizer")
         assert out.returncode == 2, out.stderr
         assert "no sftb-optimizer at /nowhere/optimizer (waited 1 s): start it with" in out.stderr
         assert time.monotonic() - started < 20, command

@@ -15,7 +15,7 @@ import socket
 import sys
 
 from sftb_controller.node import SOURCE_PARAMETER
-from sftb_sim.rosutil import apply_network_defaults
+from sftb_sim.rosutil import add_renamed_option, apply_network_defaults
 
 DEFAULT_NODE = "/sftb/controller"
 
@@ -26,9 +26,14 @@ def build_parser() -> argparse.ArgumentParser:
         prog="sftb-gains", description="Read or set the PI gains of a running sftb-controller."
     )
     parser.add_argument(
-        "--node", default=DEFAULT_NODE, help=f"controller node (default {DEFAULT_NODE})"
-    )
-    parser.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for the node")
+        "--controller", default=DEFAULT_NODE, metavar="NODE",
+        help=f"the sftb-controller node (default {DEFAULT_NODE})",
+    )  # fmt: skip
+    add_renamed_option(parser, "--node", "--controller")
+    parser.add_argument(
+        "--timeout", type=float, default=10.0, metavar="S",
+        help="seconds to wait for the node (default 10)",
+    )  # fmt: skip
     sub = parser.add_subparsers(dest="command", required=True)
     sub.add_parser("get", help="print kp [V/Pa] and ki [V/(Pa s)]")
     put = sub.add_parser("set", help="set kp and ki together (atomically)")
@@ -43,7 +48,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``sftb-gains``; exit 0 on success, 1 when rejected, 2 on bad use."""
     args = build_parser().parse_args(argv)
-    node_name = args.node if args.node.startswith("/") else "/" + args.node
+    node_name = args.controller if args.controller.startswith("/") else "/" + args.controller
     apply_network_defaults()
     import rclpy
     from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue

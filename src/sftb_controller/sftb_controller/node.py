@@ -545,9 +545,14 @@ class ControllerNode:
             header = Header()
             header.stamp = self.node.get_clock().now().to_msg()
         stamp_ns = header.stamp.sec * 1_000_000_000 + header.stamp.nanosec
+        routine = self.sup.trip_is_routine(stamp_ns if lockstep else None, self.period_s)
         self._publish(self.sup.fault(stamp_ns, FAULT_MEASUREMENT_TIMEOUT, reason), header)
         self.sup.resync()  # the partner was silent: it may come back from anywhere
-        self.node.get_logger().error(reason)  # after the safe command: a log line may block
+        log = self.node.get_logger()  # after the safe command: a log line may block
+        if routine:  # the lockstep twin holds after a trial (or at rest): not a fault
+            log.info(f"{reason} (the lockstep twin holds after sample {stamp_ns * 1e-9:g} s)")
+        else:
+            log.error(reason)
 
     # --- outputs ----------------------------------------------------------------------------
 

@@ -320,6 +320,32 @@ class LoopSupervisor:
             return self.setpoint_pa
         return float(self.profile.evaluate(t_s))
 
+    def trip_is_routine(self, last_stamp_ns: int | None, period_s: float) -> bool:
+        """Whether a watchdog trip after the sample stamped ``last_stamp_ns`` is the lockstep
+        twin holding, not a fault (the node logs it at INFO instead of ERROR).
+
+        In lockstep the twin publishes a trial's samples and then holds (its ``run_steps``):
+        the silence after the last sample of the controller's trial profile, or after a
+        sample stamped 0 (a twin reset and held at its first sample: at rest between trials,
+        or before any trial), is routine. Any other silence (mid-trial, a freely running
+        twin, every silence in real time) is a fault. The safe command is the same either way.
+
+        Parameters
+        ----------
+        last_stamp_ns
+            Stamp of the last sample answered [ns] (None: none yet).
+        period_s
+            The loop's period [s].
+        """
+        if not self.lockstep or last_stamp_ns is None:
+            return False
+        if last_stamp_ns == 0:
+            return True
+        if self.profile is None:
+            return False
+        end_ns = round(self.profile.duration_s * 1e9)
+        return last_stamp_ns >= end_ns - period_ns_from_s(period_s) // 2
+
     def reconfigure(self, config: PIConfig) -> None:
         """Apply a validated configuration (gain changes bumpless).
 

@@ -57,7 +57,7 @@ twins, e.g. ``rftb``) or that holds a ``sftb_msgs/msg/ChainParameters`` topic of
 (a chain twin's latched description) is an error naming the model.
 
 Output. A ROS 2 parameter file the twin loads (``sftb-twin --ros-args --params-file FILE``):
-every plant field under node ``/**`` (``--node`` to choose), plus the twin settings of the
+every plant field under node ``/**`` (``--out-node`` to choose), plus the twin settings of the
 ``--params`` file (period, delay, ...). The plot overlays, per trial, the measured load cell,
 the twin at the start parameters and the fitted twin, with the residual below.
 """
@@ -92,6 +92,7 @@ from sftb_sim.plant import (
     load_params_file,
     write_params_file,
 )
+from sftb_sim.rosutil import add_renamed_option
 from sftb_sim.twin_core import (
     LOCKSTEP_MAX_IN_FLIGHT,
     N_STATES,
@@ -799,7 +800,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--params-node", help="node entry to read from --params (if it holds several)"
     )
     parser.add_argument("--out", type=Path, help="write the fitted parameters here (ROS 2 YAML)")
-    parser.add_argument("--node", default="/**", help="node name of the --out entry (default /**)")
+    parser.add_argument(
+        "--out-node", default="/**", metavar="NODE",
+        help="node name of the --out entry (default /**: every node)",
+    )  # fmt: skip
+    add_renamed_option(parser, "--node", "--out-node")
     parser.add_argument("--plot", type=Path, help="write measured vs twin to this PNG")
     parser.add_argument("--namespace", default="/sftb", help="topics' namespace (default /sftb)")
     parser.add_argument(
@@ -843,7 +848,7 @@ def main(argv: list[str] | None = None) -> int:
             max_evaluations=args.max_evaluations, max_residual_ratio=args.max_residual_ratio,
         )  # fmt: skip
         if args.out is not None and not result.problems:
-            write_params_file(args.out, result.params, node=args.node, extra=extra)
+            write_params_file(args.out, result.params, node=args.out_node, extra=extra)
         if args.plot is not None:
             calibration_figure(args.plot, trials, result)
     except (CalibrationError, ParameterError, OSError) as exc:

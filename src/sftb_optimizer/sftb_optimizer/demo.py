@@ -222,8 +222,8 @@ def result_row(label: str, res, thesis: float | None) -> str:
     )
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Entry point of ``sftb-demo``."""
+def build_parser() -> argparse.ArgumentParser:
+    """Command-line interface of ``sftb-demo``."""
     parser = argparse.ArgumentParser(prog="sftb-demo", description=__doc__.splitlines()[0])
     parser.add_argument(
         "--out", default="out/demo", help="folder for MCAPs, PNGs, summary (default out/demo)"
@@ -233,6 +233,12 @@ def main(argv: list[str] | None = None) -> int:
         help="local searches of each co-design (default 0: the optimizer's default, 8); fewer "
         "is a short run with the same steps",
     )  # fmt: skip
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``sftb-demo``."""
+    parser = build_parser()
     args = parser.parse_args(argv)
     if args.starts < 0:
         parser.error(f"--starts: must be >= 0 (got {args.starts})")

@@ -16,8 +16,8 @@ import argparse
 import sys
 
 from sftb_optimizer.optimizer_client import (
-    DEFAULT_NODE,
     Parser,
+    add_client_options,
     client_node,
     node_path,
     number,
@@ -28,7 +28,7 @@ from sftb_optimizer.optimizer_client import (
 #: How to start what a disturbance trial needs.
 HINT = (
     "start it with `sftb-optimizer` next to `sftb-twin --ros-args -p model:=rftb` and one "
-    "`sftb-controller` per channel, or name another one with --node"
+    "`sftb-controller` per channel, or name another one with --optimizer"
 )
 #: Printed figures: field of sftb_msgs/ChannelDisturbanceResult -> column heading.
 COLUMNS = {
@@ -81,9 +81,6 @@ def build_parser() -> argparse.ArgumentParser:
         "--periodic roller_runout=80:2e-5",
     )
     parser.add_argument(
-        "--node", default=DEFAULT_NODE, help=f"optimizer node (default {DEFAULT_NODE})"
-    )
-    parser.add_argument(
         "--reference-pa", type=number(0.0, strict=True), default=0.0, metavar="PA",
         help="constant reference [Pa] (default: the description's nominal reference)",
     )  # fmt: skip
@@ -114,11 +111,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--trial-id", default="", help="name of the trial and its files (default: generated)"
     )
-    parser.add_argument("--json", action="store_true", help="print the result as JSON")
-    parser.add_argument(
-        "--timeout", type=number(0.0, strict=True), default=300.0, metavar="S",
-        help="seconds to wait for the result (default 300)",
-    )  # fmt: skip
+    add_client_options(parser, timeout_s=300.0)
     return parser
 
 
@@ -153,7 +146,7 @@ def main(argv: list[str] | None = None) -> int:
         result within ``--timeout``.
     """
     args = build_parser().parse_args(argv)
-    node_name = node_path(args.node)
+    node_name = node_path(args.optimizer)
     import rclpy
 
     from sftb_msgs.msg import DisturbanceSignal

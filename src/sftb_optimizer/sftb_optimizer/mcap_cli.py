@@ -31,6 +31,7 @@ from sftb_optimizer.mcap_io import (
     recover,
     summarize,
 )
+from sftb_sim.rosutil import add_renamed_option
 
 RECORDING_METADATA = "sftb_recording"
 """Metadata record of ``sftb-mcap record``: what was recorded, when, counts and losses."""
@@ -87,13 +88,14 @@ def build_parser() -> argparse.ArgumentParser:
     play.add_argument("file", type=Path, help="a complete MCAP file")
     play.add_argument("--rate", type=float, default=1.0, help="speed factor (default 1)")
     play.add_argument("--topics", nargs="+", metavar="TOPIC", help="only these topics")
-    play.add_argument("--loop", action="store_true", help="start over at the end")
+    play.add_argument("--repeat", action="store_true", help="start over at the end")
+    add_renamed_option(play, "--loop", "--repeat", flag=True)  # --loop: the loop model
     play.add_argument(
         "--wait-subscribers",
         type=float,
         default=0.0,
         metavar="S",
-        help="wait up to S seconds for a subscriber on every topic first",
+        help="wait up to S seconds for a subscriber on every topic first (default 0: do not wait)",
     )
     export = sub.add_parser(
         "export",
@@ -102,7 +104,9 @@ def build_parser() -> argparse.ArgumentParser:
         "(nested fields with dots, array elements indexed), units in the header.",
     )
     export.add_argument("file", type=Path, help="a complete MCAP file")
-    export.add_argument("--format", choices=("csv", "parquet"), default="csv")
+    export.add_argument(
+        "--format", choices=("csv", "parquet"), default="csv", help="table format (default csv)"
+    )
     export.add_argument("--topics", nargs="+", metavar="TOPIC", help="only these topics")
     export.add_argument("--out", type=Path, metavar="DIR", help="folder (default: the file's)")
     return parser
@@ -207,7 +211,9 @@ def _record(args: argparse.Namespace) -> int:
                 node, writer, namespace=args.namespace, batch=1000, count_lost=True,
                 time_base=args.time_base, message_info=True,
             )  # fmt: skip
-            print(f"recording {args.namespace} and /clock to {args.out}", flush=True)
+            print(
+                f"recording {args.namespace} and /clock to {Path(args.out).absolute()}", flush=True
+            )
             end = None if args.duration is None else time.monotonic() + args.duration
             shown = 0
             while not stop and (end is None or time.monotonic() < end):
@@ -249,14 +255,14 @@ def _play(args: argparse.Namespace) -> int:
     node, stop = _ros_node("sftb_mcap_play")
     try:
         sent = play(
-            node, args.file, rate=args.rate, topics=args.topics, loop=args.loop,
+            node, args.file, rate=args.rate, topics=args.topics, loop=args.repeat,
             stop=lambda: bool(stop), wait_subscribers_s=args.wait_subscribers,
             progress=lambda line: print(line, flush=True),
         )  # fmt: skip
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
-    print(f"published {sent} messages from {args.file}", flush=True)
+    print(f"published {sent} messages from {Path(args.file).absolute()}", flush=True)
     return 0
 
 
@@ -275,13 +281,14 @@ def main(argv: list[str] | None = None) -> int:
                 f"recovered {report.messages} messages, {report.schemas} schemas and "
                 f"{report.channels} channels ({ids}) from {report.chunks} intact chunks of "
                 f"{args.input} ({state}; {report.discarded_bytes} bytes discarded) into "
-                f"{args.output}; last log time " + ("-" if last is None else f"{last} ns")
+                f"{Path(args.output).absolute()}; last log time "
+                + ("-" if last is None else f"{last} ns")
             )
         elif args.command == "export":
             from sftb_optimizer.mcap_export import export
 
             for target in export(args.file, args.format, args.topics, args.out):
-                print(f"wrote {target}")
+                print(f"wrote {Path(target).absolute()}")
         elif args.command == "play":
             return _play(args)
         else:

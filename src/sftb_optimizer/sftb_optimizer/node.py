@@ -54,6 +54,7 @@ from sftb_optimizer.trial_checks import (
     floors_at_least,
     publisher_problem,
     start_violations,
+    trial_timeout_s,
     trial_verdict,
 )
 from sftb_sim.plant import ParameterError, PlantParameters
@@ -162,7 +163,7 @@ class OptimizerNode:
         self.tolerance = float(cfg["tolerance"]) or (
             TWIN_TOLERANCE if self.source == "twin" else RIG_TOLERANCE
         )
-        self.out_dir = Path(cfg["out_dir"])
+        self.out_dir = Path(cfg["out_dir"]).absolute()  # paths in answers and logs: absolute
         self.model_file = cfg["model_file"]
         if self.model_file and self.source != "rig":
             raise SystemExit(
@@ -292,6 +293,29 @@ class OptimizerNode:
     def _topic(self, name: str) -> str:
         return f"{self.namespace.rstrip('/')}/{name}"
 
+    def _chain_rig_hint(self) -> str:
+        """Why a chirp trial or a co-design cannot run on this namespace's twin ("" when it
+        can): it is a chain rig (an RFTB twin publishes ``<channel>/chain_parameters``, one
+        controller per channel), and what to use instead. Read from the graph: at once."""
+        prefix = self.namespace.rstrip("/") + "/"
+        channels = sorted(
+            name[len(prefix) : -len("/chain_parameters")]
+            for name, _ in self.loop_node.get_topic_names_and_types()
+            if name.startswith(prefix)
+            and name.endswith("/chain_parameters")
+            and name.count("/") == prefix.count("/") + 1
+            and self.loop_node.count_publishers(name) > 0
+        )
+        if not channels:
+            return ""
+        controllers = ", ".join(f"{prefix}{c}/controller" for c in channels)
+        return (
+            f"{prefix}twin is a chain rig with channels {', '.join(channels)} (controllers "
+            f"{controllers}): chirp trials and co-design are for the SFTB only; for this rig "
+            f"run sftb-disturbance (its disturbance-rejection trial), and set one channel's "
+            f"gains with sftb-gains --controller {prefix}{channels[0]}/controller"
+        )
+
     def _publishers(self, name: str) -> list[str]:
         """Full names of the nodes publishing the namespace's topic ``name``."""
         return publisher_nodes(self.loop_node, self._topic(name))
@@ -340,6 +364,7 @@ class OptimizerNode:
         gains: tuple[float, float] | None,
         trial_id: str,
         context: dict[str, Any] | None = None,
+        timeout_s: float = 0.0,
     ):
         """Run, record and score one live trial; returns (TrialResult msg, LiveTrial or None).
 
@@ -353,6 +378,9 @@ class OptimizerNode:
             Name of the trial (and of its MCAP file).
         context
             Extra configuration written to the recording's metadata.
+        timeout_s
+            The longest run [s] (the client's wait); 0: the optimizer's own bound from the
+            trial's length (:func:`~sftb_optimizer.trial_checks.trial_timeout_s`).
         """
         from sftb_msgs.msg import TrialResult
         from sftb_optimizer.mcap_io import TrialRecording
@@ -364,6 +392,8 @@ class OptimizerNode:
             check_duration(profile.duration_s)
             self.out_dir.mkdir(parents=True, exist_ok=True)
             check_new_trial_id(self.out_dir, trial_id)
+            if self.source == "twin" and (hint := self._chain_rig_hint()):
+                raise LiveLoopError(hint)
             self.client.require_partners(twin=self.source == "twin")
             self._require_one_loop()
         except (TrialRequestError, LiveLoopError, OSError) as exc:
@@ -413,7 +443,8 @@ class OptimizerNode:
                 run = self.client.run_rig_trial if rig else self.client.run_trial
                 self.client.guard = lambda: self._loop_publisher_problem(strict=False)
                 try:
-                    trial = run(profile, self.period_s)
+                    trial = run(profile, self.period_s, timeout_s or trial_timeout_s(
+                        profile.duration_s, self.period_s, self.source))  # fmt: skip
                 finally:
                     self.client.guard = None
                 result.message = self._await_recording(recorder, loop, int(trial.stamps_ns[-1]))
@@ -603,7 +634,8 @@ class OptimizerNode:
         try:
             profile = profile_from_msg(request.profile)
             gains = (request.gains.kp, request.gains.ki) if request.use_gains else None
-            response.result, _ = self.run_trial(profile, gains, trial_id)
+            wait_s = request.timeout_s if math.isfinite(request.timeout_s) else 0.0
+            response.result, _ = self.run_trial(profile, gains, trial_id, None, max(wait_s, 0.0))
         except (ChirpError, ValueError) as exc:
             response.result = TrialResult(
                 trial_id=trial_id, status=TrialResult.STATUS_FAILED, message=f"refused: {exc}"
@@ -632,7 +664,8 @@ class OptimizerNode:
         channels = self.client.get_parameters(twin, ["channels"])["channels"]
         if not channels:
             raise LiveLoopError(
-                f"{twin} is not a chain twin (no channels; start it with -p model:=rftb)"
+                f"{twin} is not a chain twin (no channels; start it with -p model:=rftb): for "
+                "the SFTB run sftb-trial (chirp trials) or sftb-optimize (co-design)"
             )
         latched = QoSProfile(
             depth=1,
@@ -729,7 +762,10 @@ class OptimizerNode:
                     lambda: recorder.matched(loop), 10.0, "the recorder's subscriptions"
                 )
                 recorder.begin()
-                live = self.client.run_disturbance_trial(trial, channels, self.period_s)
+                live = self.client.run_disturbance_trial(
+                    trial, channels, self.period_s,
+                    trial_timeout_s(trial.duration_s, self.period_s) * len(channels),
+                )  # fmt: skip
                 last_ns = max(int(t.stamps_ns[-1]) for t in live.values())
                 result.message = self._await_recording(recorder, loop, last_ns)
                 result.status = (
@@ -920,6 +956,8 @@ class OptimizerNode:
         try:
             check_starts(int(goal.starts))
             check_duration(profile_from_msg(goal.profile).duration_s)
+            if self.source == "twin" and (hint := self._chain_rig_hint()):
+                raise LiveLoopError(hint)
             self._require_one_loop()
             floor_gm, floor_pm, floor_notes = floors_at_least(
                 goal.min_gain_margin_db, goal.min_phase_margin_deg, *self._controller_floors()

@@ -57,19 +57,25 @@ def build_parser() -> argparse.ArgumentParser:
         "(another run in progress); 2: bad input, no optimizer, or no result in time. "
         "Example: sftb-optimize --mode controller --starts 2 --push",
     )
-    parser.add_argument("--mode", choices=MODES, default="integrated", help="what to design")
+    parser.add_argument(
+        "--mode", choices=MODES, default="integrated",
+        help="design variables: the PI gains (controller) or gains and mechanism (integrated, "
+        "the default)",
+    )  # fmt: skip
     parser.add_argument(
         "--objective", choices=OBJECTIVES, default="iae",
-        help="index to minimise: iae [Pa*s], ise [Pa^2*s], itae [Pa*s^2], itse [Pa^2*s^2]",
+        help="index to minimise: iae [Pa*s], ise [Pa^2*s], itae [Pa*s^2], itse [Pa^2*s^2] "
+        "(default iae)",
     )  # fmt: skip
     parser.add_argument(
         "--ceilings", choices=CEILING_SCHEMES, default="relative",
-        help="sensitivity ceilings: factor x the Table 1 design's maxima (relative) or the "
-        "thesis's Table 5 (table5)",
+        help="sensitivity ceilings: factor x the Table 1 design's maxima (relative, the "
+        "default) or the thesis's Table 5 (table5)",
     )  # fmt: skip
     parser.add_argument(
         "--band", choices=BANDS, default="hz",
-        help="band of the sensitivity maxima: true 1-50 Hz (hz) or the thesis's MATLAB grid",
+        help="band of the sensitivity maxima: true 1-50 Hz (hz, the default) or the thesis's "
+        "MATLAB grid (thesis)",
     )  # fmt: skip
     parser.add_argument(
         "--starts",
@@ -228,6 +234,12 @@ def summary(result: Any, push: bool) -> str:
         Status, index before and after (and live), the design's gains and parameters,
         margins, constraints, whether pushed and why not, the message, the recording.
     """
+    head = (
+        f"optimize {result.mode or '-'} ({result.loop_model or '-'} loop, Ts = "
+        f"{result.period_s:g} s, delay {result.delay_samples}): {result.status}"
+    )
+    if result.status == "failed" and not result.evaluations and not result.mcap_path:
+        return f"{head}: refused before any design: {result.message}"  # no table of zeros
     g0, g1 = result.initial_gains, result.final_gains
     live = (
         f"; live {result.live_iae:.6g} vs predicted {result.final_iae:.6g}"
@@ -251,8 +263,7 @@ def summary(result: Any, push: bool) -> str:
         for n, v in zip(result.sensitivity_names, result.sensitivity_values, strict=True)
     )
     lines = [
-        f"optimize {result.mode or '-'} ({result.loop_model or '-'} loop, Ts = "
-        f"{result.period_s:g} s, delay {result.delay_samples}): {result.status}",
+        head,
         f"  objective {result.initial_iae:.6g} -> {result.final_iae:.6g}{improvement}{live}",
         f"  gains: kp {g0.kp:.6g} -> {g1.kp:.6g} V/Pa, ki {g0.ki:.6g} -> {g1.ki:.6g} V/(Pa*s)",
         f"  parameters: {_changes(result.initial_parameters, result.final_parameters)}",
@@ -369,7 +380,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--starts: must be 1 to {MAX_STARTS} (got {args.starts})")
     if profile.duration_s > MAX_TRIAL_DURATION_S:
         parser.error(f"--duration: at most {MAX_TRIAL_DURATION_S:g} s (got {args.duration:g})")
-    node_name = node_path(args.node)
+    node_name = node_path(args.optimizer)
     from rclpy.action import ActionClient
 
     from sftb_msgs.action import Optimize

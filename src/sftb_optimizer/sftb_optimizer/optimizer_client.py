@@ -19,15 +19,19 @@ from contextlib import contextmanager
 from typing import Any, NoReturn
 
 from sftb_controller.chirp import CHIRP_KINDS, ChirpError, ChirpProfile, thesis_chirp
-from sftb_sim.rosutil import apply_network_defaults, message_to_dict
+from sftb_sim.rosutil import add_renamed_option, apply_network_defaults, message_to_dict
 
 DEFAULT_NODE = "/sftb/optimizer"
 #: Longest wait for the optimizer's service or action to appear [s].
 DISCOVERY_S = 10.0
+#: After this long without the optimizer asked for, one found elsewhere on the graph ends
+#: the wait (its name is the answer) [s]: discovery of a process on the loopback takes
+#: about a second.
+ELSEWHERE_S = 3.0
 #: How to start what is missing, for the SFTB's chirp trials and co-design.
 SFTB_HINT = (
     "start it with `sftb-optimizer` next to `sftb-twin` and `sftb-controller` "
-    "(same ROS_DOMAIN_ID), or name another one with --node"
+    "(same ROS_DOMAIN_ID), or name another one with --optimizer"
 )
 #: Field of :class:`~sftb_controller.chirp.ChirpProfile` -> the option that sets it.
 CHIRP_OPTIONS = {
@@ -81,7 +85,8 @@ def number(minimum: float, *, strict: bool = False) -> Callable[[str], float]:
 
 
 def add_client_options(parser: argparse.ArgumentParser, timeout_s: float) -> None:
-    """Add ``--node``, ``--timeout`` and ``--json``.
+    """Add ``--optimizer``, ``--timeout`` and ``--json`` (``--node`` an error naming
+    ``--optimizer``).
 
     Parameters
     ----------
@@ -91,8 +96,10 @@ def add_client_options(parser: argparse.ArgumentParser, timeout_s: float) -> Non
         Default of ``--timeout`` [s].
     """
     parser.add_argument(
-        "--node", default=DEFAULT_NODE, help=f"the sftb-optimizer node (default {DEFAULT_NODE})"
-    )
+        "--optimizer", default=DEFAULT_NODE, metavar="NODE",
+        help=f"the sftb-optimizer node (default {DEFAULT_NODE})",
+    )  # fmt: skip
+    add_renamed_option(parser, "--node", "--optimizer")
     parser.add_argument(
         "--timeout", type=number(0.0, strict=True), default=timeout_s, metavar="S",
         help=f"seconds to wait for the result (default {timeout_s:g}); at most "
@@ -126,7 +133,8 @@ def add_chirp_options(parser: argparse.ArgumentParser) -> None:
     )
     group.add_argument(
         "--kind", choices=CHIRP_KINDS, default=base.kind,
-        help="sweep: linear or log in frequency, or custom (piecewise linear, --breakpoint)",
+        help="sweep: linear or log in frequency, or custom (piecewise linear, --breakpoint; "
+        f"default {base.kind})",
     )  # fmt: skip
     floats = (
         ("--f0", "HZ", base.f0_hz, "start frequency [Hz]"),
@@ -233,7 +241,9 @@ def wait_for_optimizer(
     """Wait until the optimizer's service or action is there and knows our client.
 
     Then also waits until the optimizer has matched the node's clients
-    (:func:`~sftb_optimizer.live.wait_known_by`), so that its answer is not dropped.
+    (:func:`~sftb_optimizer.live.wait_known_by`), so that its answer is not dropped. An
+    optimizer found elsewhere on the graph ends the wait after :data:`ELSEWHERE_S`; the
+    message names what the graph has (:func:`graph_hint`).
 
     Parameters
     ----------
@@ -257,18 +267,83 @@ def wait_for_optimizer(
     """
     from sftb_optimizer.live import LiveLoopError, wait_known_by
 
-    waited = min(DISCOVERY_S, timeout_s)
-    if wait(timeout_sec=waited):
+    limit_s = min(DISCOVERY_S, timeout_s)
+    started = time.monotonic()
+    found = False
+    while not found:
+        waited = time.monotonic() - started
+        found = wait(timeout_sec=min(0.5, max(limit_s - waited, 0.0)))
+        waited = time.monotonic() - started
+        if not found and (
+            waited >= limit_s or (waited >= ELSEWHERE_S and elsewhere(node, node_name))
+        ):
+            break
+    if found:
         try:
-            wait_known_by(node, spin_until_raising(node), node_name, waited)
+            wait_known_by(node, spin_until_raising(node), node_name, limit_s)
             return True
         except LiveLoopError as exc:
             print(f"{prog}: {node_name} does not answer: {exc}", file=sys.stderr)
             return False
+    seen = graph_hint(node, node_name)
     print(
-        f"{prog}: no sftb-optimizer at {node_name} (waited {waited:g} s): {hint}", file=sys.stderr
+        f"{prog}: no sftb-optimizer at {node_name} (waited {min(waited, limit_s):.2g} s): "
+        + (f"{seen}; else {hint}" if seen else hint),
+        file=sys.stderr,
     )
     return False
+
+
+def _graph_nodes(node: Any) -> list[str]:
+    """Full names of the nodes on the graph (sorted)."""
+    return sorted(f"{ns.rstrip('/')}/{name}" for name, ns in node.get_node_names_and_namespaces())
+
+
+def elsewhere(node: Any, node_name: str) -> list[str]:
+    """Optimizer nodes on the graph other than ``node_name`` (an ``sftb-optimizer`` is the
+    node ``optimizer`` of its namespace unless renamed): where the user may have meant."""
+    return [n for n in _graph_nodes(node) if n.endswith("/optimizer") and n != node_name]
+
+
+def graph_hint(node: Any, node_name: str) -> str:
+    """What the graph has instead of the optimizer ``node_name``, as advice ("" if nothing):
+    optimizers elsewhere (use ``--optimizer``), or the controllers there are (a chain rig's
+    channel controllers: its trial is ``sftb-disturbance``'s)."""
+    if others := elsewhere(node, node_name):
+        return f"the graph has {', '.join(others)}: use --optimizer {others[0]}"
+    loops = [n.rsplit("/", 1)[0] or "/" for n in _graph_nodes(node) if n.endswith("/controller")]
+    if not loops:
+        return ""
+    text = f"the graph has controllers in {', '.join(loops)} but no sftb-optimizer"
+    if len(loops) > 1 and len({n.rsplit("/", 1)[0] for n in loops}) == 1:
+        text += (
+            " (one per channel of a chain rig: start sftb-optimizer in "
+            f"{loops[0].rsplit('/', 1)[0] or '/'} and run sftb-disturbance)"
+        )
+    return text
+
+
+def server_parameters(node: Any, node_name: str, names: list[str], timeout_s: float) -> dict:
+    """Read parameters of the server node ``node_name`` (absolute) through its parameter
+    service; a parameter it does not declare is missing from the answer.
+
+    Raises
+    ------
+    sftb_optimizer.live.LiveLoopError
+        When no answer arrives within ``timeout_s`` [s].
+    """
+    from rcl_interfaces.srv import GetParameters
+    from rclpy.parameter import parameter_value_to_python
+
+    from sftb_optimizer.live import call_until_answered
+
+    client = node.create_client(GetParameters, f"{node_name}/get_parameters")
+    try:
+        request = GetParameters.Request(names=names)
+        answer = call_until_answered(spin_until_raising(node), client, request, timeout_s)
+    finally:
+        node.destroy_client(client)
+    return {n: parameter_value_to_python(v) for n, v in zip(names, answer.values, strict=False)}
 
 
 def spin_until_raising(node: Any) -> Callable[[Callable[[], bool], float, str], None]:

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from sftb_controller.chirp import ChirpProfile
+from sftb_sim.twin_core import last_sample_index, period_ns_from_s
 
 #: Longest trial a request may ask for [s]: a trial's samples are held in memory and in
 #: one MCAP file (60 s at 1e-4 s: 600 001 states, ~0.5 GB of recording).
@@ -28,6 +29,17 @@ MAX_TRIAL_ID_CHARS = 100
 MAX_SATURATED_FRACTION = 0.05
 #: Suffixes of the files a trial writes next to each other in ``out_dir``.
 TRIAL_FILE_SUFFIXES = (".mcap", ".png")
+
+#: The lockstep rate a client states a trial's expected wall time at [samples/s]: the
+#: two-core machine's slow days (README "Lockstep speed": 2 146-3 676 steps/s measured).
+LOCKSTEP_EXPECTED_STEPS_PER_S = 2000.0
+#: The rate below which the optimizer gives up on a lockstep trial that no client bounded
+#: [samples/s]: a quarter of the expected rate (a loop that stopped is noticed sooner, by
+#: its stall watch, a loop that crawls by this).
+LOCKSTEP_SLOWEST_STEPS_PER_S = LOCKSTEP_EXPECTED_STEPS_PER_S / 4.0
+#: What a trial costs besides its samples [s]: partners found, gains set, the recording
+#: closed and checked (a rig trial also waits for the bridge's discovery watch).
+TRIAL_OVERHEAD_S = 30.0
 
 _TRIAL_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
 
@@ -101,6 +113,39 @@ def check_duration(duration_s: float) -> float:
             f"duration: at most {MAX_TRIAL_DURATION_S:g} s per trial (got {duration_s:g} s)"
         )
     return duration_s
+
+
+def expected_wall_s(
+    duration_s: float,
+    period_s: float,
+    source: str = "twin",
+    steps_per_s: float = LOCKSTEP_EXPECTED_STEPS_PER_S,
+) -> float:
+    """Expected wall time of a trial's run [s] (without :data:`TRIAL_OVERHEAD_S`).
+
+    Parameters
+    ----------
+    duration_s
+        The trial's duration [s].
+    period_s
+        The loop's period [s].
+    source
+        ``twin`` (lockstep: as fast as the loop exchanges samples, ``steps_per_s``) or
+        ``rig`` (wall clock: the duration itself).
+    steps_per_s
+        The lockstep rate assumed [samples/s].
+    """
+    if source == "rig":
+        return float(duration_s)
+    return (last_sample_index(duration_s, period_ns_from_s(period_s)) + 1) / steps_per_s
+
+
+def trial_timeout_s(duration_s: float, period_s: float, source: str = "twin") -> float:
+    """The optimizer's own bound on a trial's run when no client gave one [s]: the samples
+    at :data:`LOCKSTEP_SLOWEST_STEPS_PER_S` (a rig: the duration) plus
+    :data:`TRIAL_OVERHEAD_S`. A trial that follows its length is never cut by it."""
+    rate = LOCKSTEP_SLOWEST_STEPS_PER_S
+    return expected_wall_s(duration_s, period_s, source, rate) + TRIAL_OVERHEAD_S
 
 
 def check_starts(starts: int) -> int:

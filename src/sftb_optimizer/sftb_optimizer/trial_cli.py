@@ -27,16 +27,62 @@ from sftb_optimizer.optimizer_client import (
     node_path,
     number,
     print_json,
+    server_parameters,
     wait_for_optimizer,
 )
 from sftb_optimizer.trial_checks import (
+    LOCKSTEP_EXPECTED_STEPS_PER_S,
     MAX_TRIAL_DURATION_S,
     MAX_TRIAL_ID_CHARS,
     TrialRequestError,
+    expected_wall_s,
     validate_trial_id,
 )
 
 PROG = "sftb-trial"
+#: A trial expected to run longer than this is announced before it starts [s].
+ANNOUNCE_S = 10.0
+#: What the client keeps of its ``--timeout`` for the answer after the run (the recording
+#: closed and checked, the result sent) [s]; the optimizer ends the run before.
+ANSWER_MARGIN_S = 10.0
+
+
+def wall_time_plan(duration_s: float, period_s: float, source: str, timeout_s: float) -> str:
+    """The expected wall time of a trial as a sentence, or a refusal.
+
+    Parameters
+    ----------
+    duration_s, period_s
+        The trial's duration and the optimizer's loop period [s].
+    source
+        The optimizer's source: ``twin`` (lockstep) or ``rig`` (wall clock).
+    timeout_s
+        The time left of the client's ``--timeout`` [s].
+
+    Returns
+    -------
+    str
+        "" for a short trial within the timeout; else the expected wall time, starting with
+        ``refused:`` when ``timeout_s`` is shorter than it.
+    """
+    expected_s = expected_wall_s(duration_s, period_s, source)
+    if source == "rig":
+        how = f"on the rig's wall clock: about {expected_s:.0f} s"
+    else:
+        samples = round(expected_s * LOCKSTEP_EXPECTED_STEPS_PER_S)
+        how = (
+            f"{samples} lockstep samples at Ts = {period_s:g} s: about {expected_s:.0f} s at "
+            f"{LOCKSTEP_EXPECTED_STEPS_PER_S:g} samples/s"
+        )
+    text = f"a {duration_s:g}-s trial is {how}"
+    if timeout_s < expected_s:
+        return (
+            f"refused: {text}, longer than --timeout {timeout_s:g} s: give --timeout "
+            f"{expected_s + 2 * ANSWER_MARGIN_S:.0f} or more (or a shorter --duration)"
+        )
+    if expected_s > ANNOUNCE_S:
+        return f"{text} (--timeout {timeout_s:g} s)"
+    return ""
 
 
 def _trial_id(text: str) -> str:
@@ -131,10 +177,11 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--duration: at most {MAX_TRIAL_DURATION_S:g} s (got {args.duration:g})")
     if (args.kp is None) != (args.ki is None):
         parser.error(f"{'--ki' if args.ki is None else '--kp'}: give both gains or neither")
-    node_name = node_path(args.node)
+    node_name = node_path(args.optimizer)
     from rclpy.executors import SingleThreadedExecutor
 
     from sftb_msgs.srv import RunTrial
+    from sftb_optimizer.live import LiveLoopError
 
     request = RunTrial.Request(trial_id=args.trial_id, use_gains=args.kp is not None)
     profile.fill_msg(request.profile)
@@ -145,6 +192,19 @@ def main(argv: list[str] | None = None) -> int:
         client = node.create_client(RunTrial, f"{node_name}/run_trial")
         if not wait_for_optimizer(PROG, node, client.wait_for_service, node_name, args.timeout):
             return 2
+        try:
+            loop = server_parameters(node, node_name, ["period", "source"], 5.0)
+        except LiveLoopError as exc:
+            print(f"{PROG}: {node_name} does not answer: {exc}", file=sys.stderr)
+            return 2
+        left_s = deadline - time.monotonic()
+        if plan := wall_time_plan(profile.duration_s, loop["period"], loop["source"], left_s):
+            print(f"{PROG}: {plan}", file=sys.stderr, flush=True)
+            if plan.startswith("refused:"):
+                return 2
+        # The optimizer ends the run before we give up: its answer (aborted, the reason)
+        # arrives within our --timeout.
+        request.timeout_s = max(left_s - ANSWER_MARGIN_S, left_s / 2)
         future = client.call_async(request)
         watch = ServerWatch(node, node_name)
         executor = SingleThreadedExecutor(context=node.context)

@@ -379,22 +379,40 @@ def build_parser() -> argparse.ArgumentParser:
         "bridge's UDP datagrams on loopback: its own physics and parameters (default: Table 1 "
         "with sensor_gain 1.1, b1 115, k12 15760.8, noise_variance 4), sensor noise, I/O delay.",
     )
-    parser.add_argument("--host", default="127.0.0.1", help="loopback address of both ends")
     parser.add_argument(
-        "--port", type=int, default=15801, help="where commands arrive (0: any free port)"
+        "--host", default="127.0.0.1", help="loopback address of both ends (default 127.0.0.1)"
     )
     parser.add_argument(
-        "--bridge-port", type=int, default=15800, help="where samples go (the bridge's bind port)"
+        "--port",
+        type=int,
+        default=15801,
+        help="where commands arrive (0: any free port; default 15801)",
     )
-    parser.add_argument("--period", type=float, default=0.002, help="sample period [s]")
-    parser.add_argument("--io-delay", type=float, default=0.0, help="command I/O delay [s]")
+    parser.add_argument(
+        "--bridge-port", type=int, default=15800,
+        help="where samples go (the bridge's bind port; default 15800)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--period", type=float, default=0.002, help="sample period [s] (default 0.002)"
+    )
+    parser.add_argument(
+        "--io-delay", type=float, default=0.0, help="command I/O delay [s] (default 0)"
+    )
     parser.add_argument("--params-file", help="ROS 2 parameter file of the rig's plant fields")
     parser.add_argument(
         "--set", action="append", default=[], metavar="NAME=VALUE", help="one plant field"
     )
-    parser.add_argument("--seed", type=int, default=0, help="seed of the sensor noise")
-    parser.add_argument("--pressure-gain", type=float, default=1.0, help="bridge's Pa per raw")
-    parser.add_argument("--pressure-offset", type=float, default=0.0, help="bridge's offset [Pa]")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the sensor noise (default 0)")
+    parser.add_argument(
+        "--pressure-gain",
+        type=float,
+        default=1.0,
+        help="bridge's pressure_gain [Pa/raw] (default 1)",
+    )
+    parser.add_argument(
+        "--pressure-offset", type=float, default=0.0,
+        help="bridge's pressure_offset [Pa] (default 0)",
+    )  # fmt: skip
     add_rt_priority_argument(parser)
     return parser
 

@@ -476,6 +476,30 @@ def add_rt_priority_argument(parser: Any) -> None:
     )
 
 
+def add_renamed_option(parser: Any, old: str, new: str, flag: bool = False) -> None:
+    """Make ``old`` (a retired option name) an error that names ``new`` (exit 2).
+
+    One name has one meaning in every tool (README "Entry points"): an option renamed for
+    that keeps its old spelling only as this error, hidden from ``--help``.
+
+    Parameters
+    ----------
+    parser
+        The ``argparse`` parser (or sub-parser).
+    old, new
+        The retired and the current option name.
+    flag
+        Whether the option takes no value.
+    """
+    import argparse
+
+    class _Renamed(argparse.Action):
+        def __call__(self, parser, namespace, values, option_string=None):
+            parser.error(f"{old} is now {new}")
+
+    parser.add_argument(old, action=_Renamed, nargs=0 if flag else None, help=argparse.SUPPRESS)
+
+
 def apply_rt_priority(prog: str, priority: int) -> None:
     """:func:`set_realtime_priority` for a node's ``--rt-priority`` (0: leave it alone).
 

@@ -78,11 +78,14 @@ class Outgoing:
 
 @dataclass(frozen=True)
 class FaultChange:
-    """A fault becoming active or clearing, with the text to log."""
+    """A fault becoming active or clearing, with the text to log; ``routine`` when it is
+    not a fault of the loop (no command yet since start: the controller is not up yet),
+    logged at INFO instead of ERROR."""
 
     fault: Fault
     active: bool
     message: str
+    routine: bool = False
 
 
 class SequenceTracker:
@@ -198,6 +201,7 @@ class BridgeCore:
         self._changes: list[FaultChange] = []
         self._last_sample_s = self._last_command_s = float(start_s)
         self._last_safe_s = -math.inf
+        self._command_seen = False  # a finite command ever arrived (else silence is routine)
         self._latency_sum_s = 0.0
         self._latency_n = 0
         self._latency_max_s = 0.0
@@ -213,14 +217,14 @@ class BridgeCore:
         """The active faults."""
         return frozenset(self._active)
 
-    def _set(self, fault: Fault, active: bool, message: str) -> None:
+    def _set(self, fault: Fault, active: bool, message: str, routine: bool = False) -> None:
         if (fault in self._active) == active:
             return
         if active:
             self._active.add(fault)
         else:
             self._active.discard(fault)
-        self._changes.append(FaultChange(fault, active, message))
+        self._changes.append(FaultChange(fault, active, message, routine))
 
     def drain_changes(self) -> list[FaultChange]:
         """Fault changes since the previous call, oldest first (for the log)."""
@@ -341,6 +345,7 @@ class BridgeCore:
             self._counts["commands_rejected"] += 1
             return None
         self._last_command_s = now_s
+        self._command_seen = True
         self._set(Fault.CONTROLLER_SILENT, False, "commands resumed: watchdog cleared")
         if Fault.RIG_SILENT in self._active:
             self._counts["commands_overridden"] += 1
@@ -394,7 +399,9 @@ class BridgeCore:
                 Fault.CONTROLLER_SILENT,
                 True,
                 f"no command from the controller for {self.command_watchdog_s:g} s: actuator "
-                f"commanded to its safe value ({self.safe.raw:g} raw)",
+                f"commanded to its safe value ({self.safe.raw:g} raw)"
+                + ("" if self._command_seen else "; no command received yet since start"),
+                routine=not self._command_seen,
             )
             tripped = True
         repeat_s = min(self.rig_watchdog_s, self.command_watchdog_s)

@@ -482,7 +482,7 @@ class BridgeNode:
         log = self.node.get_logger()
         for change in changes:
             text = f"{change.fault.value}: {change.message}"
-            if change.active:
+            if change.active and not change.routine:
                 log.error(text)
             else:
                 log.info(text)
