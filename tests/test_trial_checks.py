@@ -161,3 +161,38 @@ def test_the_clis_refuse_out_of_bounds_requests_before_any_ros(main, args, rule,
     with pytest.raises(SystemExit) as exited:
         entry(args)
     assert exited.value.code == 2 and rule in capsys.readouterr().err
+
+
+def test_the_optimizers_own_trial_bound_follows_the_trial_length():
+    """It was 120 s whatever the trial: a 60-s trial at 1e-4 s is 600 001 lockstep samples,
+    200 s even at the 3 000 samples/s of a quiet day (README "Lockstep speed") and 780 s at
+    the 770 samples/s measured under load (10-s trial in 130 s, 2026-12-18)."""
+    from sftb_optimizer.trial_checks import trial_timeout_s
+
+    long_s = trial_timeout_s(60.0, 1e-4)
+    assert long_s >= 600_001 / 770.0  # the slowest rate seen still finishes
+    assert trial_timeout_s(1.0, 1e-4) < long_s / 20  # and a short trial is not waited on
+    assert trial_timeout_s(60.0, 1e-3) < long_s / 5  # 60 001 samples
+    assert trial_timeout_s(60.0, 1e-4, "rig") < 120.0  # a rig trial runs on the wall clock
+    assert trial_timeout_s(60.0, 1e-4, "rig") >= 60.0
+
+
+def test_sftb_trial_states_a_long_trials_wall_time_and_refuses_a_shorter_timeout():
+    from sftb_optimizer.trial_cli import wall_time_plan
+
+    assert wall_time_plan(1.0, 1e-4, "twin", 300.0) == ""  # 10 001 samples: about 5 s
+    said = wall_time_plan(30.0, 1e-4, "twin", 300.0)  # 300 001 samples at 2 000/s: 150 s
+    assert said == (
+        "a 30-s trial is 300001 lockstep samples at Ts = 0.0001 s: about 150 s at 2000 "
+        "samples/s (expected) (--timeout 300 s)"
+    )
+    refused = wall_time_plan(60.0, 1e-4, "twin", 299.6)
+    assert refused.startswith("refused: a 60-s trial is 600001 lockstep samples")
+    assert "longer than --timeout 300 s: give --timeout 320 or more" in refused
+    # The rate the optimizer measured on its latest trial replaces the stated one.
+    slow = wall_time_plan(20.0, 1e-4, "twin", 200.0, measured=770.0)  # 260 s
+    assert slow.startswith("refused: a 20-s trial is 200001 lockstep samples")
+    assert "about 260 s at 770 samples/s (measured on the latest trial)" in slow
+    assert wall_time_plan(60.0, 1e-4, "rig", 100.0) == (
+        "a 60-s trial is on the rig's wall clock: about 60 s (--timeout 100 s)"
+    )

@@ -47,6 +47,7 @@ from sftb_controller.margins import MIN_GAIN_MARGIN_DB, MIN_PHASE_MARGIN_DEG
 from sftb_optimizer.live import LiveLoopError, LiveTrial, LoopClient
 from sftb_optimizer.metrics import error_metrics
 from sftb_optimizer.trial_checks import (
+    RATE_PARAMETER,
     TrialRequestError,
     check_duration,
     check_new_trial_id,
@@ -155,6 +156,13 @@ class OptimizerNode:
             "model_file": "",
         }
         cfg = {k: node.declare_parameter(k, v, fixed).value for k, v in settings.items()}
+        # The lockstep rate of the latest trial [samples/s] (0: none yet), for the clients'
+        # expected wall time of a trial (sftb-trial); set by the node after each trial.
+        node.declare_parameter(
+            RATE_PARAMETER,
+            0.0,
+            ParameterDescriptor(description="lockstep rate of the latest trial [samples/s]"),
+        )
         if cfg["source"] not in ("twin", "rig"):
             raise SystemExit(f"sftb-optimizer: source: must be twin or rig (got {cfg['source']!r})")
         self.period_s = float(cfg["period"])
@@ -442,11 +450,14 @@ class OptimizerNode:
                 recorder.begin()
                 run = self.client.run_rig_trial if rig else self.client.run_trial
                 self.client.guard = lambda: self._loop_publisher_problem(strict=False)
+                started = time.monotonic()
                 try:
                     trial = run(profile, self.period_s, timeout_s or trial_timeout_s(
                         profile.duration_s, self.period_s, self.source))  # fmt: skip
                 finally:
                     self.client.guard = None
+                if not rig:
+                    self._note_rate(len(trial.stamps_ns) / (time.monotonic() - started))
                 result.message = self._await_recording(recorder, loop, int(trial.stamps_ns[-1]))
                 result.status = (
                     TrialResult.STATUS_FAILED if result.message else TrialResult.STATUS_OK
@@ -485,6 +496,12 @@ class OptimizerNode:
         result.header.stamp = self.node.get_clock().now().to_msg()
         self.pub_trial.publish(result)
         return result, trial
+
+    def _note_rate(self, steps_per_s: float) -> None:
+        """Publish the lockstep rate of the trial that just ran as :data:`RATE_PARAMETER`."""
+        from rclpy.parameter import Parameter
+
+        self.node.set_parameters([Parameter(RATE_PARAMETER, value=float(steps_per_s))])
 
     def _trial_recorder(self, rec):
         """A recorder of the namespace for one trial's file: lockstep trials on their

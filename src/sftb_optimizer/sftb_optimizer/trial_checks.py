@@ -33,6 +33,9 @@ TRIAL_FILE_SUFFIXES = (".mcap", ".png")
 #: The lockstep rate a client states a trial's expected wall time at [samples/s]: the
 #: two-core machine's slow days (README "Lockstep speed": 2 146-3 676 steps/s measured).
 LOCKSTEP_EXPECTED_STEPS_PER_S = 2000.0
+#: The optimizer's parameter that holds the lockstep rate of its latest trial [samples/s]
+#: (0 before the first): the rate a client states a trial's wall time at, when known.
+RATE_PARAMETER = "lockstep_steps_per_s"
 #: The rate below which the optimizer gives up on a lockstep trial that no client bounded
 #: [samples/s]: a quarter of the expected rate (a loop that stopped is noticed sooner, by
 #: its stall watch, a loop that crawls by this).

@@ -34,6 +34,7 @@ from sftb_optimizer.trial_checks import (
     LOCKSTEP_EXPECTED_STEPS_PER_S,
     MAX_TRIAL_DURATION_S,
     MAX_TRIAL_ID_CHARS,
+    RATE_PARAMETER,
     TrialRequestError,
     expected_wall_s,
     validate_trial_id,
@@ -47,7 +48,9 @@ ANNOUNCE_S = 10.0
 ANSWER_MARGIN_S = 10.0
 
 
-def wall_time_plan(duration_s: float, period_s: float, source: str, timeout_s: float) -> str:
+def wall_time_plan(
+    duration_s: float, period_s: float, source: str, timeout_s: float, measured: float = 0.0
+) -> str:
     """The expected wall time of a trial as a sentence, or a refusal.
 
     Parameters
@@ -58,6 +61,9 @@ def wall_time_plan(duration_s: float, period_s: float, source: str, timeout_s: f
         The optimizer's source: ``twin`` (lockstep) or ``rig`` (wall clock).
     timeout_s
         The time left of the client's ``--timeout`` [s].
+    measured
+        The lockstep rate of the optimizer's latest trial [samples/s]; 0: not known, the
+        stated :data:`~sftb_optimizer.trial_checks.LOCKSTEP_EXPECTED_STEPS_PER_S` is used.
 
     Returns
     -------
@@ -65,23 +71,25 @@ def wall_time_plan(duration_s: float, period_s: float, source: str, timeout_s: f
         "" for a short trial within the timeout; else the expected wall time, starting with
         ``refused:`` when ``timeout_s`` is shorter than it.
     """
-    expected_s = expected_wall_s(duration_s, period_s, source)
+    rate = measured if measured > 0 else LOCKSTEP_EXPECTED_STEPS_PER_S
+    expected_s = expected_wall_s(duration_s, period_s, source, rate)
     if source == "rig":
         how = f"on the rig's wall clock: about {expected_s:.0f} s"
     else:
-        samples = round(expected_s * LOCKSTEP_EXPECTED_STEPS_PER_S)
+        samples = round(expected_s * rate)
+        basis = "measured on the latest trial" if measured > 0 else "expected"
         how = (
             f"{samples} lockstep samples at Ts = {period_s:g} s: about {expected_s:.0f} s at "
-            f"{LOCKSTEP_EXPECTED_STEPS_PER_S:g} samples/s"
+            f"{rate:.0f} samples/s ({basis})"
         )
     text = f"a {duration_s:g}-s trial is {how}"
     if timeout_s < expected_s:
         return (
-            f"refused: {text}, longer than --timeout {timeout_s:g} s: give --timeout "
+            f"refused: {text}, longer than --timeout {timeout_s:.0f} s: give --timeout "
             f"{expected_s + 2 * ANSWER_MARGIN_S:.0f} or more (or a shorter --duration)"
         )
     if expected_s > ANNOUNCE_S:
-        return f"{text} (--timeout {timeout_s:g} s)"
+        return f"{text} (--timeout {timeout_s:.0f} s)"
     return ""
 
 
@@ -193,12 +201,15 @@ def main(argv: list[str] | None = None) -> int:
         if not wait_for_optimizer(PROG, node, client.wait_for_service, node_name, args.timeout):
             return 2
         try:
-            loop = server_parameters(node, node_name, ["period", "source"], 5.0)
+            loop = server_parameters(node, node_name, ["period", "source", RATE_PARAMETER], 5.0)
         except LiveLoopError as exc:
             print(f"{PROG}: {node_name} does not answer: {exc}", file=sys.stderr)
             return 2
         left_s = deadline - time.monotonic()
-        if plan := wall_time_plan(profile.duration_s, loop["period"], loop["source"], left_s):
+        rate = loop.get(RATE_PARAMETER) or 0.0
+        if plan := wall_time_plan(
+            profile.duration_s, loop["period"], loop["source"], left_s, float(rate)
+        ):
             print(f"{PROG}: {plan}", file=sys.stderr, flush=True)
             if plan.startswith("refused:"):
                 return 2
