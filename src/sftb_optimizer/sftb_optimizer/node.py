@@ -112,10 +112,14 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="sftb-optimizer",
         description="Optimizer node: RunTrial service (~/run_trial) and Optimize action "
-        "(~/optimize) against the live loop. Parameters are ROS parameters: period [s], "
-        "delay [samples] (as the twin and controller), out_dir (MCAP files), source twin|rig, "
-        "twin, controller (node names), tolerance (live vs predicted, relative; default "
-        f"{TWIN_TOLERANCE:g} for the twin, {RIG_TOLERANCE:g} for a rig).",
+        "(~/optimize) against the live loop. Parameters are ROS parameters: period [s] "
+        "(default 1e-4), delay [samples] (default 1; as the twin and controller), out_dir "
+        "(MCAP files; default out, from the working directory: paths are printed absolute), "
+        "source twin|rig (default twin), twin, controller (node names; default twin, "
+        "controller), tolerance (live vs predicted, relative; default "
+        f"{TWIN_TOLERANCE:g} for the twin, {RIG_TOLERANCE:g} for a rig), model_file (a rig's "
+        f"model; default none); read by clients: {RATE_PARAMETER} (the latest lockstep trial's "
+        "rate [samples/s]).",
     )
     parser.add_argument("--namespace", default="/sftb", help="node namespace (default /sftb)")
     parser.add_argument("--name", default="optimizer", help="node name (default optimizer)")

@@ -379,40 +379,25 @@ def build_parser() -> argparse.ArgumentParser:
         "bridge's UDP datagrams on loopback: its own physics and parameters (default: Table 1 "
         "with sensor_gain 1.1, b1 115, k12 15760.8, noise_variance 4), sensor noise, I/O delay.",
     )
-    parser.add_argument(
-        "--host", default="127.0.0.1", help="loopback address of both ends (default 127.0.0.1)"
-    )
-    parser.add_argument(
-        "--port",
-        type=int,
-        default=15801,
-        help="where commands arrive (0: any free port; default 15801)",
-    )
-    parser.add_argument(
-        "--bridge-port", type=int, default=15800,
-        help="where samples go (the bridge's bind port; default 15800)",
-    )  # fmt: skip
-    parser.add_argument(
-        "--period", type=float, default=0.002, help="sample period [s] (default 0.002)"
-    )
-    parser.add_argument(
-        "--io-delay", type=float, default=0.0, help="command I/O delay [s] (default 0)"
-    )
+    # (name, type, default, help): every default shown in --help (tests/test_cli_conventions.py)
+    for name, kind, default, text in (
+        ("--host", str, "127.0.0.1", "loopback address of both ends"),
+        ("--port", int, 15801, "where commands arrive (0: any free port)"),
+        ("--bridge-port", int, 15800, "where samples go (the bridge's bind port)"),
+        ("--period", float, 0.002, "sample period [s]"),
+        ("--io-delay", float, 0.0, "command I/O delay [s]"),
+    ):
+        parser.add_argument(name, type=kind, default=default, help=f"{text} (default {default})")
     parser.add_argument("--params-file", help="ROS 2 parameter file of the rig's plant fields")
     parser.add_argument(
         "--set", action="append", default=[], metavar="NAME=VALUE", help="one plant field"
     )
-    parser.add_argument("--seed", type=int, default=0, help="seed of the sensor noise (default 0)")
-    parser.add_argument(
-        "--pressure-gain",
-        type=float,
-        default=1.0,
-        help="bridge's pressure_gain [Pa/raw] (default 1)",
-    )
-    parser.add_argument(
-        "--pressure-offset", type=float, default=0.0,
-        help="bridge's pressure_offset [Pa] (default 0)",
-    )  # fmt: skip
+    for name, kind, default, text in (
+        ("--seed", int, 0, "seed of the sensor noise"),
+        ("--pressure-gain", float, 1.0, "bridge's pressure_gain [Pa/raw]"),
+        ("--pressure-offset", float, 0.0, "bridge's pressure_offset [Pa]"),
+    ):
+        parser.add_argument(name, type=kind, default=default, help=f"{text} (default {default})")
     add_rt_priority_argument(parser)
     return parser
 

@@ -103,9 +103,10 @@ def build_parser() -> argparse.ArgumentParser:
         "chain description (model rftb or a YAML path: per-channel topics <channel>/load_cell, "
         "<channel>/command, <channel>/chain_parameters; parameters <channel>.<name>). "
         "Parameters are ROS parameters (--ros-args -p name:=value or --params-file FILE): "
-        f"model, every SFTB plant parameter ({', '.join(MODEL_PARAMETERS)}), period [s], "
-        f"delay [samples], seed, mode {'|'.join(MODES)}, retransmit_s [s], run_steps "
-        "(lockstep: samples to run before holding, 0 = run freely).",
+        f"model (default sftb), every SFTB plant parameter ({', '.join(MODEL_PARAMETERS)}; "
+        "default Table 1), period [s] (default 1e-4), delay [samples] (default 1), seed "
+        f"(default 0), mode {'|'.join(MODES)} (default lockstep), retransmit_s [s] (default "
+        "0.05), run_steps (lockstep: samples to run before holding, 0 = run freely; default 0).",
     )
     parser.add_argument("--namespace", default="/sftb", help="node namespace (default /sftb)")
     parser.add_argument("--name", default="twin", help="node name (default twin)")
