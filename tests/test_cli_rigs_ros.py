@@ -68,16 +68,17 @@ def test_routine_events_at_info_paths_absolute_long_trial_refused(procs, ros_nod
     assert line.startswith("[INFO]") and "holds after sample 0.2 s" in line, line
     assert not [s for s in controller_err.snapshot() if s.startswith("[ERROR]")]
 
-    # 60 s at 1e-4 s is 600 001 lockstep samples: at the rate of the trial just run (the
-    # optimizer's lockstep_steps_per_s; below 6 000 samples/s on two cores) more than 100 s,
-    # so a --timeout of 100 s is refused before anything runs.
+    # 60 s at 1e-4 s is 600 001 lockstep samples: at the stated 2 000 samples/s (or the rate
+    # of a trial that ran 2 s or more, the optimizer's lockstep_steps_per_s: below 6 000
+    # samples/s on two cores) more than 100 s, so a --timeout of 100 s is refused before
+    # anything runs.
     started = time.monotonic()
     long = run(procs, "sftb-trial", "--duration", "60", "--timeout", "100", "--trial-id", "long")
     assert long.returncode == 2, long.stdout + long.stderr
     said = re.search(
         r"refused: a 60-s trial is 600001 lockstep samples at Ts = 0.0001 s: about (\d+) s at "
-        r"(\d+) samples/s \(measured on the latest trial\), longer than --timeout \d+ s: give "
-        r"--timeout (\d+) or more",
+        r"(\d+) samples/s \((?:measured on the latest trial|expected)\), longer than "
+        r"--timeout \d+ s: give --timeout (\d+) or more",
         long.stderr,
     )
     assert said, long.stderr

@@ -47,6 +47,7 @@ from sftb_controller.margins import MIN_GAIN_MARGIN_DB, MIN_PHASE_MARGIN_DEG
 from sftb_optimizer.live import LiveLoopError, LiveTrial, LoopClient
 from sftb_optimizer.metrics import error_metrics
 from sftb_optimizer.trial_checks import (
+    RATE_MIN_RUN_S,
     RATE_PARAMETER,
     TrialRequestError,
     check_duration,
@@ -460,8 +461,8 @@ class OptimizerNode:
                         profile.duration_s, self.period_s, self.source))  # fmt: skip
                 finally:
                     self.client.guard = None
-                if not rig:
-                    self._note_rate(len(trial.stamps_ns) / (time.monotonic() - started))
+                if not rig and (run_s := time.monotonic() - started) >= RATE_MIN_RUN_S:
+                    self._note_rate(len(trial.stamps_ns) / run_s)
                 result.message = self._await_recording(recorder, loop, int(trial.stamps_ns[-1]))
                 result.status = (
                     TrialResult.STATUS_FAILED if result.message else TrialResult.STATUS_OK

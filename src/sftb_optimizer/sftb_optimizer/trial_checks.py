@@ -36,6 +36,9 @@ LOCKSTEP_EXPECTED_STEPS_PER_S = 2000.0
 #: The optimizer's parameter that holds the lockstep rate of its latest trial [samples/s]
 #: (0 before the first): the rate a client states a trial's wall time at, when known.
 RATE_PARAMETER = "lockstep_steps_per_s"
+#: Shortest run that sets it [s]: a trial's fixed cost (profile, reset: a few round trips of
+#: ~10 ms) would make a shorter one understate the rate.
+RATE_MIN_RUN_S = 2.0
 #: The rate below which the optimizer gives up on a lockstep trial that no client bounded
 #: [samples/s]: a quarter of the expected rate (a loop that stopped is noticed sooner, by
 #: its stall watch, a loop that crawls by this).
