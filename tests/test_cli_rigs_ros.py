@@ -83,7 +83,8 @@ def test_routine_events_at_info_paths_absolute_long_trial_refused(procs, ros_nod
     )
     assert said, long.stderr
     expected_s, rate, advised_s = (int(g) for g in said.groups())
-    assert abs(expected_s - 600_001 / rate) <= 1 and advised_s > expected_s > 100
+    assert abs(expected_s - 600_001 / rate) <= 1 + expected_s / rate  # rounded rate
+    assert advised_s > expected_s > 100
     assert time.monotonic() - started < 30
     assert not list((tmp_path / "rel").glob("long*"))  # nothing written
 

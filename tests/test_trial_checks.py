@@ -189,10 +189,20 @@ def test_sftb_trial_states_a_long_trials_wall_time_and_refuses_a_shorter_timeout
     refused = wall_time_plan(60.0, 1e-4, "twin", 299.6)
     assert refused.startswith("refused: a 60-s trial is 600001 lockstep samples")
     assert "longer than --timeout 300 s: give --timeout 320 or more" in refused
-    # The rate the optimizer measured on its latest trial replaces the stated one.
+    # The rate the optimizer measured on its latest trial replaces the stated one; slower
+    # (a loaded machine), it warns, as the load may pass; it refuses only a trial that fits
+    # at neither rate.
     slow = wall_time_plan(20.0, 1e-4, "twin", 200.0, measured=770.0)  # 260 s
-    assert slow.startswith("refused: a 20-s trial is 200001 lockstep samples")
-    assert "about 260 s at 770 samples/s (measured on the latest trial)" in slow
+    assert slow == (
+        "warning: a 20-s trial is 200001 lockstep samples at Ts = 0.0001 s: about 260 s at "
+        "770 samples/s (measured on the latest trial), longer than --timeout 200 s: it may "
+        "end aborted; give --timeout 280 or more"
+    )
+    fast = wall_time_plan(60.0, 1e-4, "twin", 299.6, measured=4000.0)  # 150 s: it fits
+    assert fast == (
+        "a 60-s trial is 600001 lockstep samples at Ts = 0.0001 s: about 150 s at 4000 "
+        "samples/s (measured on the latest trial) (--timeout 300 s)"
+    )
     assert wall_time_plan(60.0, 1e-4, "rig", 100.0) == (
         "a 60-s trial is on the rig's wall clock: about 60 s (--timeout 100 s)"
     )

@@ -51,7 +51,13 @@ ANSWER_MARGIN_S = 10.0
 def wall_time_plan(
     duration_s: float, period_s: float, source: str, timeout_s: float, measured: float = 0.0
 ) -> str:
-    """The expected wall time of a trial as a sentence, or a refusal.
+    """The expected wall time of a trial as a sentence, a warning or a refusal.
+
+    Refused: ``timeout_s`` is shorter than the trial at the stated rate
+    (:data:`~sftb_optimizer.trial_checks.LOCKSTEP_EXPECTED_STEPS_PER_S`; a rig: its
+    duration) and at the rate measured on the optimizer's latest trial, when faster: it
+    cannot end in time. Shorter than at a slower measured rate (a loaded machine): a
+    warning, as the load may pass.
 
     Parameters
     ----------
@@ -62,31 +68,41 @@ def wall_time_plan(
     timeout_s
         The time left of the client's ``--timeout`` [s].
     measured
-        The lockstep rate of the optimizer's latest trial [samples/s]; 0: not known, the
-        stated :data:`~sftb_optimizer.trial_checks.LOCKSTEP_EXPECTED_STEPS_PER_S` is used.
+        The lockstep rate of the optimizer's latest trial [samples/s]; 0: not known.
 
     Returns
     -------
     str
         "" for a short trial within the timeout; else the expected wall time, starting with
-        ``refused:`` when ``timeout_s`` is shorter than it.
+        ``refused:`` or ``warning:`` when ``timeout_s`` is shorter than it.
     """
-    rate = measured if measured > 0 else LOCKSTEP_EXPECTED_STEPS_PER_S
+    stated_s = expected_wall_s(duration_s, period_s, source)
+    rate = measured if measured > 0 and source != "rig" else LOCKSTEP_EXPECTED_STEPS_PER_S
     expected_s = expected_wall_s(duration_s, period_s, source, rate)
     if source == "rig":
         how = f"on the rig's wall clock: about {expected_s:.0f} s"
     else:
         samples = round(expected_s * rate)
-        basis = "measured on the latest trial" if measured > 0 else "expected"
+        basis = (
+            "measured on the latest trial"
+            if rate != LOCKSTEP_EXPECTED_STEPS_PER_S
+            else ("expected")
+        )
         how = (
             f"{samples} lockstep samples at Ts = {period_s:g} s: about {expected_s:.0f} s at "
             f"{rate:.0f} samples/s ({basis})"
         )
     text = f"a {duration_s:g}-s trial is {how}"
+    advice = f"give --timeout {max(stated_s, expected_s) + 2 * ANSWER_MARGIN_S:.0f} or more"
+    if timeout_s < min(stated_s, expected_s):
+        return (
+            f"refused: {text}, longer than --timeout {timeout_s:.0f} s: {advice} (or a "
+            "shorter --duration)"
+        )
     if timeout_s < expected_s:
         return (
-            f"refused: {text}, longer than --timeout {timeout_s:.0f} s: give --timeout "
-            f"{expected_s + 2 * ANSWER_MARGIN_S:.0f} or more (or a shorter --duration)"
+            f"warning: {text}, longer than --timeout {timeout_s:.0f} s: it may end aborted; "
+            f"{advice}"
         )
     if expected_s > ANNOUNCE_S:
         return f"{text} (--timeout {timeout_s:.0f} s)"
