@@ -77,17 +77,14 @@ def wall_time_plan(
         ``refused:`` or ``warning:`` when ``timeout_s`` is shorter than it.
     """
     stated_s = expected_wall_s(duration_s, period_s, source)
-    rate = measured if measured > 0 and source != "rig" else LOCKSTEP_EXPECTED_STEPS_PER_S
+    known = measured > 0 and source != "rig"
+    rate = measured if known else LOCKSTEP_EXPECTED_STEPS_PER_S
     expected_s = expected_wall_s(duration_s, period_s, source, rate)
     if source == "rig":
         how = f"on the rig's wall clock: about {expected_s:.0f} s"
     else:
         samples = round(expected_s * rate)
-        basis = (
-            "measured on the latest trial"
-            if rate != LOCKSTEP_EXPECTED_STEPS_PER_S
-            else ("expected")
-        )
+        basis = "measured on the latest trial" if known else "expected"
         how = (
             f"{samples} lockstep samples at Ts = {period_s:g} s: about {expected_s:.0f} s at "
             f"{rate:.0f} samples/s ({basis})"
