@@ -323,10 +323,10 @@ class OptimizerNode:
             return ""
         controllers = ", ".join(f"{prefix}{c}/controller" for c in channels)
         return (
-            f"{prefix}twin is a chain rig with channels {', '.join(channels)} (controllers "
-            f"{controllers}): chirp trials and co-design are for the SFTB only; for this rig "
-            f"run sftb-disturbance (its disturbance-rejection trial), and set one channel's "
-            f"gains with sftb-gains --controller {prefix}{channels[0]}/controller"
+            f"{self.client.twin_node} is a chain rig with channels {', '.join(channels)} "
+            f"(controllers {controllers}): chirp trials and co-design are for the SFTB only; "
+            "for this rig run sftb-disturbance (its disturbance-rejection trial), and set one "
+            f"channel's gains with sftb-gains --controller {prefix}{channels[0]}/controller"
         )
 
     def _publishers(self, name: str) -> list[str]:
