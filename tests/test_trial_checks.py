@@ -181,3 +181,48 @@ def test_a_rig_trial_with_missing_samples_has_no_figure():
     assert problem.startswith("the rig trial lacks 400 of 501 samples (79.8%; at most 5%)")
     jittered = grid + np.random.default_rng(0).integers(-300_000, 300_000, grid.size)
     assert rig_sample_problem(jittered, period_s) == ""  # arrival stamps (no counter): jitter
+
+
+def test_the_optimizers_own_trial_bound_follows_the_trial_length():
+    """It was 120 s whatever the trial: a 60-s trial at 1e-4 s is 600 001 lockstep samples,
+    200 s even at the 3 000 samples/s of a quiet day (README "Lockstep speed") and 780 s at
+    the 770 samples/s measured under load (10-s trial in 130 s, 2026-12-18)."""
+    from sftb_optimizer.trial_checks import trial_timeout_s
+
+    long_s = trial_timeout_s(60.0, 1e-4)
+    assert long_s >= 600_001 / 770.0  # the slowest rate seen still finishes
+    assert trial_timeout_s(1.0, 1e-4) < long_s / 20  # and a short trial is not waited on
+    assert trial_timeout_s(60.0, 1e-3) < long_s / 5  # 60 001 samples
+    assert trial_timeout_s(60.0, 1e-4, "rig") < 120.0  # a rig trial runs on the wall clock
+    assert trial_timeout_s(60.0, 1e-4, "rig") >= 60.0
+
+
+def test_sftb_trial_states_a_long_trials_wall_time_and_refuses_a_shorter_timeout():
+    from sftb_optimizer.trial_cli import wall_time_plan
+
+    assert wall_time_plan(1.0, 1e-4, "twin", 300.0) == ""  # 10 001 samples: about 5 s
+    said = wall_time_plan(30.0, 1e-4, "twin", 300.0)  # 300 001 samples at 2 000/s: 150 s
+    assert said == (
+        "a 30-s trial is 300001 lockstep samples at Ts = 0.0001 s: about 150 s at 2000 "
+        "samples/s (expected) (--timeout 300 s)"
+    )
+    refused = wall_time_plan(60.0, 1e-4, "twin", 299.6)
+    assert refused.startswith("refused: a 60-s trial is 600001 lockstep samples")
+    assert "longer than --timeout 300 s: give --timeout 320 or more" in refused
+    # The rate the optimizer measured on its latest trial replaces the stated one; slower
+    # (a loaded machine), it warns, as the load may pass; it refuses only a trial that fits
+    # at neither rate.
+    slow = wall_time_plan(20.0, 1e-4, "twin", 200.0, measured=770.0)  # 260 s
+    assert slow == (
+        "warning: a 20-s trial is 200001 lockstep samples at Ts = 0.0001 s: about 260 s at "
+        "770 samples/s (measured on the latest trial), longer than --timeout 200 s: it may "
+        "end aborted; give --timeout 280 or more"
+    )
+    fast = wall_time_plan(60.0, 1e-4, "twin", 299.6, measured=4000.0)  # 150 s: it fits
+    assert fast == (
+        "a 60-s trial is 600001 lockstep samples at Ts = 0.0001 s: about 150 s at 4000 "
+        "samples/s (measured on the latest trial) (--timeout 300 s)"
+    )
+    assert wall_time_plan(60.0, 1e-4, "rig", 100.0) == (
+        "a 60-s trial is on the rig's wall clock: about 60 s (--timeout 100 s)"
+    )

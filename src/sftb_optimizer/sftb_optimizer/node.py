@@ -47,6 +47,8 @@ from sftb_controller.margins import MIN_GAIN_MARGIN_DB, MIN_PHASE_MARGIN_DEG
 from sftb_optimizer.live import LiveLoopError, LiveTrial, LoopClient
 from sftb_optimizer.metrics import error_metrics
 from sftb_optimizer.trial_checks import (
+    RATE_MIN_RUN_S,
+    RATE_PARAMETER,
     TrialRequestError,
     check_duration,
     check_new_trial_id,
@@ -54,6 +56,7 @@ from sftb_optimizer.trial_checks import (
     floors_at_least,
     rig_sample_problem,
     start_violations,
+    trial_timeout_s,
     trial_verdict,
 )
 from sftb_sim.plant import ParameterError, PlantParameters
@@ -111,10 +114,14 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="sftb-optimizer",
         description="Optimizer node: RunTrial service (~/run_trial) and Optimize action "
-        "(~/optimize) against the live loop. Parameters are ROS parameters: period [s], "
-        "delay [samples] (as the twin and controller), out_dir (MCAP files), source twin|rig, "
-        "twin, controller (node names), tolerance (live vs predicted, relative; default "
-        f"{TWIN_TOLERANCE:g} for the twin, {RIG_TOLERANCE:g} for a rig).",
+        "(~/optimize) against the live loop. Parameters are ROS parameters: period [s] "
+        "(default 1e-4), delay [samples] (default 1; as the twin and controller), out_dir "
+        "(MCAP files; default out, from the working directory: paths are printed absolute), "
+        "source twin|rig (default twin), twin, controller (node names; default twin, "
+        "controller), tolerance (live vs predicted, relative; default "
+        f"{TWIN_TOLERANCE:g} for the twin, {RIG_TOLERANCE:g} for a rig), model_file (a rig's "
+        f"model; default none); read by clients: {RATE_PARAMETER} (the latest lockstep trial's "
+        "rate [samples/s]).",
     )
     parser.add_argument("--namespace", default="/sftb", help="node namespace (default /sftb)")
     parser.add_argument("--name", default="optimizer", help="node name (default optimizer)")
@@ -155,6 +162,13 @@ class OptimizerNode:
             "model_file": "",
         }
         cfg = {k: node.declare_parameter(k, v, fixed).value for k, v in settings.items()}
+        # The lockstep rate of the latest trial [samples/s] (0: none yet), for the clients'
+        # expected wall time of a trial (sftb-trial); set by the node after each trial.
+        node.declare_parameter(
+            RATE_PARAMETER,
+            0.0,
+            ParameterDescriptor(description="lockstep rate of the latest trial [samples/s]"),
+        )
         if cfg["source"] not in ("twin", "rig"):
             raise SystemExit(f"sftb-optimizer: source: must be twin or rig (got {cfg['source']!r})")
         self.period_s = float(cfg["period"])
@@ -163,7 +177,7 @@ class OptimizerNode:
         self.tolerance = float(cfg["tolerance"]) or (
             TWIN_TOLERANCE if self.source == "twin" else RIG_TOLERANCE
         )
-        self.out_dir = Path(cfg["out_dir"])
+        self.out_dir = Path(cfg["out_dir"]).absolute()  # paths in answers and logs: absolute
         self.model_file = cfg["model_file"]
         if self.model_file and self.source != "rig":
             raise SystemExit(
@@ -295,6 +309,29 @@ class OptimizerNode:
     def _topic(self, name: str) -> str:
         return f"{self.namespace.rstrip('/')}/{name}"
 
+    def _chain_rig_hint(self) -> str:
+        """Why a chirp trial or a co-design cannot run on this namespace's twin ("" when it
+        can): it is a chain rig (an RFTB twin publishes ``<channel>/chain_parameters``, one
+        controller per channel), and what to use instead. Read from the graph: at once."""
+        prefix = self.namespace.rstrip("/") + "/"
+        channels = sorted(
+            name[len(prefix) : -len("/chain_parameters")]
+            for name, _ in self.loop_node.get_topic_names_and_types()
+            if name.startswith(prefix)
+            and name.endswith("/chain_parameters")
+            and name.count("/") == prefix.count("/") + 1
+            and self.loop_node.count_publishers(name) > 0
+        )
+        if not channels:
+            return ""
+        controllers = ", ".join(f"{prefix}{c}/controller" for c in channels)
+        return (
+            f"{self.client.twin_node} is a chain rig with channels {', '.join(channels)} "
+            f"(controllers {controllers}): chirp trials and co-design are for the SFTB only; "
+            "for this rig run sftb-disturbance (its disturbance-rejection trial), and set one "
+            f"channel's gains with sftb-gains --controller {prefix}{channels[0]}/controller"
+        )
+
     def _publishers(self, name: str) -> list[str]:
         """Full names of the nodes publishing the namespace's topic ``name``."""
         return publisher_nodes(self.loop_node, self._topic(name))
@@ -343,6 +380,7 @@ class OptimizerNode:
         gains: tuple[float, float] | None,
         trial_id: str,
         context: dict[str, Any] | None = None,
+        timeout_s: float = 0.0,
     ):
         """Run, record and score one live trial; returns (TrialResult msg, LiveTrial or None).
 
@@ -356,6 +394,9 @@ class OptimizerNode:
             Name of the trial (and of its MCAP file).
         context
             Extra configuration written to the recording's metadata.
+        timeout_s
+            The longest run [s] (the client's wait); 0: the optimizer's own bound from the
+            trial's length (:func:`~sftb_optimizer.trial_checks.trial_timeout_s`).
         """
         from sftb_msgs.msg import TrialResult
         from sftb_optimizer.mcap_io import TrialRecording
@@ -367,6 +408,8 @@ class OptimizerNode:
             check_duration(profile.duration_s)
             self.out_dir.mkdir(parents=True, exist_ok=True)
             check_new_trial_id(self.out_dir, trial_id)
+            if self.source == "twin" and (hint := self._chain_rig_hint()):
+                raise LiveLoopError(hint)
             self.client.require_partners(twin=self.source == "twin")
             self._require_one_loop()
         except (TrialRequestError, LiveLoopError, OSError) as exc:
@@ -415,10 +458,14 @@ class OptimizerNode:
                 recorder.begin()
                 run = self.client.run_rig_trial if rig else self.client.run_trial
                 self.client.guard = lambda: self._loop_publisher_problem(strict=False)
+                started = time.monotonic()
                 try:
-                    trial = run(profile, self.period_s)
+                    trial = run(profile, self.period_s, timeout_s or trial_timeout_s(
+                        profile.duration_s, self.period_s, self.source))  # fmt: skip
                 finally:
                     self.client.guard = None
+                if not rig and (run_s := time.monotonic() - started) >= RATE_MIN_RUN_S:
+                    self._note_rate(len(trial.stamps_ns) / run_s)
                 result.message = self._await_recording(recorder, loop, int(trial.stamps_ns[-1]))
                 if rig and not result.message:
                     result.message = rig_sample_problem(trial.stamps_ns, self.period_s)
@@ -461,6 +508,12 @@ class OptimizerNode:
         result.header.stamp = self.node.get_clock().now().to_msg()
         self.pub_trial.publish(result)
         return result, trial
+
+    def _note_rate(self, steps_per_s: float) -> None:
+        """Publish the lockstep rate of the trial that just ran as :data:`RATE_PARAMETER`."""
+        from rclpy.parameter import Parameter
+
+        self.node.set_parameters([Parameter(RATE_PARAMETER, value=float(steps_per_s))])
 
     def _trial_recorder(self, rec):
         """A recorder of the namespace for one trial's file: lockstep trials on their
@@ -614,7 +667,8 @@ class OptimizerNode:
         try:
             profile = profile_from_msg(request.profile)
             gains = (request.gains.kp, request.gains.ki) if request.use_gains else None
-            response.result, _ = self.run_trial(profile, gains, trial_id)
+            wait_s = request.timeout_s if math.isfinite(request.timeout_s) else 0.0
+            response.result, _ = self.run_trial(profile, gains, trial_id, None, max(wait_s, 0.0))
         except (ChirpError, ValueError) as exc:
             response.result = TrialResult(
                 trial_id=trial_id, status=TrialResult.STATUS_FAILED, message=f"refused: {exc}"
@@ -643,7 +697,8 @@ class OptimizerNode:
         channels = self.client.get_parameters(twin, ["channels"])["channels"]
         if not channels:
             raise LiveLoopError(
-                f"{twin} is not a chain twin (no channels; start it with -p model:=rftb)"
+                f"{twin} is not a chain twin (no channels; start it with -p model:=rftb): for "
+                "the SFTB run sftb-trial (chirp trials) or sftb-optimize (co-design)"
             )
         latched = QoSProfile(
             depth=1,
@@ -740,7 +795,10 @@ class OptimizerNode:
                     lambda: recorder.matched(loop), 10.0, "the recorder's subscriptions"
                 )
                 recorder.begin()
-                live = self.client.run_disturbance_trial(trial, channels, self.period_s)
+                live = self.client.run_disturbance_trial(
+                    trial, channels, self.period_s,
+                    trial_timeout_s(trial.duration_s, self.period_s) * len(channels),
+                )  # fmt: skip
                 last_ns = max(int(t.stamps_ns[-1]) for t in live.values())
                 result.message = self._await_recording(recorder, loop, last_ns)
                 result.status = (
@@ -931,6 +989,8 @@ class OptimizerNode:
         try:
             check_starts(int(goal.starts))
             check_duration(profile_from_msg(goal.profile).duration_s)
+            if self.source == "twin" and (hint := self._chain_rig_hint()):
+                raise LiveLoopError(hint)
             self._require_one_loop()
             floor_gm, floor_pm, floor_notes = floors_at_least(
                 goal.min_gain_margin_db, goal.min_phase_margin_deg, *self._controller_floors()
