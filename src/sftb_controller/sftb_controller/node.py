@@ -77,26 +77,58 @@ MODES = ("lockstep", "realtime")
 LOCKSTEP_WATCHDOG_FLOOR_S = 0.5
 
 
+#: The node's parameters: name -> (default, unit and meaning for ``--help``).
+PARAMETERS: dict[str, tuple[object, str]] = {
+    "kp": (0.0, "[V/Pa]"),
+    "ki": (0.0, "[V/(Pa s)]"),
+    "period": (DEFAULT_PERIOD_S, f"[s] ({PERIOD_RANGE_S[0]:g}..{PERIOD_RANGE_S[1]:g})"),
+    "delay": (DEFAULT_DELAY, "[samples]"),
+    "u_min": (ACTUATOR_LIMITS_V[0], "[V] (inside actuator_limits)"),
+    "u_max": (ACTUATOR_LIMITS_V[1], "[V] (inside actuator_limits)"),
+    "anti_windup": ("none", "|".join(ANTI_WINDUP_MODES)),
+    "tracking_time": (0.0, "[s] (0: Kp/Ki)"),
+    "watchdog_periods": (20, "[periods]"),
+    "gain_envelope": (GainEnvelope().as_list(), "[kp_min, kp_max, ki_min, ki_max]"),
+    "mode": ("lockstep", "|".join(MODES)),
+    "actuator_limits": (list(ACTUATOR_LIMITS_V), "[V]"),
+    "safe_command_v": (SAFE_COMMAND_V, "[V]"),
+    "min_gain_margin_db": (MIN_GAIN_MARGIN_DB, "[dB] (may be raised, not lowered)"),
+    "min_phase_margin_deg": (MIN_PHASE_MARGIN_DEG, "[deg] (may be raised, not lowered)"),
+    "twin_node": (
+        "",
+        "(the only model source; '': the node 'twin' of the controller's namespace, or of the "
+        "one above for a chain rig's channel namespace)",
+    ),
+    "model_file": (
+        "",
+        "(a rig's model: a params file as sftb-calibrate writes it, or 'nominal' for Table 1; "
+        "'' and no twin: the gain checks are envelope-only)",
+    ),
+}
+#: The parameters fixed at start (read-only); the others can be set while the node runs
+#: (the gains and limits through the gate, see :data:`LIVE_PARAMETERS`).
+READ_ONLY = tuple(n for n in PARAMETERS if n not in LIVE_PARAMETERS)
+
+
+def _shown(value: object) -> str:
+    """A default as ``--help`` shows it ('' as '')."""
+    return f"{value:g}" if isinstance(value, float) else repr(value) if value == "" else str(value)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """Command-line interface of ``sftb-controller``."""
     parser = argparse.ArgumentParser(
         prog="sftb-controller",
         description="PI controller node of the SFTB loop. Parameters are ROS parameters: "
         f"pass them as --ros-args -p kp:={EXAMPLE_GAINS[0]:g} -p ki:={EXAMPLE_GAINS[1]:g} "
-        "(or --params-file FILE). "
-        "Parameters: kp [V/Pa], ki [V/(Pa s)], period [s] (1e-5..1), delay [samples], "
-        "u_min/u_max [V] (inside actuator_limits), "
-        f"anti_windup {'|'.join(ANTI_WINDUP_MODES)}, tracking_time [s] (0: Kp/Ki), "
-        "watchdog_periods, gain_envelope [kp_min, kp_max, ki_min, ki_max], "
-        f"mode {'|'.join(MODES)}; read-only: actuator_limits [V] (default "
-        f"{list(ACTUATOR_LIMITS_V)}), safe_command_v [V] (default {SAFE_COMMAND_V:g}), "
-        f"min_gain_margin_db (default {MIN_GAIN_MARGIN_DB:g}), min_phase_margin_deg (default "
-        f"{MIN_PHASE_MARGIN_DEG:g}), twin_node (the only model source; default: the node "
-        "'twin' of the controller's namespace, or of the one above for a chain rig's channel "
-        "namespace), model_file (a rig's model: a params file as sftb-calibrate "
-        "writes it, or 'nominal' for Table 1; without any model the gain checks are "
-        "envelope-only).",
-    )
+        "(or --params-file FILE). Parameters: "
+        + ", ".join(f"{name} {text} (default {_shown(PARAMETERS[name][0])})"
+                    for name, (_, text) in PARAMETERS.items() if name not in READ_ONLY)
+        + "; read-only (fixed at start): "
+        + ", ".join(f"{name} {PARAMETERS[name][1]} (default {_shown(PARAMETERS[name][0])})"
+                    for name in READ_ONLY)
+        + ".",
+    )  # fmt: skip
     parser.add_argument("--namespace", default="/sftb", help="node namespace (default /sftb)")
     parser.add_argument("--name", default="controller", help="node name (default controller)")
     return parser
@@ -123,16 +155,8 @@ class ControllerNode:
         self.node = node = rclpy.node.Node(name, namespace=namespace)
         self._started = time.monotonic()
         fixed = ParameterDescriptor(read_only=True)
-        defaults = {
-            "kp": 0.0, "ki": 0.0, "period": DEFAULT_PERIOD_S, "delay": DEFAULT_DELAY,
-            "u_min": ACTUATOR_LIMITS_V[0], "u_max": ACTUATOR_LIMITS_V[1],
-            "anti_windup": "none", "tracking_time": 0.0, "watchdog_periods": 20,
-            "gain_envelope": GainEnvelope().as_list(), "mode": "lockstep",
-            "actuator_limits": list(ACTUATOR_LIMITS_V), "safe_command_v": SAFE_COMMAND_V,
-            "min_gain_margin_db": MIN_GAIN_MARGIN_DB, "min_phase_margin_deg": MIN_PHASE_MARGIN_DEG,
-            "twin_node": "", "model_file": "",
-            SOURCE_PARAMETER: "",
-        }  # fmt: skip
+        defaults = {name: default for name, (default, _) in PARAMETERS.items()}
+        defaults[SOURCE_PARAMETER] = ""
         p = {
             name: node.declare_parameter(
                 name, value, None if name in (*LIVE_PARAMETERS, SOURCE_PARAMETER) else fixed
