@@ -58,3 +58,11 @@ def test_options_are_applied_or_refused(procs, ros_node, tmp_path):
     assert signals["roller_runout"]["amplitude"] == 1e-4
     assert signals["sample_entry"]["time_s"] == 1.0  # the nominal step stays
     assert all(ch["samples"] == 2501 for ch in result["channels"])
+
+    # A trial longer than the client's --timeout: the optimizer is told the client's wait
+    # and ends the run itself, so the client gets the aborted result, not its own timeout
+    # (60 s at 1 ms is 60 001 lockstep samples per channel: far over 10 s at any rate seen).
+    out = run(procs, "--duration", "60", "--timeout", "20", "--json")
+    assert out.returncode == 1, out.stdout + out.stderr
+    result = json.loads(out.stdout)
+    assert result["status"] == "aborted" and "timed out after 10 s" in result["message"], result

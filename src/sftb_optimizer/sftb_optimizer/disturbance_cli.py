@@ -16,6 +16,7 @@ import argparse
 import sys
 
 from sftb_optimizer.optimizer_client import (
+    ANSWER_MARGIN_S,
     Parser,
     add_client_options,
     client_node,
@@ -163,6 +164,8 @@ def main(argv: list[str] | None = None) -> int:
             "sftb-disturbance", node, client.wait_for_service, node_name, args.timeout, HINT
         ):
             return 2
+        # The optimizer ends the run before we give up (as sftb-trial asks it).
+        request.timeout_s = max(args.timeout - ANSWER_MARGIN_S, args.timeout / 2)
         future = client.call_async(request)
         rclpy.spin_until_future_complete(node, future, timeout_sec=args.timeout)
         if not future.done():

@@ -725,7 +725,9 @@ class OptimizerNode:
         except DescriptionError as exc:
             raise LiveLoopError(f"the twin's description is unusable: {exc}") from None
 
-    def run_disturbance_trial(self, profile_msg, gains: list | None, trial_id: str):
+    def run_disturbance_trial(
+        self, profile_msg, gains: list | None, trial_id: str, timeout_s: float = 0.0
+    ):
         """Run, record and score one disturbance-rejection trial on every channel.
 
         Parameters
@@ -736,6 +738,9 @@ class OptimizerNode:
             ``[(kp, ki), ...]`` per channel to set first, or None to keep the controllers'.
         trial_id
             Name of the trial (and of its MCAP and PNG files).
+        timeout_s
+            Longest run of the trial's samples [s]; 0: the optimizer's own bound from the
+            trial's length (:func:`~sftb_optimizer.trial_checks.trial_timeout_s`).
 
         Returns
         -------
@@ -797,7 +802,7 @@ class OptimizerNode:
                 recorder.begin()
                 live = self.client.run_disturbance_trial(
                     trial, channels, self.period_s,
-                    trial_timeout_s(trial.duration_s, self.period_s) * len(channels),
+                    timeout_s or trial_timeout_s(trial.duration_s, self.period_s) * len(channels),
                 )  # fmt: skip
                 last_ns = max(int(t.stamps_ns[-1]) for t in live.values())
                 result.message = self._await_recording(recorder, loop, last_ns)
@@ -913,7 +918,10 @@ class OptimizerNode:
         try:
             gains = [(g.kp, g.ki) for g in request.gains] if request.use_gains else None
             trial_id = request.trial_id or self._next_id("disturbance")
-            response.result = self.run_disturbance_trial(request.profile, gains, trial_id)
+            wait_s = request.timeout_s if math.isfinite(request.timeout_s) else 0.0
+            response.result = self.run_disturbance_trial(
+                request.profile, gains, trial_id, max(wait_s, 0.0)
+            )
         except (LiveLoopError, ValueError) as exc:
             response.result = DisturbanceTrialResult(
                 status=DisturbanceTrialResult.STATUS_FAILED, message=str(exc)

@@ -84,6 +84,11 @@ def number(minimum: float, *, strict: bool = False) -> Callable[[str], float]:
     return convert
 
 
+#: What a client keeps of its ``--timeout`` for the answer after the run (the recording
+#: closed and checked, the result sent) [s]; the optimizer ends the run before.
+ANSWER_MARGIN_S = 10.0
+
+
 def add_client_options(parser: argparse.ArgumentParser, timeout_s: float) -> None:
     """Add ``--optimizer``, ``--timeout`` and ``--json`` (``--node`` an error naming
     ``--optimizer``).

@@ -18,6 +18,7 @@ import time
 from typing import Any
 
 from sftb_optimizer.optimizer_client import (
+    ANSWER_MARGIN_S,
     Parser,
     ServerWatch,
     add_chirp_options,
@@ -43,9 +44,6 @@ from sftb_optimizer.trial_checks import (
 PROG = "sftb-trial"
 #: A trial expected to run longer than this is announced before it starts [s].
 ANNOUNCE_S = 10.0
-#: What the client keeps of its ``--timeout`` for the answer after the run (the recording
-#: closed and checked, the result sent) [s]; the optimizer ends the run before.
-ANSWER_MARGIN_S = 10.0
 
 
 def wall_time_plan(
