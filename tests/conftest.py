@@ -7,6 +7,7 @@ import random
 import signal
 import subprocess
 import sys
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -80,7 +81,13 @@ class Processes:
         """Start a Python script of the test suite (or ``-m module``) with this interpreter."""
         return self.start(sys.executable, *args, **kwargs)
 
-    def stop_all(self) -> None:
+    def stop_all(self, dump_stacks: bool = False) -> None:
+        if dump_stacks:  # the test failed: what each node still running was doing (SIGUSR1)
+            running = [p for p in self.started if p.poll() is None]
+            for proc in running:
+                os.kill(proc.pid, signal.SIGUSR1)
+            if running:
+                time.sleep(0.5)
         for proc in self.started:
             if proc.poll() is None:
                 os.killpg(proc.pid, signal.SIGINT)
@@ -98,14 +105,25 @@ class Processes:
                     stream.close()
 
 
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_makereport(item, call):
+    """Keep each phase's report on the test item (``item.rep_call``): the ``procs`` fixture
+    asks it whether the test failed."""
+    report = yield
+    setattr(item, f"rep_{report.when}", report)
+    return report
+
+
 @pytest.fixture
-def procs(ros_env: dict[str, str]) -> Iterator[Processes]:
-    """Processes started by a test, ended by PID when it finishes (pass or fail)."""
+def procs(ros_env: dict[str, str], request) -> Iterator[Processes]:
+    """Processes started by a test, ended by PID when it finishes (pass or fail); after a
+    failure each one still running prints its threads' stacks first."""
     group = Processes(ros_env)
     try:
         yield group
     finally:
-        group.stop_all()
+        report = getattr(request.node, "rep_call", None)
+        group.stop_all(dump_stacks=report is not None and report.failed)
 
 
 @pytest.fixture

@@ -179,8 +179,10 @@ def test_a_rig_trial_with_missing_samples_has_no_figure():
     sparse = grid[::5]  # every fifth sample (101 of 501): 4-sample gaps
     problem = rig_sample_problem(sparse, period_s)
     assert problem.startswith("the rig trial lacks 400 of 501 samples (79.8%; at most 5%)")
-    jittered = grid + np.random.default_rng(0).integers(-300_000, 300_000, grid.size)
-    assert rig_sample_problem(jittered, period_s) == ""  # arrival stamps (no counter): jitter
+    # Arrival stamps (a transport without a sample counter): bursts of late and early ones.
+    jittered = grid + np.random.default_rng(0).integers(-1_400_000, 1_400_000, grid.size)
+    jittered[0], jittered[-1] = grid[0], grid[-1]
+    assert rig_sample_problem(np.sort(jittered), period_s) == ""
 
 
 def test_the_optimizers_own_trial_bound_follows_the_trial_length():

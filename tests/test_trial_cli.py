@@ -62,7 +62,10 @@ def test_without_an_optimizer_both_say_what_is_missing_quickly(procs):
         started = time.monotonic()
         out = run(procs, command, "--timeout", "1", "--optimizer", "/nowhere/optimizer")
         assert out.returncode == 2, out.stderr
-        assert "no sftb-optimizer at /nowhere/optimizer (waited 1 s): start it with" in out.stderr
+        assert "no sftb-optimizer at /nowhere/optimizer (waited 1 s): " in out.stderr
+        # Then how to start one, or (when an earlier test's optimizer is still listed: DDS
+        # keeps a killed one for ~20 s) the one the graph has.
+        assert "start it with" in out.stderr or "use --optimizer /" in out.stderr, out.stderr
         assert time.monotonic() - started < 20, command
 
 

@@ -346,9 +346,12 @@ def rig_sample_problem(stamps_ns: np.ndarray, period_s: float) -> str:
     stamps = np.asarray(stamps_ns, dtype=np.int64)
     if stamps.size < 2:
         return f"the rig trial has {stamps.size} sample(s)"
-    periods = np.rint(np.diff(stamps) / (period_s * 1e9)).astype(np.int64)
-    missing = int(np.sum(np.maximum(periods - 1, 0)))
-    expected = stamps.size + missing
+    period_ns = period_s * 1e9
+    periods = np.rint(np.diff(stamps) / period_ns).astype(np.int64)
+    # Counted over the span, not per spacing: stamps taken on arrival (a transport without
+    # a sample counter) jitter, and a late sample followed by an early one is no loss.
+    expected = round((stamps[-1] - stamps[0]) / period_ns) + 1
+    missing = max(expected - stamps.size, 0)
     k = int(np.argmax(periods))
     if periods[k] > MAX_GAP_PERIODS:
         return (

@@ -6,6 +6,7 @@ Importing this module does not import rclpy; functions that need it import it la
 from __future__ import annotations
 
 import contextlib
+import faulthandler
 import importlib
 import os
 import signal
@@ -187,6 +188,9 @@ def stop_on_signals() -> threading.Event:
 
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, request_stop)
+    # SIGUSR1 prints every thread's stack to stderr and the node runs on: what a hung node
+    # is doing (the tests send it to the processes of a test that failed).
+    faulthandler.register(signal.SIGUSR1, all_threads=True)
     return stop
 
 
