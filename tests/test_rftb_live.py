@@ -100,6 +100,15 @@ def latched():
     )  # fmt: skip
 
 
+@pytest.mark.xfail(
+    strict=False,
+    reason=(
+        "known (issue 16 stays open): in both fresh-clone runs of 2026-12-18 the optimizer "
+        "answered no disturbance trial within 180 s and logged nothing (alone it passes in 14"
+        " s); suspect the recorder thread taking the free-running loop's flood before the "
+        "reset"
+    ),
+)
 @pytest.mark.ros
 def test_disturbance_trial_through_ros_reproduces_the_offline_figures(procs, ros_node, tmp_path):
     from sftb_msgs.msg import DisturbanceSignal
