@@ -24,8 +24,9 @@ from sftb_optimizer.calibrate import (
 )
 from sftb_optimizer.mcap_io import TrialRecording
 from sftb_optimizer.simulate import simulate_trial
+from sftb_sim.contracts import LOCKSTEP_MAX_IN_FLIGHT
 from sftb_sim.plant import PlantParameters, load_params_file, write_params_file
-from sftb_sim.twin_core import LOCKSTEP_MAX_IN_FLIGHT, unit_noise
+from sftb_sim.twin_core import unit_noise
 
 TRUE = PlantParameters(sensor_gain=1.08, b1=150.0, k12=19000.0, b2=1300.0)
 FIT = ("sensor_gain", "b1", "k12", "b2")

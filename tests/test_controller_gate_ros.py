@@ -17,9 +17,9 @@ from conftest import spin_until
 from control_oracle import control_margins
 from test_bad_input_ros import call, double, latched, reliable
 
+from sftb_sim.contracts import LOCKSTEP_MAX_IN_FLIGHT
 from sftb_sim.plant import PlantParameters as Plant
 from sftb_sim.plant import write_params_file
-from sftb_sim.twin_core import LOCKSTEP_MAX_IN_FLIGHT
 
 pytestmark = pytest.mark.ros
 

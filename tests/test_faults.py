@@ -63,9 +63,9 @@ from sftb_optimizer.mcap_io import (
     summarize,
 )
 from sftb_optimizer.simulate import simulate_trial
+from sftb_sim.contracts import LOCKSTEP_MAX_IN_FLIGHT
 from sftb_sim.plant import PlantParameters
 from sftb_sim.rosutil import FASTDDS_PROFILES, sample_qos, watchdog_check_period
-from sftb_sim.twin_core import LOCKSTEP_MAX_IN_FLIGHT
 
 pytestmark = pytest.mark.ros
 

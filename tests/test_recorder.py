@@ -250,6 +250,54 @@ def test_a_trial_is_recorded_once_per_sample_on_its_own_clock(ros_node, tmp_path
     assert stats["/clock"].received == n
 
 
+def test_a_twin_resending_its_first_samples_before_the_trial_is_not_recorded(ros_node, tmp_path):
+    """A free-running twin waiting at its first samples for a controller that joined late
+    resends them until the trial's reset; with the trial's noise seed its sample 0 has the
+    trial's bytes, its sample 1 not (the command differs). The file holds the trial's
+    episode only, each sample once (a fresh-clone run recorded both episodes' samples 0
+    and 1)."""
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import FluidPressure
+
+    from sftb_sim.contracts import LOCKSTEP_MAX_IN_FLIGHT
+
+    reliable = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+    samples = ros_node.create_publisher(FluidPressure, "/t17/load_cell", reliable)
+
+    def sample(k: int, value: float) -> FluidPressure:
+        msg = FluidPressure(fluid_pressure=value)
+        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(k * PERIOD_NS, 10**9)
+        return msg
+
+    path = tmp_path / "stuck.mcap"
+    writer = TrialRecording(path, {"trial_id": "stuck"})
+    recorder = Recorder(ros_node, writer, namespace="/t17", clock=False, trial=True)
+    spin_until(ros_node, lambda: recorder.matched(["/t17/load_cell"]), what="a match")
+    spin_until(ros_node, lambda: samples.get_subscription_count() > 0, what="a match")
+    recorder.begin()
+    for _ in range(3):  # the waiting twin's resends
+        samples.publish(sample(0, -80.0))
+        samples.publish(sample(1, -132.4))
+    n = 3 * LOCKSTEP_MAX_IN_FLIGHT
+    trial = [-80.0, *(float(k) for k in range(1, n))]  # sample 0 as the waiting twin's
+    samples.publish(sample(0, trial[0]))
+    samples.publish(sample(1, trial[1]))
+    samples.publish(sample(0, trial[0]))  # the trial's own resends (a controller is slow)
+    samples.publish(sample(1, trial[1]))
+    for k in range(2, n):
+        samples.publish(sample(k, trial[k]))
+    spin_until(ros_node, lambda: recorder.counts.get("/t17/load_cell", 0) >= n, what="the trial")
+    spin_for(ros_node, 0.3)
+    recorder.close()
+    writer.close()
+    pressure = [m for m in read_messages(path) if m.topic == "/t17/load_cell"]
+    assert [m.log_time_ns for m in pressure] == [k * PERIOD_NS for k in range(n)]
+    assert [m.message.fluid_pressure for m in pressure] == trial
+    stats = recorder.stats["/t17/load_cell"]
+    assert stats.received == n and stats.outside + stats.repeated == 8
+    ros_node.destroy_publisher(samples)
+
+
 def test_messages_delivered_after_close_are_dropped(ros_node, tmp_path):
     """rclpy's EventsExecutor can run a subscription's callback for an event queued before
     the subscription was destroyed; after close() that must not write to the closed file."""

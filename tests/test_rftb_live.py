@@ -12,6 +12,7 @@ from conftest import spin_until
 
 from sftb_controller.loops import chain_closed_loop_poles, closed_loop_poles
 from sftb_optimizer.disturbance import DisturbanceTrial, simulate_disturbance_trial
+from sftb_optimizer.live import wait_known_by
 from sftb_sim.chain import (
     DescriptionError,
     PeriodicDisturbance,
@@ -100,15 +101,6 @@ def latched():
     )  # fmt: skip
 
 
-@pytest.mark.xfail(
-    strict=False,
-    reason=(
-        "known (issue 16 stays open): in both fresh-clone runs of 2026-12-18 the optimizer "
-        "answered no disturbance trial within 180 s and logged nothing (alone it passes in 14"
-        " s); suspect the recorder thread taking the free-running loop's flood before the "
-        "reset"
-    ),
-)
 @pytest.mark.ros
 def test_disturbance_trial_through_ros_reproduces_the_offline_figures(procs, ros_node, tmp_path):
     from sftb_msgs.msg import DisturbanceSignal
@@ -121,6 +113,9 @@ def test_disturbance_trial_through_ros_reproduces_the_offline_figures(procs, ros
     )
     client = ros_node.create_client(RunDisturbanceTrial, "/sftb/optimizer/run_disturbance_trial")
     spin_until(ros_node, client.service_is_ready, what="the optimizer's disturbance service")
+    # Its answer is dropped unless the optimizer has matched our client (what the CLIs wait
+    # for too): two fresh-clone runs waited 180 s for an answer that never came.
+    wait_known_by(ros_node, lambda *a: spin_until(ros_node, *a), "/sftb/optimizer", 60.0)
     request = RunDisturbanceTrial.Request(trial_id="rftb1")
     TRIAL.fill_msg(request.profile, DisturbanceSignal)
     future = client.call_async(request)

@@ -69,8 +69,8 @@ def test_lockstep_runs_ahead_by_the_delay_and_retransmits_the_unanswered(procs, 
     from sensor_msgs.msg import FluidPressure
 
     from sftb_msgs.msg import ActuatorCommand
+    from sftb_sim.contracts import LOCKSTEP_MAX_IN_FLIGHT
     from sftb_sim.rosutil import sample_qos
-    from sftb_sim.twin_core import LOCKSTEP_MAX_IN_FLIGHT
 
     period_ns = 100_000
     # The test's node is the twin's controller here (the twin takes no other's commands).

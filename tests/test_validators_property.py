@@ -35,6 +35,7 @@ from sftb_optimizer.codesign import TABLE4_BOUNDS, CodesignConfig, sensitivity_c
 from sftb_optimizer.robustness import GROUPS, UncertaintySet
 from sftb_sim.bridge.codec import Calibration, FrameLayout, Reading, Status, read_frame
 from sftb_sim.bridge.core import BridgeCore
+from sftb_sim.contracts import LOCKSTEP_MAX_IN_FLIGHT
 from sftb_sim.plant import (
     FIELD_NAMES,
     ParameterError,
@@ -42,7 +43,6 @@ from sftb_sim.plant import (
     load_params_file,
     static_gain_pa_per_v,
 )
-from sftb_sim.twin_core import LOCKSTEP_MAX_IN_FLIGHT
 
 TS = 1e-4
 TS_NS = 100_000

@@ -5,7 +5,7 @@ live loop needs: the reference (a trial's chirp profile evaluated at the sample 
 the latest streamed setpoint), episodes (a sample stamped 0 after later ones starts a new
 trial: the PI state returns to rest), lockstep retransmissions (a recent sample again, same
 stamp and value, gets the same answer and the law is not stepped twice: the twin has up to
-:data:`~sftb_sim.twin_core.LOCKSTEP_MAX_IN_FLIGHT` samples out), faults (non-finite
+:data:`~sftb_sim.contracts.LOCKSTEP_MAX_IN_FLIGHT` samples out), faults (non-finite
 measurement, stamp going backwards, watchdog) answered with the safe command, and gain-change
 validation. In
 lockstep a sample that skips stamps (k + 2 after k: a lost step) is answered normally, as
@@ -29,9 +29,9 @@ from dataclasses import dataclass
 from sftb_controller.margins import MIN_GAIN_MARGIN_DB, MIN_PHASE_MARGIN_DEG, loop_margins
 from sftb_controller.pi import PIConfig, PIController
 from sftb_sim.chain import ChainModel
-from sftb_sim.contracts import SAFE_COMMAND_V
+from sftb_sim.contracts import LOCKSTEP_MAX_IN_FLIGHT, SAFE_COMMAND_V
 from sftb_sim.plant import PlantParameters
-from sftb_sim.twin_core import LOCKSTEP_MAX_IN_FLIGHT, period_ns_from_s
+from sftb_sim.twin_core import period_ns_from_s
 
 # The codes of sftb_msgs/ControllerState (FAULT_ACTUATOR = 4 is the bridge's).
 FAULT_NONE = 0

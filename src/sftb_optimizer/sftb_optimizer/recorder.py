@@ -68,6 +68,7 @@ from sftb_optimizer.mcap_io import (
     leading_stamp_ns,
     message_definition,
 )
+from sftb_sim.contracts import LOCKSTEP_MAX_IN_FLIGHT
 
 __all__ = [
     "CLOCK_PENDING",
@@ -444,16 +445,12 @@ class Recorder:
         ``stats.repeated``, not written; another message at the latest stamp is (the
         controller's safe answer to a silent twin carries the last sample's stamp). In
         lockstep (``time_base="stamp"``) a stamp-0 sample starts an episode (unless it is
-        the episode's sample 0 again, see :data:`RETRANSMIT_WINDOW_NS`); after
-        :meth:`begin` a topic waits for it and keeps its distinct stamp-0 messages (at most
-        :data:`PENDING_ZEROS`) until one stamped later follows, then writes them all: a twin
-        held at sample 0 before the trial and the trial's own sample 0 are both stamped 0, and
-        which is the trial's is for its reader to tell (the last before sample 1).
+        the episode's sample 0 again, see :data:`RETRANSMIT_WINDOW_NS`); a trial's recording
+        after :meth:`begin` holds each episode's start back (:meth:`_trial_start_taker`).
         """
-        pending: list = []  # the topic's distinct stamp-0 messages, waiting for a successor
         last_data = [b""]  # the latest message written: a retransmission repeats it
         zero_data = [b"", 0]  # the episode's sample 0 as written, and when it came [ns]
-        stamp_base = self._stamp_base
+        start = self._trial_start_taker(stats, clock_follows, last_data, zero_data)
 
         def take(data: bytes, info: dict | None) -> None:
             stamp = leading_stamp_ns(data)
@@ -465,36 +462,14 @@ class Recorder:
             if stamp == 0 and data == zero_data[0] and recv - zero_data[1] < RETRANSMIT_WINDOW_NS:
                 stats.repeated += 1  # the episode's sample 0 again (a late retransmission)
                 return
-            if stamp_base and stamp == 0 and (last is None or last > 0):
-                if self._armed:  # wait for its successor (see above)
-                    if last is not None:
-                        pending.clear()  # a restart: the episode begins again
-                    if any(data == p[0] for p in pending):
-                        stats.repeated += 1
-                    else:
-                        if len(pending) == PENDING_ZEROS:
-                            pending.pop(0)
-                            stats.outside += 1
-                        pending.append((data, recv, publish_ns))
-                    stats.last_stamp_ns = None
-                    return
+            if self._armed and self._stamp_base and (last is None or stamp == 0):
+                start(data, stamp, recv, publish_ns)
+                return
+            if self._stamp_base and stamp == 0 and (last is None or last > 0):
                 last = None  # a new episode: record it
                 if clock_follows:
                     self._new_episode()
-            elif last is None:
-                if pending:  # the episode's sample 0, then this one
-                    if clock_follows:
-                        self._new_episode()
-                    for zero in pending:
-                        self._write_sample(stats, zero[0], 0, zero[1], zero[2])
-                    zero_data[:] = [pending[-1][0], pending[-1][1]]
-                    pending.clear()
-                    if clock_follows:
-                        self._sample_seen(0)
-                elif self._armed and stamp_base:
-                    stats.outside += 1  # the previous episode's
-                    return
-            elif stamp < last or (stamp == last and data == last_data[0]):
+            elif last is not None and (stamp < last or (stamp == last and data == last_data[0])):
                 stats.repeated += 1
                 return
             self._write_sample(stats, data, stamp, recv, publish_ns)
@@ -504,11 +479,59 @@ class Recorder:
             if clock_follows:
                 self._sample_seen(stamp)
 
-        def flush() -> None:  # at close: a stamp-0 sample nothing followed
-            if pending and stats.last_stamp_ns is None and self._open:
-                for zero in pending:
-                    self._write_sample(stats, zero[0], 0, zero[1], zero[2])
-                pending.clear()
+        return take
+
+    def _trial_start_taker(
+        self, stats: TopicStats, clock_follows: bool, last_data: list, zero_data: list
+    ):
+        """The start of a lockstep trial's episode on one topic, held back until it is sure.
+
+        Before the trial's reset the twin may still resend the unanswered samples of the
+        episode it was in (a controller that joined late leaves it waiting at its first
+        samples), and with the trial's noise seed that episode's sample 0 has the trial's
+        bytes. So an episode's first samples are kept, not written; a stamp-0 sample after
+        later ones starts the kept episode again (the earlier one's are counted in
+        ``stats.outside``); once more distinct stamps are kept than a waiting twin can have
+        out (:data:`~sftb_sim.contracts.LOCKSTEP_MAX_IN_FLIGHT`), the loop has moved on and
+        the kept samples are written. Distinct stamp-0 messages before sample 1 (a twin held
+        at sample 0, then the trial's) are all written, at most :data:`PENDING_ZEROS`: which
+        is the trial's is for the reader to tell (the last before sample 1).
+        """
+        kept: list[tuple[bytes, int, int, int]] = []  # (data, stamp, receive, publish time)
+
+        def write_kept() -> None:
+            if clock_follows:
+                self._new_episode()
+            for data, stamp, recv, publish_ns in kept:
+                self._write_sample(stats, data, stamp, recv, publish_ns)
+                if stamp == 0:
+                    zero_data[:] = [data, recv]
+                if clock_follows:
+                    self._sample_seen(stamp)
+            last_data[0] = kept[-1][0]
+            kept.clear()
+
+        def take(data: bytes, stamp: int, recv: int, publish_ns: int) -> None:
+            if stamp == 0 and (stats.last_stamp_ns is not None or (kept and kept[-1][1] > 0)):
+                stats.outside += len(kept)  # an earlier episode's start (or its restart)
+                kept.clear()
+                stats.last_stamp_ns = None
+            if not kept and stamp > 0:
+                stats.outside += 1  # the previous episode's
+                return
+            if kept and (stamp < kept[-1][1] or any(data == k[0] for k in kept)):
+                stats.repeated += 1
+                return
+            if stamp == 0 and len(kept) == PENDING_ZEROS:
+                kept.pop(0)
+                stats.outside += 1
+            kept.append((data, stamp, recv, publish_ns))
+            if len({k[1] for k in kept}) > LOCKSTEP_MAX_IN_FLIGHT:
+                write_kept()
+
+        def flush() -> None:  # at close: an episode too short to pass the window
+            if kept and self._open:
+                write_kept()
 
         self._flushers.append(flush)
         return take

@@ -21,3 +21,9 @@ DEFAULT_PERIOD_S = 1e-4
 
 DEFAULT_DELAY = 1
 """The loop's default command delay [samples] (the deployed loop: one sample)."""
+
+LOCKSTEP_MAX_IN_FLIGHT = 8
+"""Lockstep: at most this many samples out without their command [count] (the twin publishes
+sample k + 1 as soon as ``u_{k-d}`` is in, so up to ``min(d + 1, this)`` samples are in flight
+and resent while unanswered); the controller answers retransmissions of that many recent
+samples."""

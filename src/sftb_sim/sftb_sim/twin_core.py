@@ -37,7 +37,6 @@ from numpy.random import PCG64, Generator
 from sftb_sim.plant import PlantParameters, discretize_zoh, plant_with_sensor
 
 __all__ = [
-    "LOCKSTEP_MAX_IN_FLIGHT",
     "N_STATES",
     "CommandQueue",
     "DiscreteTwin",
@@ -59,11 +58,6 @@ __all__ = [
 #: kernels loop over this compile-time constant: fixed trip counts let LLVM unroll the
 #: products, which halves the cost of a sample against loops over a run-time size.
 N_STATES: int = 7
-
-#: Lockstep: at most this many samples out without their command (the twin node publishes
-#: sample k + 1 as soon as ``u_{k-d}`` is in, so up to ``min(d + 1, this)`` samples are in
-#: flight); the controller answers retransmissions of that many recent samples.
-LOCKSTEP_MAX_IN_FLIGHT: int = 8
 
 
 @njit(cache=True, inline="always")

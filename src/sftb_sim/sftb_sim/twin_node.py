@@ -65,7 +65,7 @@ from sftb_sim.chain import (
     load_description,
     signals_from_msgs,
 )
-from sftb_sim.contracts import ACTUATOR_LIMITS_V, SAFE_COMMAND_V
+from sftb_sim.contracts import ACTUATOR_LIMITS_V, LOCKSTEP_MAX_IN_FLIGHT, SAFE_COMMAND_V
 from sftb_sim.plant import PARAMETER_NAMES, ParameterError, PlantParameters
 from sftb_sim.rosutil import (
     UNKNOWN_NODE,
@@ -75,7 +75,7 @@ from sftb_sim.rosutil import (
     sample_qos,
     sample_writer_qos,
 )
-from sftb_sim.twin_core import LOCKSTEP_MAX_IN_FLIGHT, DiscreteTwin
+from sftb_sim.twin_core import DiscreteTwin
 
 MODES = ("lockstep", "realtime")
 #: Plant-model parameters of the SFTB twin (the PlantParameters fields other than the model name).
