@@ -159,6 +159,20 @@ def test_controller_refuses_bad_samples_gains_and_profiles(procs, ros_node):
     assert gains() == (KP, KI)
     assert sample(11, 100.0).kp == KP  # the loop runs on the old gains
 
+    # --- a profile request resent by a client that heard no answer (same id) is answered
+    # as before and not applied again: the trial under way is not put to rest
+    def set_profile(request_id: int) -> None:
+        req = SetProfile.Request(request_id=request_id)
+        assert call(ros_node, SetProfile, "/sftb/controller/set_profile", req).success
+
+    set_profile(42)
+    episode = [sample(k, 100.0) for k in range(3)]  # stamp 0: the handshake's episode
+    assert all(s.fault_code == 0 for s in episode)
+    set_profile(42)
+    going_on = sample(3, 100.0)
+    assert going_on.fault_code == 0
+    assert abs(going_on.i_term_v) > abs(episode[-1].i_term_v) > abs(episode[0].i_term_v)
+
     # --- profiles: the sweep rules, and amplitudes beyond the actuator's reach
     bad_profiles = {
         "f1 <= f0": (profile_msg(f0=20.0, f1=20.0), "f1_hz: must be > f0_hz"),

@@ -554,3 +554,14 @@ def test_command_silence_before_any_command_is_routine_after_one_a_fault():
     (change,) = core.drain_changes()
     assert change.active and not change.routine
     assert "no command received yet" not in change.message
+
+
+def test_command_silence_after_only_safe_commands_is_routine():
+    """A controller started before the rig trips its own watchdog and sends its safe value
+    once, then waits for samples: it has not run its law on this rig, so the bridge's
+    command watchdog on its silence is routine (INFO), not a fault."""
+    core = make_core(rig_watchdog_periods=1000)
+    assert core.on_command(0.0, 0.001, safe=True) == Outgoing(0.0, True)
+    assert core.check(0.030) == Outgoing(0.0, True)
+    (change,) = core.drain_changes()
+    assert change.fault is Fault.CONTROLLER_SILENT and change.active and change.routine

@@ -25,8 +25,8 @@ from sftb_controller.supervisor import (
     check_command_limits,
     check_gains,
 )
+from sftb_sim.contracts import LOCKSTEP_MAX_IN_FLIGHT
 from sftb_sim.plant import PlantParameters
-from sftb_sim.twin_core import LOCKSTEP_MAX_IN_FLIGHT
 
 TS = 1e-4
 STABLE = (5e-8, 5e-7)  # GM 21.7 dB, PM 83 deg on the nominal plant at 1e-4 s, one sample delay
@@ -310,7 +310,7 @@ def test_a_lockstep_twin_holding_after_the_trial_is_routine_a_silence_mid_trial_
 
     period_ns = round(TS * 1e9)
     sup = LoopSupervisor(PIConfig(kp=1e-6, ki=1e-5, period_s=TS), lockstep=True)
-    assert not sup.trip_is_routine(None, TS)  # nothing received yet: nothing tripped either
+    assert sup.trip_is_routine(None, TS)  # nothing received since start: nothing driven
     assert sup.trip_is_routine(0, TS)  # held at sample 0 (reset with run_steps 1)
     assert not sup.trip_is_routine(5 * period_ns, TS)  # a free-running twin went silent
     sup.profile = thesis_chirp()  # 1 s: samples 0 .. 10000
@@ -322,3 +322,4 @@ def test_a_lockstep_twin_holding_after_the_trial_is_routine_a_silence_mid_trial_
     realtime.profile = thesis_chirp()
     assert not realtime.trip_is_routine(last_ns, TS)  # a rig's silence is always a fault
     assert not realtime.trip_is_routine(0, TS)
+    assert realtime.trip_is_routine(None, TS)  # the bridge or the rig is not up yet

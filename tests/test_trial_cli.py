@@ -69,14 +69,6 @@ def test_without_an_optimizer_both_say_what_is_missing_quickly(procs):
         assert time.monotonic() - started < 20, command
 
 
-@pytest.mark.xfail(
-    strict=False,
-    reason=(
-        "known: in one fresh-clone run the second lockstep trial with the same seed differed "
-        "from the first by 1.1e-7 relative in IAE (3102.71689 vs 3102.71654); it passed in "
-        "the run before; cause not found"
-    ),
-)
 @pytest.mark.ros
 def test_trial_runs_through_the_live_loop_and_is_recorded(procs, ros_node, tmp_path):
     from sftb_optimizer.mcap_io import read_messages, read_metadata

@@ -186,6 +186,7 @@ class ControllerNode:
         self.last_sample_wall = time.monotonic()
         self.tripped = False
         self._last_header = None
+        self._last_profile: tuple[int, tuple[bool, str]] = (0, (False, ""))  # id, answer
 
         reliable = sample_qos()
         out = sample_writer_qos(self.mode == "realtime")
@@ -378,6 +379,16 @@ class ControllerNode:
             self.node.get_logger().warning(f"reference rejected: not finite ({msg.pressure_pa})")
 
     def _on_set_profile(self, request, response):
+        if request.request_id and request.request_id == self._last_profile[0]:
+            # A client that heard no answer sends its request again: answered, not applied
+            # twice (a second one would put the loop to rest in the trial under way).
+            response.success, response.message = self._last_profile[1]
+            return response
+        self._set_profile(request, response)
+        self._last_profile = (request.request_id, (response.success, response.message))
+        return response
+
+    def _set_profile(self, request, response) -> None:
         from sftb_controller.chirp import ChirpProfile
         from sftb_sim.plant import PlantParameters, static_gain_pa_per_v
 
@@ -394,14 +405,13 @@ class ControllerNode:
         except ValueError as exc:
             response.success, response.message = False, f"profile rejected: {exc}"
             self.node.get_logger().warning(response.message)
-            return response
+            return
         self.sup.profile, self.sup.profile_origin_ns = profile, None
         self.sup.reset()
         self.sup.arm()  # the trial's handshake: its sample stamped 0 starts the episode
         response.success = True
         response.message = f"profile {profile.kind if profile else 'cleared'}; loop at rest"
         self.node.get_logger().info(response.message)
-        return response
 
     def _on_plant(self, msg) -> None:
         self._on_model(msg, 0)
@@ -583,11 +593,15 @@ class ControllerNode:
             header = Header()
             header.stamp = self.node.get_clock().now().to_msg()
         stamp_ns = header.stamp.sec * 1_000_000_000 + header.stamp.nanosec
-        routine = self.sup.trip_is_routine(stamp_ns if lockstep else None, self.period_s)
+        last = self._last_header
+        last_ns = None if last is None else last.stamp.sec * 1_000_000_000 + last.stamp.nanosec
+        routine = self.sup.trip_is_routine(last_ns, self.period_s)
         self._publish(self.sup.fault(stamp_ns, FAULT_MEASUREMENT_TIMEOUT, reason), header)
         self.sup.resync()  # the partner was silent: it may come back from anywhere
         log = self.node.get_logger()  # after the safe command: a log line may block
-        if routine:  # the lockstep twin holds after a trial (or at rest): not a fault
+        if routine and last is None:  # nothing driven yet: its partner is not up
+            log.info(f"{reason} (no measurement since start: waiting for the loop's partner)")
+        elif routine:  # the lockstep twin holds after a trial (or at rest): not a fault
             log.info(f"{reason} (the lockstep twin holds after sample {stamp_ns * 1e-9:g} s)")
         else:
             log.error(reason)

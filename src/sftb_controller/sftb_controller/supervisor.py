@@ -328,7 +328,9 @@ class LoopSupervisor:
         the silence after the last sample of the controller's trial profile, or after a
         sample stamped 0 (a twin reset and held at its first sample: at rest between trials,
         or before any trial), is routine. Any other silence (mid-trial, a freely running
-        twin, every silence in real time) is a fault. The safe command is the same either way.
+        twin, a rig that went silent) is a fault. Before the first sample since start nothing
+        was driven (the twin, the bridge or the rig is not up yet): routine in either mode.
+        The safe command is the same either way.
 
         Parameters
         ----------
@@ -337,7 +339,9 @@ class LoopSupervisor:
         period_s
             The loop's period [s].
         """
-        if not self.lockstep or last_stamp_ns is None:
+        if last_stamp_ns is None:
+            return True
+        if not self.lockstep:
             return False
         if last_stamp_ns == 0:
             return True

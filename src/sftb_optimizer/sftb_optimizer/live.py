@@ -43,8 +43,8 @@ STALL_S = 5.0
 #: A request still unanswered after this long is sent again [s]. A server that has just
 #: restarted can miss it: until DDS notices that its killed predecessor is gone (about
 #: 20 s), the service looks ready and a request can reach only the dead one. Every request
-#: of this module may arrive twice (parameters and profile are set again; the twin's reset
-#: carries a request id, so a second copy is answered and not applied).
+#: of this module may arrive twice (parameters are set again; the twin's reset and the
+#: controller's profile carry a request id, so a second copy is answered and not applied).
 RESEND_S = 2.0
 #: Longest wait for the twin's and the controller's trial services to appear and answer
 #: [s]: a partner that is gone is reported within this, not at the trial's timeout.
@@ -74,7 +74,7 @@ def abort_fault_codes() -> dict[int, str]:
 
 def request_id() -> int:
     """A fresh id for a request that :func:`call_until_answered` may send twice (the twin's
-    reset applies one id once): 64 random bits, never 0."""
+    reset and the controller's profile apply one id once): 64 random bits, never 0."""
     return secrets.randbits(64) or 1
 
 
@@ -631,7 +631,9 @@ class LoopClient:
             )
             settled = time.monotonic() + RIG_SETTLE_S
             self.spin_until(lambda: time.monotonic() >= settled, RIG_SETTLE_S + 1.0, "settling")
-            req = SetProfile.Request(profile=profile.fill_msg(ProfileMsg()))
+            req = SetProfile.Request(
+                profile=profile.fill_msg(ProfileMsg()), request_id=request_id()
+            )
             answer = self._call(self._profile, req, timeout_s)
             if not answer.success:
                 raise LiveLoopError(f"controller refused the profile: {answer.message}")
@@ -732,7 +734,10 @@ class LoopClient:
         from sftb_msgs.msg import ChirpProfile as ProfileMsg
         from sftb_msgs.srv import ResetTwin, SetProfile
 
-        requests = [(client, SetProfile.Request(profile=ProfileMsg())) for client, *_ in loops]
+        requests = [
+            (client, SetProfile.Request(profile=ProfileMsg(), request_id=request_id()))
+            for client, *_ in loops
+        ]
         requests.append(
             (self._reset, ResetTwin.Request(reseed=False, run_steps=1, request_id=request_id()))
         )
@@ -760,7 +765,9 @@ class LoopClient:
         for name, (client, _, profile) in loops.items():
             where = f" of channel {name}" if name else ""
             self.require_service(client, f"controller{where}", "sftb-controller")
-            req = SetProfile.Request(profile=profile.fill_msg(ProfileMsg()))
+            req = SetProfile.Request(
+                profile=profile.fill_msg(ProfileMsg()), request_id=request_id()
+            )
             answer = self._call(client, req, PARTNER_S)
             if not answer.success:
                 where = f" of channel {name}" if name else ""

@@ -219,7 +219,7 @@ class BridgeCore:
         self._changes: list[FaultChange] = []
         self._last_sample_s = self._last_command_s = float(start_s)
         self._last_safe_s = -math.inf
-        self._command_seen = False  # a finite command ever arrived (else silence is routine)
+        self._command_seen = False  # a law's command ever arrived (else silence is routine)
         self._latency_sum_s = 0.0
         self._latency_n = 0
         self._latency_max_s = 0.0
@@ -401,7 +401,9 @@ class BridgeCore:
             self._counts["commands_rejected"] += 1
             return None
         self._last_command_s = now_s
-        self._command_seen = True
+        # A controller that only ever sent its safe value has not run its law on this rig
+        # yet (its watchdog tripped before the rig's samples came): its silence is routine.
+        self._command_seen = self._command_seen or not safe
         self._set(Fault.CONTROLLER_SILENT, False, "commands resumed: watchdog cleared")
         if Fault.RIG_SILENT in self._active:
             self._counts["commands_overridden"] += 1
