@@ -14,11 +14,13 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
 
 from sftb_optimizer.optimizer_client import (
     ANSWER_MARGIN_S,
     Parser,
     add_client_options,
+    await_answer,
     client_node,
     node_path,
     number,
@@ -148,8 +150,6 @@ def main(argv: list[str] | None = None) -> int:
     """
     args = build_parser().parse_args(argv)
     node_name = node_path(args.optimizer)
-    import rclpy
-
     from sftb_msgs.msg import DisturbanceSignal
     from sftb_msgs.srv import RunDisturbanceTrial
 
@@ -166,12 +166,19 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         # The optimizer ends the run before we give up (as sftb-trial asks it).
         request.timeout_s = max(args.timeout - ANSWER_MARGIN_S, args.timeout / 2)
+        deadline = time.monotonic() + args.timeout
         future = client.call_async(request)
-        rclpy.spin_until_future_complete(node, future, timeout_sec=args.timeout)
-        if not future.done():
-            print(f"sftb-disturbance: no result within {args.timeout:g} s", file=sys.stderr)
+        try:
+            answer = await_answer(
+                "sftb-disturbance", node, future, node_name, deadline, args.timeout
+            )
+        except KeyboardInterrupt:
+            print(f"sftb-disturbance: interrupted; {node_name} finishes the trial",
+                  file=sys.stderr)  # fmt: skip
+            return 130
+        if answer is None:
             return 2
-        result = future.result().result
+        result = answer.result
         if not result.mcap_path:  # refused before anything ran: nothing recorded
             print(f"sftb-disturbance: {node_name} refused the trial: {result.message}",
                   file=sys.stderr)  # fmt: skip

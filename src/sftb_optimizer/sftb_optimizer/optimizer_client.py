@@ -448,3 +448,50 @@ class ServerWatch:
             self._last_probe = now
             self._pending.append(self._client.call_async(self._request))
         return ""
+
+
+def await_answer(
+    prog: str, node: Any, future: Any, node_name: str, deadline: float, timeout_s: float
+) -> Any:
+    """Spin ``node`` until ``future`` (a call to the server ``node_name``) is done.
+
+    Ends early when the server is gone (:class:`ServerWatch`). Ctrl-C is left to the
+    caller (the server finishes the run on its own).
+
+    Parameters
+    ----------
+    prog : str
+        The command's name, for the message.
+    node : rclpy.node.Node
+        The command's node (it owns the client of ``future``).
+    future : rclpy.task.Future
+        The pending call.
+    node_name : str
+        The server node's absolute name.
+    deadline : float
+        ``time.monotonic()`` to give up at [s].
+    timeout_s : float
+        The command's ``--timeout`` [s], for the message.
+
+    Returns
+    -------
+    Any or None
+        The answer; None when there is none (the reason is on stderr).
+    """
+    from rclpy.executors import SingleThreadedExecutor
+
+    watch = ServerWatch(node, node_name)
+    executor = SingleThreadedExecutor(context=node.context)
+    executor.add_node(node)
+    try:
+        while not future.done() and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.1)
+            if not future.done() and (why := watch.gone()):
+                print(f"{prog}: no result: {why}", file=sys.stderr)
+                return None
+    finally:
+        executor.remove_node(node)
+    if not future.done():
+        print(f"{prog}: no result from {node_name} within {timeout_s:g} s", file=sys.stderr)
+        return None
+    return future.result()

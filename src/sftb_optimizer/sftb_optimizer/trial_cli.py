@@ -20,9 +20,9 @@ from typing import Any
 from sftb_optimizer.optimizer_client import (
     ANSWER_MARGIN_S,
     Parser,
-    ServerWatch,
     add_chirp_options,
     add_client_options,
+    await_answer,
     chirp_profile,
     client_node,
     node_path,
@@ -197,8 +197,6 @@ def main(argv: list[str] | None = None) -> int:
     if (args.kp is None) != (args.ki is None):
         parser.error(f"{'--ki' if args.ki is None else '--kp'}: give both gains or neither")
     node_name = node_path(args.optimizer)
-    from rclpy.executors import SingleThreadedExecutor
-
     from sftb_msgs.srv import RunTrial
     from sftb_optimizer.live import LiveLoopError
 
@@ -228,22 +226,14 @@ def main(argv: list[str] | None = None) -> int:
         # arrives within our --timeout.
         request.timeout_s = max(left_s - ANSWER_MARGIN_S, left_s / 2)
         future = client.call_async(request)
-        watch = ServerWatch(node, node_name)
-        executor = SingleThreadedExecutor(context=node.context)
-        executor.add_node(node)
         try:
-            while not future.done() and time.monotonic() < deadline:
-                executor.spin_once(timeout_sec=0.1)
-                if not future.done() and (why := watch.gone()):
-                    print(f"{PROG}: no result: {why}", file=sys.stderr)
-                    return 2
+            answer = await_answer(PROG, node, future, node_name, deadline, args.timeout)
         except KeyboardInterrupt:
             print(f"{PROG}: interrupted; {node_name} finishes the trial", file=sys.stderr)
             return 130
-        if not future.done():
-            print(f"{PROG}: no result from {node_name} within {args.timeout:g} s", file=sys.stderr)
+        if answer is None:
             return 2
-        result = future.result().result
+        result = answer.result
         if args.json:
             print_json(result)
         else:
