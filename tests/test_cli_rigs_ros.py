@@ -93,14 +93,6 @@ def test_routine_events_at_info_paths_absolute_long_trial_refused(procs, ros_nod
     assert line.startswith("[INFO]") and "no command received yet since start" in line, line
 
 
-@pytest.mark.xfail(
-    strict=False,
-    reason=(
-        "known (issue 17 stays open): in one fresh-clone run the chain twin's channel topics "
-        "were not yet on the optimizer's graph, and the trial got the generic 'no controller'"
-        " refusal"
-    ),
-)
 def test_clients_against_the_rftb_say_what_to_use_instead(procs, ros_node, tmp_path):
     from sftb_msgs.srv import RunTrial
 

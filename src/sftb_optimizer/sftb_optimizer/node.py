@@ -39,6 +39,7 @@ import math
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -68,6 +69,7 @@ from sftb_sim.rosutil import (
     publisher_nodes,
     publisher_problem,
     reject_unknown_parameters,
+    stacks_on_sigusr1,
 )
 
 #: Relative difference allowed between a live lockstep trial and the prediction [1]. The
@@ -332,6 +334,18 @@ class OptimizerNode:
             f"channel's gains with sftb-gains --controller {prefix}{channels[0]}/controller"
         )
 
+    def _require_sftb_loop(self, lookup: Callable[[], Any]) -> Any:
+        """``lookup()`` of the SFTB loop's partners, refused at once on a chain rig; when
+        the lookup fails (a partner missing), the chain rig's advice instead if the graph
+        shows one by then (a twin that has just started is discovered within seconds)."""
+        twin = self.source == "twin"
+        if twin and (hint := self._chain_rig_hint()):
+            raise LiveLoopError(hint)
+        try:
+            return lookup()
+        except LiveLoopError as exc:
+            raise LiveLoopError((twin and self._chain_rig_hint()) or str(exc)) from None
+
     def _publishers(self, name: str) -> list[str]:
         """Full names of the nodes publishing the namespace's topic ``name``."""
         return publisher_nodes(self.loop_node, self._topic(name))
@@ -408,9 +422,9 @@ class OptimizerNode:
             check_duration(profile.duration_s)
             self.out_dir.mkdir(parents=True, exist_ok=True)
             check_new_trial_id(self.out_dir, trial_id)
-            if self.source == "twin" and (hint := self._chain_rig_hint()):
-                raise LiveLoopError(hint)
-            self.client.require_partners(twin=self.source == "twin")
+            self._require_sftb_loop(
+                lambda: self.client.require_partners(twin=self.source == "twin")
+            )
             self._require_one_loop()
         except (TrialRequestError, LiveLoopError, OSError) as exc:
             result.status = (
@@ -821,6 +835,11 @@ class OptimizerNode:
                 result.channels = [
                     self._channel_result(c, live[c], trial, used[c]) for c in channels
                 ]
+                rec.flush()  # checked as written, before the verdict goes into its metadata
+                for channel in channels:
+                    self._check_recording(
+                        result, live[channel], path, f"{channel}/controller_state"
+                    )
             rec.add_metadata(
                 rec.metadata_name,
                 {
@@ -831,8 +850,6 @@ class OptimizerNode:
                 },
             )
         if live is not None:
-            for channel in channels:
-                self._check_recording(result, live[channel], path, f"{channel}/controller_state")
             result.plot_path = str(self._plot_disturbance(trial_id, trial, live, result))
         result.header.stamp = self.node.get_clock().now().to_msg()
         self.pub_disturbance.publish(result)
@@ -997,8 +1014,9 @@ class OptimizerNode:
         try:
             check_starts(int(goal.starts))
             check_duration(profile_from_msg(goal.profile).duration_s)
-            if self.source == "twin" and (hint := self._chain_rig_hint()):
-                raise LiveLoopError(hint)
+            self._require_sftb_loop(
+                lambda: self.client.require_partners(twin=self.source == "twin")
+            )
             self._require_one_loop()
             floor_gm, floor_pm, floor_notes = floors_at_least(
                 goal.min_gain_margin_db, goal.min_phase_margin_deg, *self._controller_floors()
@@ -1302,6 +1320,7 @@ def main(argv: list[str] | None = None) -> int:
     from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 
     rclpy.init(args=["sftb-optimizer", *ros_args])
+    stacks_on_sigusr1()
     try:
         opt = OptimizerNode(args.name, args.namespace)
         executor = MultiThreadedExecutor(num_threads=3)

@@ -188,10 +188,14 @@ def stop_on_signals() -> threading.Event:
 
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, request_stop)
-    # SIGUSR1 prints every thread's stack to stderr and the node runs on: what a hung node
-    # is doing (the tests send it to the processes of a test that failed).
-    faulthandler.register(signal.SIGUSR1, all_threads=True)
+    stacks_on_sigusr1()
     return stop
+
+
+def stacks_on_sigusr1() -> None:
+    """SIGUSR1 prints every thread's stack to stderr and the process runs on: what a hung
+    node is doing (the tests send it to the processes of a test that failed)."""
+    faulthandler.register(signal.SIGUSR1, all_threads=True)
 
 
 def spin(node: Any, stop: threading.Event | None = None) -> None:
