@@ -51,6 +51,14 @@ def test_routine_events_at_info_paths_absolute_long_trial_refused(procs, ros_nod
         "-p", f"udp_peer_port:={free_udp_port()}",
     )  # fmt: skip
     bridge_err = Lines(bridge.stderr)
+    # A real-time controller for it, started before any rig: its watchdog trips before the
+    # first sample and sends its safe value; nothing was driven, so neither it nor the bridge
+    # (which then hears nothing more from it) reports a fault.
+    realtime = procs.start(
+        "sftb-controller", "--namespace", "/quiet", "--ros-args", "-p", "mode:=realtime",
+        "-p", "period:=0.01", "-p", f"kp:={KP}", "-p", f"ki:={KI}",
+    )  # fmt: skip
+    realtime_err = Lines(realtime.stderr)
     procs.start("sftb-twin", "--ros-args", "-p", "run_steps:=1")
     controller = procs.start("sftb-controller", "--ros-args", "-p", f"kp:={KP}", "-p", f"ki:={KI}")
     controller_err = Lines(controller.stderr)
@@ -91,6 +99,11 @@ def test_routine_events_at_info_paths_absolute_long_trial_refused(procs, ros_nod
     # The bridge's command watchdog at start, before any command: INFO, not ERROR.
     line = wait_line(bridge_err, "controller_silent: no command", 30)
     assert line.startswith("[INFO]") and "no command received yet since start" in line, line
+    line = wait_line(realtime_err, "no measurement for", 30)
+    assert line.startswith("[INFO]") and "no measurement since start" in line, line
+    time.sleep(1.0)  # the bridge's watchdog again after the controller's safe value
+    for lines in (bridge_err, realtime_err):
+        assert not [s for s in lines.snapshot() if s.startswith("[ERROR]")], lines.text()
 
 
 def test_clients_against_the_rftb_say_what_to_use_instead(procs, ros_node, tmp_path):

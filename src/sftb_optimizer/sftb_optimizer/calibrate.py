@@ -104,6 +104,7 @@ from sftb_optimizer.mcap_io import (
     summarize,
 )
 from sftb_optimizer.trial_checks import MAX_GAP_PERIODS
+from sftb_sim.contracts import LOCKSTEP_MAX_IN_FLIGHT
 from sftb_sim.plant import (
     PARAMETER_NAMES,
     ParameterError,
@@ -113,7 +114,6 @@ from sftb_sim.plant import (
 )
 from sftb_sim.rosutil import add_renamed_option
 from sftb_sim.twin_core import (
-    LOCKSTEP_MAX_IN_FLIGHT,
     N_STATES,
     advance_kernel,
     discrete_matrices,
