@@ -565,3 +565,21 @@ def test_command_silence_after_only_safe_commands_is_routine():
     assert core.check(0.030) == Outgoing(0.0, True)
     (change,) = core.drain_changes()
     assert change.fault is Fault.CONTROLLER_SILENT and change.active and change.routine
+
+
+def test_rig_silence_before_any_sample_is_routine_after_one_a_fault():
+    """A bridge started before the rig (or its DAQ) trips the rig watchdog (safe value sent
+    all the same): routine, as nothing was driven; once a sample arrived, silence is a
+    fault."""
+    core = make_core(command_watchdog_periods=1000)
+    assert core.check(0.030) == Outgoing(0.0, True)
+    (change,) = core.drain_changes()
+    assert change.fault is Fault.RIG_SILENT and change.active and change.routine
+    assert "no sample received yet since start" in change.message
+    assert core.on_reading(ok(3.0), 0.031) == 16.0
+    (change,) = core.drain_changes()
+    assert not change.active
+    assert core.check(0.062) == Outgoing(0.0, True)
+    (change,) = core.drain_changes()
+    assert change.active and not change.routine
+    assert "no sample received yet" not in change.message

@@ -220,6 +220,7 @@ class BridgeCore:
         self._last_sample_s = self._last_command_s = float(start_s)
         self._last_safe_s = -math.inf
         self._command_seen = False  # a law's command ever arrived (else silence is routine)
+        self._sample_seen = False  # a valid sample ever arrived (else the rig is not up yet)
         self._latency_sum_s = 0.0
         self._latency_n = 0
         self._latency_max_s = 0.0
@@ -331,6 +332,7 @@ class BridgeCore:
             return None
         self._counts["samples"] += 1
         self._last_sample_s = now_s
+        self._sample_seen = True
         self._set(Fault.RIG_SILENT, False, "samples from the rig resumed: watchdog cleared")
         return pressure
 
@@ -445,7 +447,9 @@ class BridgeCore:
                 Fault.RIG_SILENT,
                 True,
                 f"no sample from the rig for {self.rig_watchdog_s:g} s: actuator commanded "
-                f"to its safe value ({self.safe.raw:g} raw)",
+                f"to its safe value ({self.safe.raw:g} raw)"
+                + ("" if self._sample_seen else "; no sample received yet since start"),
+                routine=not self._sample_seen,
             )
             tripped = True
         if (
