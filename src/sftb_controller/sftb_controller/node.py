@@ -38,6 +38,10 @@ from sftb_controller.supervisor import (
 from sftb_sim.contracts import ACTUATOR_LIMITS_V, DEFAULT_DELAY, DEFAULT_PERIOD_S, SAFE_COMMAND_V
 from sftb_sim.rosutil import (
     UNKNOWN_NODE,
+    NodeParameter,
+    declare_parameters,
+    latched_qos,
+    node_parser,
     publisher_nodes,
     publisher_problem,
     reject_unknown_parameters,
@@ -77,61 +81,64 @@ MODES = ("lockstep", "realtime")
 LOCKSTEP_WATCHDOG_FLOOR_S = 0.5
 
 
-#: The node's parameters: name -> (default, unit and meaning for ``--help``).
-PARAMETERS: dict[str, tuple[object, str]] = {
-    "kp": (0.0, "[V/Pa]"),
-    "ki": (0.0, "[V/(Pa s)]"),
-    "period": (DEFAULT_PERIOD_S, f"[s] ({PERIOD_RANGE_S[0]:g}..{PERIOD_RANGE_S[1]:g})"),
-    "delay": (DEFAULT_DELAY, "[samples]"),
-    "u_min": (ACTUATOR_LIMITS_V[0], "[V] (inside actuator_limits)"),
-    "u_max": (ACTUATOR_LIMITS_V[1], "[V] (inside actuator_limits)"),
+_DOCS: dict[str, tuple[object, str]] = {
+    "kp": (0.0, "proportional gain [V/Pa]"),
+    "ki": (0.0, "integral gain [V/(Pa s)]"),
+    "period": (
+        DEFAULT_PERIOD_S, f"sample period [s] ({PERIOD_RANGE_S[0]:g}..{PERIOD_RANGE_S[1]:g})"
+    ),
+    "delay": (DEFAULT_DELAY, "lockstep: command delay of the loop's model [samples]"),
+    "u_min": (ACTUATOR_LIMITS_V[0], "command limit [V] (inside actuator_limits)"),
+    "u_max": (ACTUATOR_LIMITS_V[1], "command limit [V] (inside actuator_limits)"),
     "anti_windup": ("none", "|".join(ANTI_WINDUP_MODES)),
-    "tracking_time": (0.0, "[s] (0: Kp/Ki)"),
-    "watchdog_periods": (20, "[periods]"),
-    "gain_envelope": (GainEnvelope().as_list(), "[kp_min, kp_max, ki_min, ki_max]"),
+    "tracking_time": (0.0, "back-calculation time [s] (0: Kp/Ki)"),
+    "watchdog_periods": (20, "no measurement for this long -> safe command [periods]"),
+    "gain_envelope": (
+        GainEnvelope().as_list(), "accepted gains [kp_min, kp_max, ki_min, ki_max] [V/Pa, V/(Pa s)]"
+    ),
     "mode": ("lockstep", "|".join(MODES)),
-    "actuator_limits": (list(ACTUATOR_LIMITS_V), "[V]"),
-    "safe_command_v": (SAFE_COMMAND_V, "[V]"),
-    "min_gain_margin_db": (MIN_GAIN_MARGIN_DB, "[dB] (may be raised, not lowered)"),
-    "min_phase_margin_deg": (MIN_PHASE_MARGIN_DEG, "[deg] (may be raised, not lowered)"),
+    "actuator_limits": (list(ACTUATOR_LIMITS_V), "the actuator's envelope [V]"),
+    "safe_command_v": (SAFE_COMMAND_V, "the safe command [V]"),
+    "min_gain_margin_db": (
+        MIN_GAIN_MARGIN_DB, "gain-margin floor [dB] (raised at start, never lowered)"
+    ),
+    "min_phase_margin_deg": (
+        MIN_PHASE_MARGIN_DEG, "phase-margin floor [deg] (raised at start, never lowered)"
+    ),
     "twin_node": (
         "",
-        "(the only model source; '': the node 'twin' of the controller's namespace, or of the "
+        "the only model source ('': the node 'twin' of the controller's namespace, or of the "
         "one above for a chain rig's channel namespace)",
     ),
     "model_file": (
         "",
-        "(a rig's model: a params file as sftb-calibrate writes it, or 'nominal' for Table 1; "
-        "'' and no twin: the gain checks are envelope-only)",
+        "a rig's model: a params file as sftb-calibrate writes it, or 'nominal' for Table 1 "
+        "('' and no twin: the gain checks are envelope-only)",
     ),
-}
-#: The parameters fixed at start (read-only); the others can be set while the node runs
-#: (the gains and limits through the gate, see :data:`LIVE_PARAMETERS`).
-READ_ONLY = tuple(n for n in PARAMETERS if n not in LIVE_PARAMETERS)
-
-
-def _shown(value: object) -> str:
-    """A default as ``--help`` shows it ('' as '')."""
-    return f"{value:g}" if isinstance(value, float) else repr(value) if value == "" else str(value)
+}  # fmt: skip
+#: The node's parameters; the gains and limits (:data:`LIVE_PARAMETERS`) can be set while it
+#: runs, through the gate; the others are fixed at start.
+PARAMETERS = tuple(
+    NodeParameter(name, default, doc, read_only=name not in LIVE_PARAMETERS)
+    for name, (default, doc) in _DOCS.items()
+)
+#: The client's declaration of who asks for a change (see :data:`SOURCE_PARAMETER`).
+SOURCE = NodeParameter(
+    SOURCE_PARAMETER, "", "who asks for the change, set in the same call (quoted in the log)",
+    read_only=False,
+)  # fmt: skip
 
 
 def build_parser() -> argparse.ArgumentParser:
     """Command-line interface of ``sftb-controller``."""
-    parser = argparse.ArgumentParser(
-        prog="sftb-controller",
-        description="PI controller node of the SFTB loop. Parameters are ROS parameters: "
-        f"pass them as --ros-args -p kp:={EXAMPLE_GAINS[0]:g} -p ki:={EXAMPLE_GAINS[1]:g} "
-        "(or --params-file FILE). Parameters: "
-        + ", ".join(f"{name} {text} (default {_shown(PARAMETERS[name][0])})"
-                    for name, (_, text) in PARAMETERS.items() if name not in READ_ONLY)
-        + "; read-only (fixed at start): "
-        + ", ".join(f"{name} {PARAMETERS[name][1]} (default {_shown(PARAMETERS[name][0])})"
-                    for name in READ_ONLY)
-        + ".",
-    )  # fmt: skip
-    parser.add_argument("--namespace", default="/sftb", help="node namespace (default /sftb)")
-    parser.add_argument("--name", default="controller", help="node name (default controller)")
-    return parser
+    return node_parser(
+        "sftb-controller",
+        "PI controller node of the SFTB loop. Set the gains at start as ROS parameters, e.g. "
+        f"--ros-args -p kp:={EXAMPLE_GAINS[0]:g} -p ki:={EXAMPLE_GAINS[1]:g}, and while it "
+        "runs with sftb-gains (checked against the model of the machine it drives).",
+        (*PARAMETERS, SOURCE),
+        "controller",
+    )
 
 
 class ControllerNode:
@@ -139,8 +146,6 @@ class ControllerNode:
 
     def __init__(self, name: str, namespace: str) -> None:
         import rclpy.node
-        from rcl_interfaces.msg import ParameterDescriptor
-        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
         from sensor_msgs.msg import FluidPressure
 
         from sftb_msgs.msg import (
@@ -154,15 +159,7 @@ class ControllerNode:
 
         self.node = node = rclpy.node.Node(name, namespace=namespace)
         self._started = time.monotonic()
-        fixed = ParameterDescriptor(read_only=True)
-        defaults = {name: default for name, (default, _) in PARAMETERS.items()}
-        defaults[SOURCE_PARAMETER] = ""
-        p = {
-            name: node.declare_parameter(
-                name, value, None if name in (*LIVE_PARAMETERS, SOURCE_PARAMETER) else fixed
-            ).value
-            for name, value in defaults.items()
-        }
+        p = declare_parameters(node, (*PARAMETERS, SOURCE))
         try:
             self._read_fixed(p)
             self.envelope = GainEnvelope.from_list(list(p["gain_envelope"]))
@@ -190,11 +187,7 @@ class ControllerNode:
 
         reliable = sample_qos()
         out = sample_writer_qos(self.mode == "realtime")
-        latched = QoSProfile(
-            depth=1,
-            reliability=ReliabilityPolicy.RELIABLE,
-            durability=DurabilityPolicy.TRANSIENT_LOCAL,
-        )
+        latched = latched_qos()
         self._out_msgs = (ActuatorCommand(), ControllerState())
         self.pub_command = node.create_publisher(ActuatorCommand, "command", out)
         self.pub_state = node.create_publisher(ControllerState, "controller_state", out)

@@ -60,11 +60,16 @@ from sftb_optimizer.trial_checks import (
     trial_timeout_s,
     trial_verdict,
 )
+from sftb_sim.contracts import DEFAULT_DELAY, DEFAULT_PERIOD_S
 from sftb_sim.plant import ParameterError, PlantParameters
 from sftb_sim.rosutil import (
+    NodeParameter,
     UnknownParameterError,
     apply_network_defaults,
+    declare_parameters,
+    latched_qos,
     message_to_dict,
+    node_parser,
     parameter_type_reason,
     publisher_nodes,
     publisher_problem,
@@ -111,23 +116,45 @@ def _compare_recorded(result, trial: LiveTrial, recorded: dict[int, float], topi
         )
 
 
+#: The node's parameters (fixed at start), and the rate it publishes for its clients.
+PARAMETERS = (
+    NodeParameter("period", DEFAULT_PERIOD_S, "the loop's sample period [s] (as the twin's)"),
+    NodeParameter("delay", DEFAULT_DELAY, "the loop's command delay [samples] (as the twin's)"),
+    NodeParameter(
+        "out_dir", "out", "recordings and reports (relative: to the working directory; printed "
+        "absolute)",
+    ),
+    NodeParameter("source", "twin", "twin|rig (rig: the wall clock, no twin to reset)"),
+    NodeParameter("twin", "twin", "the twin's node name (in the optimizer's namespace)"),
+    NodeParameter(
+        "controller", "controller", "the controller's node name (in the optimizer's namespace)"
+    ),
+    NodeParameter(
+        "tolerance", 0.0, f"live vs predicted, relative [1] (0: {TWIN_TOLERANCE:g} on the twin;"
+        f" on a rig {RIG_TOLERANCE:g}, or for the IAE with a model_file the bound from the "
+        "fit's noise)",
+    ),
+    NodeParameter(
+        "model_file", "", "a rig's model (source rig): a params file as sftb-calibrate writes it"
+    ),
+    NodeParameter(
+        RATE_PARAMETER, 0.0, "set by the node: the latest lockstep trial's rate [samples/s]",
+        read_only=False,
+    ),
+)  # fmt: skip
+
+
 def build_parser() -> argparse.ArgumentParser:
     """Command-line interface of ``sftb-optimizer``."""
-    parser = argparse.ArgumentParser(
-        prog="sftb-optimizer",
-        description="Optimizer node: RunTrial service (~/run_trial) and Optimize action "
-        "(~/optimize) against the live loop. Parameters are ROS parameters: period [s] "
-        "(default 1e-4), delay [samples] (default 1; as the twin and controller), out_dir "
-        "(MCAP files; default out, from the working directory: paths are printed absolute), "
-        "source twin|rig (default twin), twin, controller (node names; default twin, "
-        "controller), tolerance (live vs predicted, relative; default "
-        f"{TWIN_TOLERANCE:g} for the twin, {RIG_TOLERANCE:g} for a rig), model_file (a rig's "
-        f"model; default none); read by clients: {RATE_PARAMETER} (the latest lockstep trial's "
-        "rate [samples/s]).",
+    return node_parser(
+        "sftb-optimizer",
+        "Optimizer node: chirp trials (~/run_trial), disturbance trials "
+        "(~/run_disturbance_trial) and co-design (the Optimize action ~/optimize) against the "
+        "live loop, each recorded to MCAP; tuned gains are pushed only when their margins hold "
+        "and the live trial matches the prediction.",
+        PARAMETERS,
+        "optimizer",
     )
-    parser.add_argument("--namespace", default="/sftb", help="node namespace (default /sftb)")
-    parser.add_argument("--name", default="optimizer", help="node name (default optimizer)")
-    return parser
 
 
 def profile_from_msg(msg) -> ChirpProfile:
@@ -142,35 +169,16 @@ class OptimizerNode:
 
     def __init__(self, name: str, namespace: str) -> None:
         import rclpy.node
-        from rcl_interfaces.msg import ParameterDescriptor
         from rclpy.action import ActionServer, CancelResponse
         from rclpy.callback_groups import ReentrantCallbackGroup
-        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
         from sftb_msgs.action import Optimize
         from sftb_msgs.msg import DisturbanceTrialResult, PIGains, PlantParameters, TrialResult
         from sftb_msgs.srv import RunDisturbanceTrial, RunTrial
 
         self.node = node = rclpy.node.Node(name, namespace=namespace)
-        fixed = ParameterDescriptor(read_only=True)
-        settings = {
-            "period": 1e-4,
-            "delay": 1,
-            "out_dir": "out",
-            "source": "twin",
-            "twin": "twin",
-            "controller": "controller",
-            "tolerance": 0.0,
-            "model_file": "",
-        }
-        cfg = {k: node.declare_parameter(k, v, fixed).value for k, v in settings.items()}
-        # The lockstep rate of the latest trial [samples/s] (0: none yet), for the clients'
-        # expected wall time of a trial (sftb-trial); set by the node after each trial.
-        node.declare_parameter(
-            RATE_PARAMETER,
-            0.0,
-            ParameterDescriptor(description="lockstep rate of the latest trial [samples/s]"),
-        )
+        # RATE_PARAMETER: the clients' expected wall time of a trial (sftb-trial).
+        cfg = declare_parameters(node, PARAMETERS)
         if cfg["source"] not in ("twin", "rig"):
             raise SystemExit(f"sftb-optimizer: source: must be twin or rig (got {cfg['source']!r})")
         self.period_s = float(cfg["period"])
@@ -200,11 +208,7 @@ class OptimizerNode:
         self.plant: PlantParameters | None = self._load_model(self.model_file)
         self._trial_count = 0
 
-        latched = QoSProfile(
-            depth=1,
-            reliability=ReliabilityPolicy.RELIABLE,
-            durability=DurabilityPolicy.TRANSIENT_LOCAL,
-        )
+        latched = latched_qos()
         self._msgs = (PIGains, PlantParameters, TrialResult)
         self.pub_gains = node.create_publisher(PIGains, "gains", latched)
         self.pub_design = node.create_publisher(PlantParameters, "recommended_parameters", latched)
@@ -702,7 +706,6 @@ class OptimizerNode:
 
     def _chain_twin(self) -> tuple[list[str], Any]:
         """The chain twin's channels and description (from its latched ``chain_parameters``)."""
-        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
         from sftb_msgs.msg import ChainParameters
         from sftb_sim.chain import DescriptionError, description_from_text
@@ -714,11 +717,7 @@ class OptimizerNode:
                 f"{twin} is not a chain twin (no channels; start it with -p model:=rftb): for "
                 "the SFTB run sftb-trial (chirp trials) or sftb-optimize (co-design)"
             )
-        latched = QoSProfile(
-            depth=1,
-            reliability=ReliabilityPolicy.RELIABLE,
-            durability=DurabilityPolicy.TRANSIENT_LOCAL,
-        )
+        latched = latched_qos()
         for channel in channels:
             if channel not in self._chain_msgs:
                 self._chain_msgs[channel] = None

@@ -52,7 +52,7 @@ MODELS = ("sftb",)
 REFERENCE_PRESSURE_PA = 1.0e4
 """Output pressure [Pa] at which the scaled states are O(1)."""
 
-_UNITS = {
+PARAMETER_UNITS: dict[str, str] = {
     "m1": "kg",
     "m2": "kg",
     "m3": "kg",
@@ -69,6 +69,7 @@ _UNITS = {
     "sensor_pole": "rad/s",
     "noise_variance": "Pa^2",
 }
+"""Unit of every numeric plant field."""
 _NON_NEGATIVE = frozenset({"b1", "b2", "bt", "noise_variance"})
 
 PLAUSIBLE_FACTOR = 1e3
@@ -85,18 +86,21 @@ def _check_number(name: str, value: Any) -> float:
     """Return ``value`` as a float if it satisfies the rule of field ``name``."""
     if isinstance(value, bool) or not isinstance(value, numbers.Real):
         raise ParameterError(
-            f"{name}: must be a real number [{_UNITS[name]}] (got {type(value).__name__} {value!r})"
+            f"{name}: must be a real number [{PARAMETER_UNITS[name]}] "
+            f"(got {type(value).__name__} {value!r})"
         )
     x = float(value)
     if name in _NON_NEGATIVE:
         if not (math.isfinite(x) and x >= 0.0):
-            raise ParameterError(f"{name}: must be finite and >= 0 {_UNITS[name]} (got {x!r})")
+            raise ParameterError(
+                f"{name}: must be finite and >= 0 {PARAMETER_UNITS[name]} (got {x!r})"
+            )
     elif not (math.isfinite(x) and x > 0.0):
-        raise ParameterError(f"{name}: must be finite and > 0 {_UNITS[name]} (got {x!r})")
+        raise ParameterError(f"{name}: must be finite and > 0 {PARAMETER_UNITS[name]} (got {x!r})")
     low, high = PLAUSIBLE_RANGES[name]
     if not low <= x <= high:
         raise ParameterError(
-            f"{name}: must lie in [{low:g}, {high:g}] {_UNITS[name]}, the plausible range "
+            f"{name}: must lie in [{low:g}, {high:g}] {PARAMETER_UNITS[name]}, the plausible range "
             f"around Table 1's {_TABLE1[name]:g} (got {x!r})"
         )
     return x

@@ -5,13 +5,15 @@ Importing this module does not import rclpy; functions that need it import it la
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import faulthandler
 import importlib
 import os
 import signal
 import threading
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -286,6 +288,18 @@ def sample_qos(depth: int = SAMPLE_DEPTH) -> Any:
     return QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE)
 
 
+def latched_qos() -> Any:
+    """QoS of a latched topic (a model, gains, a design): reliable, transient-local, depth 1,
+    so a reader that joins later gets the value in force."""
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+
+    return QoSProfile(
+        depth=1,
+        reliability=ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL,
+    )
+
+
 def sample_writer_qos(realtime: bool) -> Any:
     """QoS of a node's sample-stream publishers: :func:`sample_qos`, with the writer history
     :data:`REALTIME_WRITER_DEPTH` in real time and :data:`SAMPLE_DEPTH` in lockstep.
@@ -445,6 +459,89 @@ def parameter_type_reason(exc: Exception) -> str:
         return str(exc)
     name, value, got, want = found.groups()
     return f"{name}: must be of type {want} (got {got} {value!r})"
+
+
+@dataclass(frozen=True)
+class NodeParameter:
+    """One ROS parameter of a node, as its table declares it and ``--help`` prints it."""
+
+    name: str
+    default: Any
+    doc: str
+    """Meaning, with the unit in brackets (``[s]``) or the choices (``a|b``)."""
+    read_only: bool = True
+    """Fixed at start (the node refuses a change while it runs)."""
+
+    def shown_default(self) -> str:
+        """The default as ``--help`` shows it (``''`` for the empty string)."""
+        value = self.default
+        if isinstance(value, float):
+            return f"{value:g}"
+        return repr(value) if value == "" else str(value)
+
+
+def parameters_help(table: Sequence[NodeParameter]) -> str:
+    """The ``--help`` text of a node's parameters: one line per parameter with its
+    default, meaning and unit, and whether it is fixed at start."""
+    import textwrap
+
+    lines = ["parameters (--ros-args -p NAME:=VALUE, or --params-file FILE):"]
+    for spec in table:
+        fixed = "; read-only" if spec.read_only else "; settable while running"
+        line = f"{spec.name} (default {spec.shown_default()}{fixed}): {spec.doc}"
+        lines.append(
+            textwrap.fill(
+                line, 88, initial_indent="  ", subsequent_indent="      ", break_on_hyphens=False
+            )
+        )
+    return "\n".join(lines)
+
+
+def node_parser(
+    prog: str, description: str, table: Sequence[NodeParameter], name: str
+) -> argparse.ArgumentParser:
+    """The command line of a node: ``description`` (wrapped), then its parameters with
+    defaults, units and read-only flags (:func:`parameters_help`), ``--namespace`` (default
+    ``/sftb``) and ``--name`` (default ``name``)."""
+    import textwrap
+
+    parser = argparse.ArgumentParser(
+        prog=prog,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description=textwrap.fill(description, 88) + "\n\n" + parameters_help(table),
+    )
+    parser.add_argument("--namespace", default="/sftb", help="node namespace (default /sftb)")
+    parser.add_argument("--name", default=name, help=f"node name (default {name})")
+    return parser
+
+
+def declare_parameters(
+    node: Any, table: Sequence[NodeParameter], dynamic_typing: bool = False
+) -> dict[str, Any]:
+    """Declare every parameter of ``table`` on ``node`` with its description (meaning and
+    unit) and read-only flag; their values (a launch override, else the default).
+
+    Parameters
+    ----------
+    node
+        The rclpy node.
+    table
+        The node's parameters.
+    dynamic_typing
+        Accept any type from the command line (the node converts and checks them itself).
+    """
+    from rcl_interfaces.msg import ParameterDescriptor
+
+    return {
+        spec.name: node.declare_parameter(
+            spec.name,
+            spec.default,
+            ParameterDescriptor(
+                description=spec.doc, read_only=spec.read_only, dynamic_typing=dynamic_typing
+            ),
+        ).value
+        for spec in table
+    }
 
 
 class UnknownParameterError(ValueError):

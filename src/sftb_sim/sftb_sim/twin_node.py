@@ -65,10 +65,26 @@ from sftb_sim.chain import (
     load_description,
     signals_from_msgs,
 )
-from sftb_sim.contracts import ACTUATOR_LIMITS_V, LOCKSTEP_MAX_IN_FLIGHT, SAFE_COMMAND_V
-from sftb_sim.plant import PARAMETER_NAMES, ParameterError, PlantParameters
+from sftb_sim.contracts import (
+    ACTUATOR_LIMITS_V,
+    DEFAULT_DELAY,
+    DEFAULT_PERIOD_S,
+    LOCKSTEP_MAX_IN_FLIGHT,
+    SAFE_COMMAND_V,
+)
+from sftb_sim.plant import (
+    PARAMETER_NAMES,
+    PARAMETER_UNITS,
+    PLAUSIBLE_RANGES,
+    ParameterError,
+    PlantParameters,
+)
 from sftb_sim.rosutil import (
     UNKNOWN_NODE,
+    NodeParameter,
+    declare_parameters,
+    latched_qos,
+    node_parser,
     publisher_nodes,
     reject_unknown_parameters,
     run_node,
@@ -96,22 +112,48 @@ ONE_LOOP_WATCH_S = 10.0
 PUBLISHER_CHECK_S = 0.5
 
 
+#: The twin's parameters, fixed at start (read-only).
+PARAMETERS = (
+    NodeParameter("model", SFTB_MODEL, "sftb | rftb | the path of a chain description (YAML)"),
+    NodeParameter("period", DEFAULT_PERIOD_S, "sample period [s]"),
+    NodeParameter("delay", DEFAULT_DELAY, "lockstep: command delay [samples]"),
+    NodeParameter("seed", 0, "noise seed [integer] (channel i of a chain twin: seed + i)"),
+    NodeParameter("mode", "lockstep", "|".join(MODES)),
+    NodeParameter("retransmit_s", 0.05, "lockstep: unanswered samples are sent again after [s]"),
+    NodeParameter(
+        "run_steps", 0, "lockstep: samples published before the twin holds [samples] (0: freely)"
+    ),
+    NodeParameter(
+        "controller",
+        "controller",
+        "the only node whose commands are taken (relative: in the twin's namespace, or the "
+        "channel's)",
+    ),
+)
+#: The SFTB model's plant parameters (model sftb), settable while the twin runs.
+PLANT_PARAMETERS = tuple(
+    NodeParameter(
+        name,
+        float(getattr(PlantParameters(), name)),
+        f"plant [{PARAMETER_UNITS[name]}], in [{PLAUSIBLE_RANGES[name][0]:g}, "
+        f"{PLAUSIBLE_RANGES[name][1]:g}]",
+        read_only=False,
+    )
+    for name in MODEL_PARAMETERS
+)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """Command-line interface of ``sftb-twin``."""
-    parser = argparse.ArgumentParser(
-        prog="sftb-twin",
-        description="Digital twin of the SFTB (model sftb, the default) or of a rig given by a "
-        "chain description (model rftb or a YAML path: per-channel topics <channel>/load_cell, "
-        "<channel>/command, <channel>/chain_parameters; parameters <channel>.<name>). "
-        "Parameters are ROS parameters (--ros-args -p name:=value or --params-file FILE): "
-        f"model (default sftb), every SFTB plant parameter ({', '.join(MODEL_PARAMETERS)}; "
-        "default Table 1), period [s] (default 1e-4), delay [samples] (default 1), seed "
-        f"(default 0), mode {'|'.join(MODES)} (default lockstep), retransmit_s [s] (default "
-        "0.05), run_steps (lockstep: samples to run before holding, 0 = run freely; default 0).",
+    return node_parser(
+        "sftb-twin",
+        "Digital twin of the SFTB (model sftb, the default) or of a rig given by a chain "
+        "description (model rftb or a YAML path: per-channel topics <channel>/load_cell, "
+        "<channel>/command, <channel>/chain_parameters; its parameters <channel>.<name>, "
+        "settable while running). The SFTB model's defaults are the nominal plant (Table 1).",
+        (*PARAMETERS, *PLANT_PARAMETERS),
+        "twin",
     )
-    parser.add_argument("--namespace", default="/sftb", help="node namespace (default /sftb)")
-    parser.add_argument("--name", default="twin", help="node name (default twin)")
-    return parser
 
 
 class _Channel:
@@ -152,19 +194,14 @@ class TwinNode:
     def __init__(self, name: str, namespace: str) -> None:
         import rclpy.node
         from rcl_interfaces.msg import ParameterDescriptor
-        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
         from rosgraph_msgs.msg import Clock
 
         from sftb_msgs.srv import ResetTwin
 
         self.node = node = rclpy.node.Node(name, namespace=namespace)
         fixed = ParameterDescriptor(read_only=True)
-        model = node.declare_parameter("model", SFTB_MODEL, fixed).value
-        settings = {
-            "period": 1e-4, "delay": 1, "seed": 0, "mode": "lockstep", "retransmit_s": 0.05,
-            "run_steps": 0,
-        }  # fmt: skip
-        cfg = {k: node.declare_parameter(k, v, fixed).value for k, v in settings.items()}
+        cfg = declare_parameters(node, PARAMETERS)
+        model = cfg["model"]
         self.mode = cfg["mode"]
         if self.mode not in MODES:
             raise SystemExit(f"sftb-twin: mode: must be one of {MODES} (got {self.mode!r})")
@@ -180,16 +217,12 @@ class TwinNode:
         self.rejected_commands = 0
         self.clipped_commands = 0  # outside ACTUATOR_LIMITS_V, clipped (since the last reset)
         self.ignored_commands = 0  # while a foreign node published on a command topic
-        self.controller_name = node.declare_parameter("controller", "controller", fixed).value
+        self.controller_name = cfg["controller"]
         self._sent_wall = 0.0
         self._qos = {
             "sample": sample_qos(),
             "writer": sample_writer_qos(self.mode == "realtime"),
-            "latched": QoSProfile(
-                depth=1,
-                reliability=ReliabilityPolicy.RELIABLE,
-                durability=DurabilityPolicy.TRANSIENT_LOCAL,
-            ),
+            "latched": latched_qos(),
         }
         self.chain = None  # the ChainDescription of a chain twin
         try:
@@ -270,10 +303,7 @@ class TwinNode:
     def _sftb_channel(self, period_s: float, delay: int, seed: int) -> _Channel:
         from sftb_msgs.msg import PlantParameters as PlantMsg
 
-        nominal = PlantParameters()
-        for pname in MODEL_PARAMETERS:
-            self.node.declare_parameter(pname, float(getattr(nominal, pname)))
-        params = nominal.replace(**{n: self.node.get_parameter(n).value for n in MODEL_PARAMETERS})
+        params = PlantParameters().replace(**declare_parameters(self.node, PLANT_PARAMETERS))
         twin = DiscreteTwin(params, period_s, delay, seed)
         self._plant_msg_type = PlantMsg
         return self._channel("", twin, PlantMsg, "plant_parameters")
