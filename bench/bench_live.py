@@ -26,8 +26,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import os
-import signal
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -61,26 +59,6 @@ def pong() -> None:
 
 #: Real-time loop run before the measured one [s].
 WARMUP_S = 2.0
-
-
-def start(env: dict[str, str], *args: str, stdout: int = subprocess.DEVNULL) -> subprocess.Popen:
-    """Start ``args`` in its own session (so :func:`stop` ends its whole group), text mode."""
-    return subprocess.Popen(
-        list(args), env=env, stdout=stdout, stderr=subprocess.DEVNULL,
-        start_new_session=True, text=True,
-    )  # fmt: skip
-
-
-def stop(procs: list[subprocess.Popen]) -> None:
-    for p in procs:
-        if p.poll() is None:
-            os.killpg(p.pid, signal.SIGINT)
-    for p in procs:
-        try:
-            p.wait(timeout=5)
-        except subprocess.TimeoutExpired:
-            os.killpg(p.pid, signal.SIGKILL)
-            p.wait()
 
 
 def spin_until(executor, done, timeout_s: float, what: str) -> None:
@@ -205,6 +183,7 @@ def main() -> int:
         return 0
 
     from sftb_sim.rosutil import apply_network_defaults, make_executor
+    from sftb_sim.supervise import ProcessGroup
 
     # This process (floor, trial client, observer) loads the same Fast DDS profile as the
     # nodes: a participant left on the defaults would be sent to over shared memory.
@@ -217,14 +196,13 @@ def main() -> int:
     rclpy.init()
     print("live loop benchmarks (same run, same machine; ratios against the rclpy floor)")
 
-    procs = [start(env, sys.executable, HERE, "--pong")]
-    try:
+    quiet = Path(os.devnull)  # the nodes' logs: not read here
+    with ProcessGroup(env) as group:
+        echo = group.start(sys.executable, HERE, "--pong", log=quiet)
         node = rclpy.create_node("bench_floor")
         executor = make_executor(node.context)
         executor.add_node(node)
-        rate_floor, rtt_median, rtt_p99, delivery_s = floor(node, executor, 10_000, procs[0].pid)
-    finally:
-        stop(procs)
+        rate_floor, rtt_median, rtt_p99, delivery_s = floor(node, executor, 10_000, echo.pid)
     print(
         f"1) rclpy ping-pong floor: {rate_floor:.0f} exchanges/s "
         f"(round trip median {rtt_median * 1e3:.3f} ms, p99 {rtt_p99 * 1e3:.3f} ms); "
@@ -232,15 +210,13 @@ def main() -> int:
     )
 
     rt_arg = f"--rt-priority={args.rt_priority}"
-    procs = [
-        start(env, "sftb-twin", rt_arg),
-        start(env, "sftb-controller", rt_arg, "--ros-args", "-p", "kp:=7e-8", "-p", "ki:=7e-7"),
-    ]
-    try:
+    with ProcessGroup(env) as group:
+        group.start("sftb-twin", rt_arg, log=quiet)
+        group.start(
+            "sftb-controller", rt_arg, "--ros-args", "-p", "kp:=7e-8", "-p", "ki:=7e-7", log=quiet
+        )
         lockstep_node = rclpy.create_node("bench_lockstep")
-        rates, step_cpu_s = lockstep(lockstep_node, args.trials, [p.pid for p in procs])
-    finally:
-        stop(procs)
+        rates, step_cpu_s = lockstep(lockstep_node, args.trials, [p.pid for p in group.started])
     # Observers of earlier stages would otherwise keep receiving (and costing CPU).
     node.destroy_node()
     lockstep_node.destroy_node()
@@ -263,17 +239,13 @@ def main() -> int:
     period = 1e-3
     rt = [rt_arg, "--ros-args", "-p", "mode:=realtime"]
     rt += ["-p", f"period:={period}"]
-    procs = [
-        start(env, "sftb-twin", *rt),
-        start(env, "sftb-controller", *rt, "-p", "kp:=1e-8", "-p", "ki:=5e-8"),
-    ]
-    try:
+    with ProcessGroup(env) as group:
+        group.start("sftb-twin", *rt, log=quiet)
+        group.start("sftb-controller", *rt, "-p", "kp:=1e-8", "-p", "ki:=5e-8", log=quiet)
         node = rclpy.create_node("bench_realtime")
         executor = make_executor(node.context)
         executor.add_node(node)
         samples, misses, late = realtime(node, executor, args.duration, period)
-    finally:
-        stop(procs)
     share = misses / max(samples, 1)
     verdict = "goal met" if share <= 1e-3 else "goal missed"
     print(

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 import random
-import signal
 import subprocess
 import sys
 import time
@@ -15,6 +14,7 @@ import pytest
 from netwatch import RtpsWatch, interfaces
 
 from sftb_sim.rosutil import apply_network_defaults
+from sftb_sim.supervise import ProcessGroup
 
 ROOT = Path(__file__).resolve().parents[1]
 TESTS = ROOT / "tests"
@@ -56,53 +56,21 @@ def ros_env() -> dict[str, str]:
     return env
 
 
-class Processes:
-    """Start processes for one test and end every one of them by PID afterwards."""
-
-    def __init__(self, env: dict[str, str]) -> None:
-        self.env = env
-        self.started: list[subprocess.Popen] = []
-
-    def start(self, *args: str, **kwargs) -> subprocess.Popen:
-        """Start ``args`` with the ROS environment; stdout/stderr are captured as text."""
-        proc = subprocess.Popen(
-            list(args),
-            env=kwargs.pop("env", self.env),
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-            start_new_session=True,
-            **kwargs,
-        )
-        self.started.append(proc)
-        return proc
+class Processes(ProcessGroup):
+    """Start processes for one test and end every one of them by PID afterwards (stdout
+    and stderr captured as text unless a ``log`` file is given)."""
 
     def python(self, *args: str, **kwargs) -> subprocess.Popen:
         """Start a Python script of the test suite (or ``-m module``) with this interpreter."""
         return self.start(sys.executable, *args, **kwargs)
 
     def stop_all(self, dump_stacks: bool = False) -> None:
-        if dump_stacks:  # the test failed: what each node still running was doing (SIGUSR1)
-            running = [p for p in self.started if p.poll() is None]
-            for proc in running:
-                os.kill(proc.pid, signal.SIGUSR1)
-            if running:
-                time.sleep(0.5)
+        super().stop_all(dump_stacks)
         for proc in self.started:
-            if proc.poll() is None:
-                os.killpg(proc.pid, signal.SIGINT)
-        for proc in self.started:
-            try:
-                proc.wait(timeout=5)
-            except subprocess.TimeoutExpired:
-                os.killpg(proc.pid, signal.SIGKILL)
-                proc.wait(timeout=5)
             # Shown by pytest for a failing test: what each process said last.
             err = proc.stderr.read() if proc.stderr and not proc.stderr.closed else ""
             print(f"--- {' '.join(proc.args)} (exit {proc.returncode}) ---\n{err[-4000:]}")
-            for stream in (proc.stdout, proc.stderr):
-                if stream:
-                    stream.close()
+        self.close_pipes()
 
 
 @pytest.hookimpl(wrapper=True)
@@ -147,7 +115,6 @@ def ros_node(ros_env: dict[str, str]):
 
 def spin_until(node, predicate, timeout_s: float = 30.0, what: str = "a condition") -> None:
     """Spin ``node`` until ``predicate()`` holds; fail the test after ``timeout_s``."""
-    import time
 
     from rclpy.executors import SingleThreadedExecutor
 

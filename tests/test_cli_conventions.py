@@ -105,7 +105,7 @@ ALL = parsers()
 
 def test_every_entry_point_is_walked():
     commands = {name.split()[0] for name, _ in ALL}
-    assert commands == set(entry_points()) and len(commands) == 13, commands
+    assert commands == set(entry_points()) and len(commands) == 14, commands
 
 
 def test_one_meaning_per_option_name_across_tools():

@@ -26,6 +26,7 @@ setup(
             "sftb-disturbance = sftb_optimizer.disturbance_cli:main",
             "sftb-trial = sftb_optimizer.trial_cli:main",
             "sftb-optimize = sftb_optimizer.optimize_cli:main",
+            "sftb-up = sftb_optimizer.up:main",
         ]
     },
 )

@@ -23,8 +23,6 @@ import argparse
 import json
 import math
 import os
-import signal
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -32,8 +30,10 @@ from typing import Any
 
 from sftb_controller.chirp import thesis_chirp
 from sftb_optimizer.live import wait_known_by
+from sftb_optimizer.up import loop_commands, start_loop
 from sftb_sim.plant import PlantParameters
 from sftb_sim.rosutil import apply_network_defaults, make_executor
+from sftb_sim.supervise import ProcessGroup
 
 #: The thesis's published figures (Chapter 4, Table 7): IAE of the chirp trial [Pa*s].
 THESIS_IAE = {"nominal": 1418.0, "controller": 1368.0, "integrated": 937.0}
@@ -176,39 +176,12 @@ def nominal_offline() -> str:
     return f"{verdict} on the deployed loop (GM {m.gain_db:.2f} dB, PM {m.phase_deg:.1f} deg)"
 
 
-def start_nodes(out: Path, env: dict[str, str]) -> list[subprocess.Popen]:
-    """Start twin, controller and optimizer; their logs go to ``out/logs``."""
-    logs = out / "logs"
-    logs.mkdir(parents=True, exist_ok=True)
-    kp, ki = START_GAINS
-    commands = {
-        "twin": ["sftb-twin", "--ros-args", "-p", "run_steps:=1"],
-        "controller": ["sftb-controller", "--ros-args", "-p", f"kp:={kp}", "-p", f"ki:={ki}"],
-        "optimizer": ["sftb-optimizer", "--ros-args", "-p", f"out_dir:={out}"],
-    }
-    procs = []
-    for name, cmd in commands.items():
-        with open(logs / f"{name}.log", "w") as log:
-            procs.append(
-                subprocess.Popen(
-                    cmd, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True
-                )
-            )
-        say(f"  started {' '.join(cmd)} (pid {procs[-1].pid}, log {logs / name}.log)")
-    return procs
-
-
-def stop_nodes(procs: list[subprocess.Popen]) -> None:
-    """End the processes this demo started, by PID."""
-    for proc in procs:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGINT)
-    for proc in procs:
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
+def start_nodes(out: Path, env: dict[str, str]) -> ProcessGroup:
+    """Start twin, controller and optimizer (``sftb-up twin``'s nodes, at the demo's start
+    gains); their logs go to ``out/logs``."""
+    group = ProcessGroup(env)
+    start_loop(group, loop_commands("twin", out, START_GAINS), out / "logs", say)
+    return group
 
 
 def result_row(label: str, res, thesis: float | None) -> str:
@@ -257,7 +230,7 @@ def main(argv: list[str] | None = None) -> int:
         say(row)
     nominal_text = nominal_offline()
     say("Starting the nodes:")
-    procs = start_nodes(out, env)
+    nodes = start_nodes(out, env)
     summary: dict[str, Any] = {"out": str(out), "runs": {}}
     table: list[str] = []
     try:
@@ -315,7 +288,7 @@ def main(argv: list[str] | None = None) -> int:
                 }
         demo.close()
     finally:
-        stop_nodes(procs)
+        nodes.stop_all()
 
     table.append(
         "Results on the deployed loop (Ts = 1e-4 s, one sample of delay, GM >= 6 dB, "
