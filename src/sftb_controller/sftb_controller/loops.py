@@ -30,6 +30,7 @@ polynomials (with gains of 1e12 Pa/m those are too ill-conditioned).
 
 from __future__ import annotations
 
+import functools
 import math
 import numbers
 from dataclasses import dataclass
@@ -289,6 +290,33 @@ def _realisation(p: PlantParameters | ChainModel) -> _LoopRealisation:
     return _LoopRealisation(A=ps.A, B=ps.B, C_F=C_F)
 
 
+def _loop_modes(p: PlantParameters | ChainModel) -> tuple:
+    """``(realisation, eig, C_F V, V^{-1} B)`` of :class:`LoopResponse`'s modal form (the last
+    three None without safe modes), once per SFTB plant and conditioning limit (the tests vary
+    it): a search evaluates each plant with many gain pairs. Same arrays, read-only."""
+    if isinstance(p, ChainModel):
+        return _compute_loop_modes(p)
+    return _cached_loop_modes(p, EIGENVECTOR_COND_LIMIT)
+
+
+def _compute_loop_modes(p: PlantParameters | ChainModel) -> tuple:
+    real = _realisation(p)
+    eig = eigendecomposition(real.A)
+    if eig is None:
+        return real, None, None, None
+    _, V, W = eig
+    return real, eig, (real.C_F @ V)[0], (W @ real.B)[:, 0]
+
+
+@functools.lru_cache(maxsize=256)
+def _cached_loop_modes(p: PlantParameters, _limit: float) -> tuple:
+    out = _compute_loop_modes(p)
+    real, eig = out[0], out[1] or ()
+    for array in (real.A, real.B, real.C_F, *eig, *(a for a in out[2:] if a is not None)):
+        array.flags.writeable = False
+    return out
+
+
 def _resistive(p: PlantParameters | ChainModel) -> bool:
     """Whether the load cell is resistive (``K p/(s + p)``: no zero to cancel the integrator)."""
     return isinstance(p, ChainModel) and p.description.sensor.kind != "capacitive"
@@ -409,21 +437,20 @@ class LoopResponse:
             if self._integrating is None:
                 self._rows = kp * ps.C
             return
-        real = _realisation(p)
+        real, eig, left, right = _loop_modes(p)
         self._B = real.B
         # Continuous: (kp s + ki) F(s) = C_F (kp A + ki I)(sI - A)^{-1} B, as C_F B = 0.
         # Deployed: c(z) F_imp(z) = C_F (c1 Phi - kp I)(zI - Phi)^{-1} B, c(z) = c1 z - kp,
         # c1 = kp + ki Ts (the direct term c1 C_F B vanishes too).
-        eig = eigendecomposition(real.A)
         if eig is not None:
-            values, V, W = eig
+            values = eig[0]
             if loop == "continuous":
                 self._poles = values
                 factor = kp * values + ki
             else:
                 self._poles = np.exp(values * self.period_s)
                 factor = (kp + ki * self.period_s) * self._poles - kp
-            self._weights = (real.C_F @ V)[0] * factor * (W @ real.B)[:, 0]
+            self._weights = left * factor * right
             return
         self._poles = None
         if loop == "continuous":
@@ -434,6 +461,20 @@ class LoopResponse:
             self._rows = real.C_F @ (
                 (kp + ki * self.period_s) * self._matrix - kp * np.eye(real.A.shape[0])
             )
+
+    @property
+    def modal_form(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """``(poles, weights)`` of ``L = x^{-d} sum_k weights_k / (x - poles_k)``, or None.
+
+        ``x = j w`` (continuous, ``d = 0``) or ``exp(j w Ts)`` (deployed, ``d`` = delay); None
+        when L is evaluated by direct solves (ill-conditioned modes, resistive load cell).
+        Read-only arrays, for compiled evaluations of the same formula as :meth:`__call__`.
+        """
+        if self._poles is None:
+            return None
+        for array in (self._poles, self._weights):
+            array.flags.writeable = False
+        return self._poles, self._weights
 
     def __call__(self, omega_rad_s: np.ndarray | float) -> np.ndarray:
         """Evaluate L at angular frequencies [rad/s] (any shape; finite at w = 0)."""

@@ -37,19 +37,24 @@ Numerics.
   at a phase crossing; a curve that avoids the horn cannot encircle -1, so the (open-loop
   stable) loop is closed-loop stable. The constraint is the minimum clearance over the grid
   of :func:`sftb_controller.margins.margin_grid`, refined by bounded Brent around every
-  near-lowest grid minimum; its gradient is central differences of the refined minimum
-  (it often sits at a kink, a crossing, so Danskin's rule does not apply). The real floor
+  near-lowest grid minimum (SciPy's algorithm, compiled on the response's modal form); its
+  gradient is central differences of the refined minimum (it often sits at a kink, a
+  crossing, so Danskin's rule does not apply). The real floor
   is then verified with :func:`sftb_controller.margins.loop_margins`; if the grid was
   optimistic the local search is repeated with more safety.
 - Sensitivity maxima come from :func:`sftb_optimizer.sensitivity.max_sensitivities` (the
   figures ``evaluate`` and the verification report) and their gradients by Danskin's rule
-  at each maximising frequency; they need no simulation.
+  at each maximising frequency (:func:`sftb_optimizer.sensitivity.sensitivities_at`);
+  they need no simulation.
+- Differences: a stencil point that would leave a plant field's plausible range is the
+  centre itself (a one-sided difference there).
 - Local search: SLSQP (or trust-constr) from ``starts`` points (the given design, then
   scrambled Sobol points of the box moved onto the ceilings by minimising their violation;
   every start's gains are halved until the margin surrogate holds), optionally after a
   global :func:`scipy.optimize.differential_evolution` whose population is simulated in
   one batch per generation. A search also ends when it stalls, joins an optimum an earlier
-  one found, or stays infeasible (:data:`STALL_ITERATIONS`, :data:`JOIN_TOLERANCE`,
+  one found (the same index, near where that one ended), or stays infeasible
+  (:data:`STALL_ITERATIONS`, :data:`JOIN_TOLERANCE`, :data:`JOIN_DISTANCE`,
   :data:`INFEASIBLE_ITERATIONS`); a final iterate a hair outside the constraints is
   projected back onto them (no simulation needed).
 - When no design within the bounds meets the ceilings (e.g. Table 5 on the true band), the
@@ -77,6 +82,7 @@ from typing import Any
 
 import numpy as np
 import scipy.optimize
+from numba import njit
 from scipy.stats import qmc
 
 from sftb_controller.chirp import ChirpProfile, thesis_chirp
@@ -95,9 +101,9 @@ from sftb_optimizer.robustness import (
     apply_factors,
     robustness_report,
 )
-from sftb_optimizer.sensitivity import BANDS, max_sensitivities, sensitivity_functions
+from sftb_optimizer.sensitivity import BANDS, max_sensitivities, sensitivities_at
 from sftb_optimizer.simulate import intersample_metrics, simulate_batch, simulate_trial
-from sftb_sim.plant import SENSITIVITY_NAMES, PlantParameters
+from sftb_sim.plant import PLAUSIBLE_RANGES, SENSITIVITY_NAMES, PlantParameters
 
 __all__ = [
     "CEILING_SCHEMES",
@@ -195,6 +201,9 @@ CEILING_SAFETY: float = 1e-6
 #: A local search ends when a (nearly) feasible iterate's index is within this fraction
 #: above an optimum an earlier search ended at (at 1e-4 s most starts reach the same one).
 JOIN_TOLERANCE: float = 1e-3
+#: ... and within this distance (largest normalised coordinate difference) of where it ended:
+#: a start on its way to a different, better optimum may pass through the same index level.
+JOIN_DISTANCE: float = 0.05
 #: A local search is abandoned after this many consecutive iterations whose constraint
 #: violation exceeds :data:`ABANDON_VIOLATION`.
 INFEASIBLE_ITERATIONS: int = 20
@@ -520,6 +529,7 @@ def _margin_grid(params: PlantParameters, loop: str, period_s: float) -> np.ndar
         return margin_grid(params, loop, period_s)
 
 
+@njit(cache=True)
 def _scalar_clearance(value: complex, g: float, pm: float) -> float:
     """:func:`margin_clearance` of one value, ``g`` the GM floor as a gain, ``pm`` in rad."""
     r = abs(value)
@@ -527,6 +537,93 @@ def _scalar_clearance(value: complex, g: float, pm: float) -> float:
     alpha = pm * min(max((r - g) / (1.0 - g), 0.0), 1.0) if g < 1.0 else (pm if r >= 1.0 else 0.0)
     clearance = max(g - r, off_axis - alpha)
     return clearance * (1.0 + max(r - 1.0, 0.0)) if clearance < 0.0 else clearance
+
+
+@njit(cache=True)
+def _modal_clearance(w, poles, weights, period_s, delay, g, pm):
+    """Clearance at ``w`` [rad/s] of ``L`` in :attr:`LoopResponse.modal_form`
+    (``period_s`` 0: continuous)."""
+    x = cmath.exp(1j * w * period_s) if period_s > 0.0 else 1j * w
+    total = 0j
+    for k in range(poles.shape[0]):
+        total += weights[k] / (x - poles[k])
+    if delay:
+        total = total / x**delay
+    return _scalar_clearance(total, g, pm)
+
+
+@njit(cache=True)
+def _modal_refine(poles, weights, period_s, delay, g, pm, lo, hi, xatol):
+    """Minimum clearance over ``[lo, hi]`` and where: SciPy's bounded Brent
+    (``minimize_scalar(method="bounded")``, transcribed), then the two ends."""
+    sqrt_eps = math.sqrt(2.2e-16)
+    golden_mean = 0.5 * (3.0 - math.sqrt(5.0))
+    a, b = lo, hi
+    fulc = a + golden_mean * (b - a)
+    nfc, xf = fulc, fulc
+    rat = e = 0.0
+    fx = _modal_clearance(xf, poles, weights, period_s, delay, g, pm)
+    num = 1
+    ffulc = fnfc = fx
+    xm = 0.5 * (a + b)
+    tol1 = sqrt_eps * abs(xf) + xatol / 3.0
+    tol2 = 2.0 * tol1
+    while abs(xf - xm) > (tol2 - 0.5 * (b - a)):
+        golden = True
+        if abs(e) > tol1:  # parabolic fit
+            golden = False
+            r = (xf - nfc) * (fx - ffulc)
+            q = (xf - fulc) * (fx - fnfc)
+            p = (xf - fulc) * q - (xf - nfc) * r
+            q = 2.0 * (q - r)
+            if q > 0.0:
+                p = -p
+            q = abs(q)
+            r = e
+            e = rat
+            if abs(p) < abs(0.5 * q * r) and p > q * (a - xf) and p < q * (b - xf):
+                rat = (p + 0.0) / q
+                x = xf + rat
+                if (x - a) < tol2 or (b - x) < tol2:
+                    rat = tol1 * (1.0 if xm - xf >= 0.0 else -1.0)
+            else:
+                golden = True
+        if golden:
+            e = (a - xf) if xf >= xm else (b - xf)
+            rat = golden_mean * e
+        step = max(abs(rat), tol1)
+        x = xf + (step if rat >= 0.0 else -step)
+        fu = _modal_clearance(x, poles, weights, period_s, delay, g, pm)
+        num += 1
+        if fu <= fx:
+            if x >= xf:
+                a = xf
+            else:
+                b = xf
+            fulc, ffulc = nfc, fnfc
+            nfc, fnfc = xf, fx
+            xf, fx = x, fu
+        else:
+            if x < xf:
+                a = x
+            else:
+                b = x
+            if fu <= fnfc or nfc == xf:
+                fulc, ffulc = nfc, fnfc
+                nfc, fnfc = x, fu
+            elif fu <= ffulc or fulc in (xf, nfc):
+                fulc, ffulc = x, fu
+        xm = 0.5 * (a + b)
+        tol1 = sqrt_eps * abs(xf) + xatol / 3.0
+        tol2 = 2.0 * tol1
+        if num >= 500:
+            break
+    best, where = fx, xf
+    for end in (lo, hi):
+        value = _modal_clearance(end, poles, weights, period_s, delay, g, pm)
+        if value < best or (value == best and end < where):
+            best, where = value, end
+    return best, where
 
 
 # ==============================================================================================
@@ -745,6 +842,10 @@ class _Problem:
         self.log_lo = np.log(self.lo)
         self.log_span = np.log(self.hi) - self.log_lo
         self.plant_index = [i for i, n in enumerate(self.names) if n not in _GAINS]
+        # Where the plant fields leave their plausible ranges (the stencil must stay inside).
+        ranges = np.array([PLAUSIBLE_RANGES.get(n, (0.0, math.inf)) for n in self.names])
+        with np.errstate(divide="ignore"):
+            self.u_range = (np.log(ranges.T) - self.log_lo) / self.log_span
         self.margin_safety = MARGIN_SAFETY
         self.scale = 1.0
         self._cache: dict[bytes, _Point] = {}
@@ -783,15 +884,25 @@ class _Problem:
             design = self._designs[key] = (self.base.replace(**values), kp, ki)
         return design
 
-    def _stencil(self, u: np.ndarray, indices: Sequence[int]) -> list[np.ndarray]:
-        """``u +- h e_i`` for each index (h = FD_STEP in ln x), minus then plus."""
+    def _stencil(
+        self, u: np.ndarray, indices: Sequence[int]
+    ) -> tuple[list[np.ndarray], np.ndarray]:
+        """``u +- h e_i`` for each index (h = FD_STEP in ln x), minus then plus, and the width
+        of each pair (``2 h``; ``h`` where a side would leave the plausible range and is
+        ``u`` itself, a one-sided difference)."""
         points = []
-        for i in indices:
+        widths = np.empty(len(indices))
+        for n, i in enumerate(indices):
+            h = FD_STEP / self.log_span[i]
+            width = 2.0 * h
             for sign in (-1.0, 1.0):
                 v = np.array(u, dtype=float)
-                v[i] += sign * FD_STEP / self.log_span[i]
+                v[i] += sign * h
+                if not self.u_range[0, i] <= v[i] <= self.u_range[1, i]:
+                    v[i], width = u[i], h
                 points.append(v)
-        return points
+            widths[n] = width
+        return points, widths
 
     def _point(self, u: np.ndarray) -> _Point:
         key = np.asarray(u, dtype=float).tobytes()
@@ -843,7 +954,7 @@ class _Problem:
         """Central-difference gradient of :meth:`objective`, one batch for all points."""
         point = self._point(u)
         if point.gradient is None:
-            stencil = self._stencil(u, range(self.size))
+            stencil, widths = self._stencil(u, range(self.size))
             centre = [] if point.objective is not None else [np.asarray(u, dtype=float)]
             values = self.normalised(self.simulate(centre + stencil))
             if centre:
@@ -855,7 +966,7 @@ class _Problem:
             for i, (minus, plus) in enumerate(pairs):
                 ok_m, ok_p = minus < _DIVERGED, plus < _DIVERGED
                 if ok_m and ok_p:
-                    grad[i] = (plus - minus) / (2.0 * h[i])
+                    grad[i] = (plus - minus) / widths[i]
                 elif ok_p and f0 < _DIVERGED:
                     grad[i] = (plus - f0) / h[i]
                 elif ok_m and f0 < _DIVERGED:
@@ -874,10 +985,16 @@ class _Problem:
 
         The minimum often sits at a kink (a gain or phase crossing), so the gradient of the
         refined minimum is taken by differences of refined minima, never by Danskin.
+        Compiled on the response's modal form when it has one.
         """
         cfg = self.config
         g = 10.0 ** (-cfg.min_gm_db / 20.0)
         pm = math.radians(cfg.min_pm_deg)
+        modal = response.modal_form
+        if modal is not None:
+            period = response.period_s if response.loop == "deployed" else 0.0
+            delay = response.delay if response.loop == "deployed" else 0
+            return _modal_refine(*modal, period, delay, g, pm, lo, hi, 1e-10 * hi)
 
         def clearance(w: float) -> float:
             return _scalar_clearance(complex(response(w)), g, pm)
@@ -973,15 +1090,10 @@ class _Problem:
         """Danskin Jacobian of ``ln(ceiling/S)`` with respect to ``u`` (plant variables)."""
         names = list(self.ceilings)
         jac = np.zeros((len(names), self.size))
-        h = FD_STEP / self.log_span
-        stencil = self._stencil(u, self.plant_index)
-        rows = np.arange(len(names))
-        values = []
-        for v in stencil:
-            magnitudes = np.abs(sensitivity_functions(self.design(v)[0], at, names))
-            values.append(-np.log(magnitudes[rows, rows]))
+        stencil, widths = self._stencil(u, self.plant_index)
+        values = [-np.log(np.abs(sensitivities_at(self.design(v)[0], at, names))) for v in stencil]
         for n, i in enumerate(self.plant_index):
-            jac[:, i] = (values[2 * n + 1] - values[2 * n]) / (2.0 * h[i])
+            jac[:, i] = (values[2 * n + 1] - values[2 * n]) / widths[n]
         return jac
 
     def jacobian(self, u: np.ndarray) -> np.ndarray:
@@ -994,8 +1106,8 @@ class _Problem:
         point = self._point(u)
         if point.jacobian is None:
             self.constraints(u)
-            h = FD_STEP / self.log_span
-            stencil = [self.design(v) for v in self._stencil(u, range(self.size))]
+            points, widths = self._stencil(u, range(self.size))
+            stencil = [self.design(v) for v in points]
             rows = np.zeros((len(self.members), self.size))
             for j, (lo, hi, omega) in enumerate(point.margin_at):
                 lo = max(lo, omega * (1.0 - _STENCIL_BRACKET))
@@ -1005,7 +1117,7 @@ class _Problem:
                                  lo, hi)[0]
                     for p, kp, ki in stencil
                 ]  # fmt: skip
-                rows[j] = (np.array(values[1::2]) - np.array(values[0::2])) / (2.0 * h)
+                rows[j] = (np.array(values[1::2]) - np.array(values[0::2])) / widths
             parts = [rows]
             if self.searches_ceilings:
                 parts.append(self.ceiling_jacobian(u, point.ceiling_at))
@@ -1105,7 +1217,7 @@ class _Run:
         self.stage = ""
         self.best_u: np.ndarray | None = None
         self.best_f = math.inf
-        self.optima: list[float] = []
+        self.optima: list[tuple[float, np.ndarray]] = []  # (index, where) of ended searches
         self.status = "optimal"  # or "infeasible" (set by the feasibility stage)
         self.relaxation = 1.0  # factor applied to every ceiling
 
@@ -1165,8 +1277,11 @@ def _local(run: _Run, u0: np.ndarray, stage: str) -> dict[str, Any]:
             raise StopIteration
         if violation <= JOIN_TOLERANCE:
             f = problem.objective(x)
-            for known in run.optima:
-                if known * (1.0 - 0.1 * JOIN_TOLERANCE) <= f <= known * (1.0 + JOIN_TOLERANCE):
+            for known, where in run.optima:
+                if (
+                    known * (1.0 - 0.1 * JOIN_TOLERANCE) <= f <= known * (1.0 + JOIN_TOLERANCE)
+                    and np.max(np.abs(x - where)) <= JOIN_DISTANCE
+                ):
                     outcome = f"joined a known optimum ({known * problem.scale:.6g})"
                     raise StopIteration
         if infeasible_streak >= INFEASIBLE_ITERATIONS:
@@ -1205,7 +1320,7 @@ def _local(run: _Run, u0: np.ndarray, stage: str) -> dict[str, Any]:
     run.offer(x)
     f = problem.objective(x)
     if problem.feasible(x) and f < _DIVERGED:
-        run.optima.append(f)
+        run.optima.append((f, np.array(x, dtype=float)))
     return {
         "stage": stage,
         "objective": f * problem.scale if f < _DIVERGED else math.inf,

@@ -180,13 +180,19 @@ def _cached_modes(p: PlantParameters, _limit: float) -> tuple[np.ndarray, ...] |
 
 
 def _resolvent_products(
-    A: np.ndarray, B: np.ndarray, C: np.ndarray, s: np.ndarray, eig: tuple | None = None
+    A: np.ndarray,
+    B: np.ndarray,
+    C: np.ndarray,
+    s: np.ndarray,
+    eig: tuple | None = None,
+    solve: bool = False,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Return ``C R(s)`` and ``(R(s) B)^T``, each of shape (len(s), n), ``R = (sI - A)^{-1}``.
 
-    ``eig``: :func:`~sftb_controller.loops.eigendecomposition` of ``A`` if already known.
+    ``eig``: :func:`~sftb_controller.loops.eigendecomposition` of ``A`` if already known;
+    ``solve``: batched solves instead (cheaper than the decomposition for a few points).
     """
-    eig = eigendecomposition(A) if eig is None else eig
+    eig = None if solve else eigendecomposition(A) if eig is None else eig
     if eig is not None:
         values, V, W = eig
         inverse_gap = 1.0 / (s[:, np.newaxis] - values)
@@ -199,6 +205,16 @@ def _resolvent_products(
         np.swapaxes(shifted, 1, 2), np.broadcast_to(C.T.astype(complex), (len(s), *C.T.shape))
     )
     return left[..., 0], right[..., 0]
+
+
+def _scaled_derivatives(
+    p: PlantParameters, ss: StateSpace, name: str
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``dA, dB, dC`` of :func:`~sftb_sim.plant.state_space_derivatives` in the scaled states
+    of ``ss`` (shapes (n, n), (n,), (n,))."""
+    T = ss.state_scale
+    dA, dB, dC = state_space_derivatives(p, name)
+    return dA * T[np.newaxis, :] / T[:, np.newaxis], dB[:, 0] / T, dC[0] * T
 
 
 def sensitivity_functions(
@@ -223,19 +239,55 @@ def sensitivity_functions(
     names = _check_names(names)
     omega = np.asarray(omega_rad_s, dtype=float).ravel()
     ss = _plant_model(p)
-    T = ss.state_scale
     left, right = _resolvent_products(ss.A, ss.B, ss.C, 1j * omega, _plant_modes(p))
     G = right @ ss.C[0]
     out = np.empty((len(names), omega.size), dtype=complex)
     for row, name in enumerate(names):
-        dA, dB, dC = state_space_derivatives(p, name)
-        dA = dA * T[np.newaxis, :] / T[:, np.newaxis]
-        dB = dB[:, 0] / T
-        dC = dC[0] * T
+        dA, dB, dC = _scaled_derivatives(p, ss, name)
         i, j = np.nonzero(dA)
         dG = (left[:, i] * right[:, j]) @ dA[i, j] + right @ dC + left @ dB
         out[row] = dG * (getattr(p, name) / G)
     return out
+
+
+def sensitivities_at(
+    p: PlantParameters, omega_rad_s: np.ndarray, names: Sequence[str] = SENSITIVITY_NAMES
+) -> np.ndarray:
+    """``S_{names[k]}(j omega[k])``: each parameter's sensitivity at its own frequency.
+
+    The figures of :func:`sensitivity_functions` at one point per parameter (e.g. where each
+    maximum lies, for Danskin gradients), by direct solves: no eigen-decomposition and no
+    cached model, as for a plant met once.
+
+    Parameters
+    ----------
+    p
+        Plant parameters.
+    omega_rad_s
+        One angular frequency [rad/s] per name.
+    names
+        Parameters, default the thesis's eight.
+
+    Returns
+    -------
+    numpy.ndarray
+        Shape (len(names),), complex, dimensionless.
+    """
+    names = _check_names(names)
+    omega = np.asarray(omega_rad_s, dtype=float).ravel()
+    if omega.size != len(names):
+        raise ValueError(f"omega_rad_s: one frequency per name ({len(names)}, got {omega.size})")
+    ss = plant_state_space(p)
+    left, right = _resolvent_products(ss.A, ss.B, ss.C, 1j * omega, solve=True)
+    terms = [_scaled_derivatives(p, ss, name) for name in names]
+    dA, dB, dC = (np.stack([t[k] for t in terms]) for k in range(3))
+    dG = (
+        np.einsum("ki,kij,kj->k", left, dA, right)
+        + np.einsum("kj,kj->k", right, dC)
+        + np.einsum("ki,ki->k", left, dB)
+    )
+    values = np.array([getattr(p, name) for name in names])
+    return dG * (values / (right @ ss.C[0]))
 
 
 def sensitivity_magnitudes(
