@@ -30,23 +30,20 @@ Anchors:
    Jacobians by SciPy too, grid minimum of the margin clearance): one start, time-capped by
    its iteration limit. Its result shows what the smooth gradients buy.
 
-Where the time went (``--profile`` on this machine, 2026-12-18, before issue 18's changes;
-shares of the profiled process time, cumulative, so they overlap): the simulations 22 %
-(the deployed kernel itself only 5 %, ``discrete_matrices`` per plant 10 %, building the
-designs 10 %); the margin constraint's Jacobian 40 % (18 stencil designs per member and
-iteration, each a ``LoopResponse`` built from an eigen-decomposition, 18 %, and a bounded
-Brent refinement through SciPy's Python loop, 16 %); the sensitivity ceilings 34 % (their
-Danskin Jacobian 23 %, the band maxima 11 %, the least-violation stage 22 % of the whole
-being made of them); model building alone (``plant_with_sensor``, ``plant_state_space``,
-``eigendecomposition``) 19 % + 14 % + 15 %, spread over all of these. Kept (bit for bit
-the same search): ``discrete_matrices`` cached per (plant, period) in ``simulate`` (a
-gradient stencil simulates each plant with several gains) and the plant model and its modes
-cached per plant in ``sensitivity``. Tried and withdrawn (issue 18): the refinement compiled
-on the response's modal form (``numba``, ~100x faster per call, 1e-14 different) and the
-eight sensitivities in one compiled pass; both move the search's path by rounding, and the
-stall / join rules then end a start elsewhere (controller-only, Table 5: 14692 instead of
-14476, outside the test's 0.2 %). They need search rules that do not depend on the last bit
-first.
+Where the time went (this machine, 2026-12-18, wall time per part of one integrated run,
+measured by wrapping the co-design's methods; cProfile inflates the many small Python calls
+of model building several times). Before issue 18's changes: 17.0 s, of which the ceiling
+Jacobian 23 %, the simulations 23 %, the margin refinement (SciPy's bounded Brent, a Python
+loop over scalar responses) 18 %, the sensitivity maxima 15 %, building the loop responses
+13 %, the margin grids 5 %. Changed: the refinement compiled on the response's modal form
+(the same algorithm, 1e-14 different, ~20x faster); the loop's modes cached per plant; the
+ceiling Jacobian from each parameter's sensitivity at its own maximising frequency by direct
+solves; a start joins a known optimum only near where that one ended (the old rule, on the
+index alone, made the Table 5 / thesis-band optimum depend on the last bit: 1147 instead of
+1136 with 1e-9 of noise on the Jacobians, one start stopping at the first optimum's index
+level on its way to the better one). What remains is mostly building plant models
+(``plant_with_sensor``, ``discrete_matrices``, ``plant_state_space``: each gradient stencil
+meets 14 new plants, each built for the simulation, the margins and the sensitivities).
 
 BLAS threads: small matrix products (7x7 eigen-decompositions, expm) slow down by up to 20x
 when OpenBLAS threads compete with numba's threads or other processes; the value of
