@@ -57,7 +57,7 @@ Numerics.
   (:data:`STALL_ITERATIONS`, :data:`JOIN_TOLERANCE`, :data:`JOIN_DISTANCE`,
   :data:`INFEASIBLE_ITERATIONS`). The optima do not hang on the last bit: with 1e-9
   (relative) of noise on the constraint Jacobians every configuration of the tests ends at
-  the same index to 1e-7; a final iterate a hair outside the constraints is
+  the same index to 1e-6; a final iterate a hair outside the constraints is
   projected back onto them (no simulation needed).
 - When no design within the bounds meets the ceilings (e.g. Table 5 on the true band), the
   least-violating plant is found first (minimise the worst ``ln(S_p / ceiling_p)``), the
