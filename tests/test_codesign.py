@@ -151,6 +151,15 @@ def test_controller_only_cannot_change_the_ceilings_verdict():
 # ---------------------------------------------------------------------------------- starts
 
 
+def test_a_start_at_a_plausible_range_edge_is_differenced_one_sided():
+    # b1's search limit is the edge of its plausible range (1e5 N*s/m): the gradient stencil
+    # once stepped beyond it and the plant refused the value (ParameterError).
+    config = CodesignConfig(starts=1, max_iterations=2, report_samples=0)
+    result = optimize_design(NOMINAL.replace(b1=1e5), 5e-8, 1.4e-5, PROFILE, config)
+    assert result.initial["parameters"]["b1"] == 1e5
+    assert math.isfinite(result.objective_final)
+
+
 def test_thesis_gains_are_scaled_down_until_the_floor_holds():
     assert not closed_loop_poles(NOMINAL, *THESIS_GAINS, "deployed").stable
     kp, ki, halvings = stabilise_gains(NOMINAL, *THESIS_GAINS)

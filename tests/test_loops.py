@@ -224,6 +224,23 @@ def test_direct_solve_fallback_matches_modal_evaluation(monkeypatch):
         )
 
 
+def test_modal_form_reproduces_the_response_solved_directly(monkeypatch):
+    # L = x^-d sum_k w_k / (x - p_k), the form the co-design's compiled refinement evaluates.
+    omega = np.geomspace(0.1, math.pi / 1e-4, 50)
+    cases = [("continuous", 1e-4, 1), ("deployed", 1e-4, 1), ("deployed", 1e-3, 2)]
+    formula = []
+    for loop, period_s, delay in cases:
+        poles, weights = LoopResponse(NOMINAL, KP, KI, loop, period_s, delay).modal_form
+        x = 1j * omega if loop == "continuous" else np.exp(1j * omega * period_s)
+        d = 0 if loop == "continuous" else delay
+        formula.append((weights / (x[:, None] - poles)).sum(axis=1) * x ** (-d))
+    monkeypatch.setattr(loops, "EIGENVECTOR_COND_LIMIT", 0.0)  # direct solves
+    for case, expected in zip(cases, formula, strict=True):
+        solved = LoopResponse(NOMINAL, KP, KI, *case)
+        assert solved.modal_form is None
+        np.testing.assert_allclose(solved(omega), expected, rtol=1e-8)
+
+
 def test_transition_matrix_matches_expm():
     A = plant_with_sensor(TABLE7).A
     for period_s in (1e-4, 1e-3):

@@ -13,6 +13,7 @@ from sftb_optimizer.sensitivity import (
     band_omega,
     matlab_colon,
     max_sensitivities,
+    sensitivities_at,
     sensitivity_functions,
     sensitivity_grid,
     sensitivity_magnitudes,
@@ -217,6 +218,22 @@ def test_modal_evaluation_matches_direct_solves_on_30k_points():
         fast = sensitivity_functions(p, omega)
         reference = _direct_sensitivities(p, omega)
         np.testing.assert_allclose(fast, reference, rtol=1e-8)
+
+
+def test_sensitivities_at_are_each_parameters_function_at_its_own_frequency():
+    # The co-design's Danskin gradients: S_p at the frequency of p's maximum, one per name.
+    omega = 2 * math.pi * np.array([1.0, 3.0, 7.0, 12.0, 20.0, 31.0, 44.0, 50.0])
+    for p in (NOMINAL, TABLE7):
+        reference = _direct_sensitivities(p, omega)  # (names, frequencies)
+        np.testing.assert_allclose(sensitivities_at(p, omega), np.diag(reference), rtol=1e-8)
+    names = ("b1", "kt")
+    np.testing.assert_allclose(
+        sensitivities_at(TABLE7, omega[:2], names),
+        np.diag(_direct_sensitivities(TABLE7, omega[:2], names)),
+        rtol=1e-8,
+    )
+    with pytest.raises(ValueError, match=r"^omega_rad_s: one frequency per name"):
+        sensitivities_at(NOMINAL, omega[:3])
 
 
 def test_direct_solve_fallback(monkeypatch):
