@@ -396,10 +396,19 @@ class ControllerNode:
             self.node.get_logger().warning(response.message)
             return response
         self.sup.profile, self.sup.profile_origin_ns = profile, None
-        self.sup.reset()
+        if self.mode == "realtime":
+            # Nothing resets a rig with the trial: the law keeps its integral (the command
+            # holding the loop's equilibrium, which the DC-blind load cell does not show), so
+            # the chirp starts bumplessly from that equilibrium; zeroing it stepped the
+            # command by that much (1.25e-4 V, ~1.6 kPa, 13.7 Pa*s of IAE). A twin's reset
+            # (its sample stamped 0, armed here) still starts the episode at rest.
+            at = "from the loop's state"
+        else:
+            self.sup.reset()
+            at = "loop at rest"
         self.sup.arm()  # the trial's handshake: its sample stamped 0 starts the episode
         response.success = True
-        response.message = f"profile {profile.kind if profile else 'cleared'}; loop at rest"
+        response.message = f"profile {profile.kind if profile else 'cleared'}; {at}"
         self.node.get_logger().info(response.message)
         return response
 
