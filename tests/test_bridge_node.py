@@ -242,6 +242,38 @@ def test_can_bridge_publishes_exactly_the_rigs_samples(peer, can_loop):
         assert running[kind] == started[kind], f"{kind} while the loop ran"
 
 
+def test_a_late_command_is_published_with_the_instant_it_acts_from(peer, can_loop):
+    """A command sent on more than a period after its sample's stamp: the bridge publishes
+    ``late_command`` (its header, and the first sample instant after it was sent)."""
+    from sensor_msgs.msg import TimeReference
+
+    from sftb_msgs.msg import ActuatorCommand
+
+    late: list = []
+    peer.node.create_subscription(TimeReference, "late_command", late.append, sample_qos())
+    wait_for(lambda: peer.count() >= 10, 20.0, "the loop running")
+    with peer.lock:
+        newest = peer.samples[-1].header.stamp
+    period_ns = round(PERIOD_S * 1e9)
+    stamp_ns = newest.sec * 10**9 + newest.nanosec - 10 * period_ns  # 10 periods old at least
+    cmd = ActuatorCommand(command_v=1e-4, unsaturated_v=1e-4)
+    cmd.header.stamp.sec, cmd.header.stamp.nanosec = divmod(stamp_ns, 10**9)
+    with peer.lock:
+        peer.pub.publish(cmd)
+    sent_ns = time.time_ns()
+
+    def ours() -> list:
+        return [m for m in list(late) if m.header.stamp == cmd.header.stamp]
+
+    wait_for(lambda: bool(ours()), 10.0, "the late command's TimeReference")
+    msg = ours()[0]
+    acts_ns = msg.time_ref.sec * 10**9 + msg.time_ref.nanosec
+    periods, rest = divmod(acts_ns - stamp_ns, period_ns)
+    assert rest == 0 and periods >= 11, (periods, rest)  # after its sample's next instant
+    assert acts_ns - period_ns < time.time_ns() and acts_ns > sent_ns - 5e9
+    assert msg.source == "sftb-bridge"
+
+
 def test_can_bridge_watchdogs(peer, can_loop, capfd):
     bridge, rig = can_loop
     wait_for(lambda: peer.count() >= 30, 20.0, "30 samples")

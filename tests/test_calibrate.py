@@ -420,3 +420,57 @@ def test_the_twin_node_loads_the_calibrated_file(procs, ros_node, tmp_path):
     ros_node.create_subscription(PlantMsg, "/sftb/plant_parameters", seen.append, latched)
     spin_until(ros_node, lambda: seen, what="the twin's plant parameters")
     assert PlantParameters.from_msg(seen[-1]) == TRUE
+
+
+def test_late_commands_act_when_the_bridge_says(tmp_path, capsys):
+    """A rig trial whose commands partly acted late (the bridge's ``late_command``): the model
+    applies each when it acted. Oracle: the fake rig's own physics (not the twin's), driven
+    with the rule a rig follows (at each sample instant the newest command that has arrived),
+    noise-free."""
+    from rclpy.serialization import serialize_message
+    from sensor_msgs.msg import FluidPressure, TimeReference
+
+    from sftb_msgs.msg import ActuatorCommand
+    from sftb_sim.fake_rig import FAKE_RIG_DEFAULTS, RigPhysics
+
+    period_ns, n = 2_000_000, 600
+    rig_params = FAKE_RIG_DEFAULTS.replace(noise_variance=0.0)
+    t = np.arange(n) * period_ns * 1e-9
+    u = np.where(np.arange(n) < 50, 0.0, 4e-4 * np.sin(2 * np.pi * (3 * t + 10 * t**2)))
+    rng = np.random.default_rng(5)
+    late = {int(k): int(rng.integers(1, 3)) for k in rng.choice(np.arange(60, n - 5), 80, False)}
+    physics, newest, y = RigPhysics(rig_params, period_ns * 1e-9), -1, []
+    arrives = {m: m + 1 + late.get(m, 0) for m in range(n)}  # the instant it acts from
+    for k in range(n):
+        y.append(physics.sensed_pa())
+        newest = max([newest, *(m for m in range(max(0, k - 4), k) if arrives[m] == k)])
+        physics.step(u[newest] if newest >= 0 else 0.0)
+    base = 1_800_000_000 * 10**9  # wall-clock stamps
+    path = tmp_path / "late.mcap"
+    sample, command, timing = FluidPressure(), ActuatorCommand(), TimeReference()
+    meta = {"period_s": "0.002", "delay": "1", "source": '"rig"'}
+    with TrialRecording(path, meta) as rec:
+        for k in range(n):
+            stamp = base + k * period_ns
+            for msg in (sample, command, timing):
+                msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp, 10**9)
+            sample.fluid_pressure, command.command_v = float(y[k]), float(u[k])
+            rec.write("/sftb/load_cell", TYPES["load_cell"], serialize_message(sample), stamp,
+                      stamp + 100_000)  # fmt: skip
+            rec.write("/sftb/command", TYPES["command"], serialize_message(command), stamp,
+                      stamp + 500_000)  # fmt: skip
+            if k in late:
+                acts = stamp + (1 + late[k]) * period_ns
+                timing.time_ref.sec, timing.time_ref.nanosec = divmod(acts, 10**9)
+                rec.write("/sftb/late_command", "sensor_msgs/msg/TimeReference",
+                          serialize_message(timing), stamp, acts)  # fmt: skip
+    trial = read_trial(path)
+    assert trial.late_commands == len(late) == 80
+    predicted = predict_load_cell(rig_params, trial)
+    scale = float(np.max(np.abs(y)))
+    assert scale > 100.0  # Pa: the commands moved the rig
+    np.testing.assert_allclose(predicted, y, rtol=0, atol=1e-6 * scale)
+    as_sent = predict_load_cell(rig_params, dataclasses.replace(trial, grid_command_v=None))
+    assert np.max(np.abs(as_sent - y)) > 0.01 * scale  # the late commands matter
+    assert main([str(path), "--fit", "b1"]) in (0, 1)
+    assert "80 command(s) reached the rig late" in capsys.readouterr().err

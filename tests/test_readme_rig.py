@@ -73,10 +73,9 @@ def run_trial(procs, command: str, cwd: Path, started: list) -> float:
     return float(re.search(r"IAE ([-+.\deE]+) Pa\*s", out.stdout).group(1))
 
 
-def check_calibration(procs, command: str, cwd: Path, hidden: dict[str, float]) -> str:
-    """The calibration runs and reports narrow intervals (MAX_CI_HALF_WIDTH); returns ""
-    when the fake rig's hidden parameters lie within them, else what missed (a known
-    failure, issue 15: one fresh-clone run fitted sensor_gain 1.27 [1.198, 1.341] for 1.1)."""
+def check_calibration(procs, command: str, cwd: Path, hidden: dict[str, float]) -> None:
+    """The calibration runs, its intervals hold the fake rig's hidden parameters and are
+    narrow (MAX_CI_HALF_WIDTH)."""
     out = subprocess.run(shlex.split(command), capture_output=True, text=True, timeout=300,
                          env=procs.env, cwd=str(cwd))  # fmt: skip
     if out.returncode == 1 and "the loop stalled there" in out.stderr:
@@ -87,14 +86,11 @@ def check_calibration(procs, command: str, cwd: Path, hidden: dict[str, float]) 
     fitted = fitted_parameters(out.stdout)
     names = command.split("--fit", 1)[1].split()[0].split(",")
     assert sorted(fitted) == sorted(names), out.stdout
-    missed = []
     for name, (value, low, high) in fitted.items():
-        if not low <= hidden[name] <= high:
-            missed.append(f"{name}: {hidden[name]} not in [{low}, {high}]")
+        assert low <= hidden[name] <= high, (name, hidden[name], out.stdout + out.stderr)
         assert high - value <= MAX_CI_HALF_WIDTH * value, out.stdout
         assert value - low <= MAX_CI_HALF_WIDTH * value, out.stdout
     assert (cwd / command.split("--out", 1)[1].split()[0]).is_file()
-    return "; ".join(missed)
 
 
 def run_codesign(procs, command: str, cwd: Path) -> tuple[float, float, float]:
@@ -102,12 +98,6 @@ def run_codesign(procs, command: str, cwd: Path) -> tuple[float, float, float]:
     gains, at the design, the verification tolerance) [Pa*s] from its summary."""
     out = subprocess.run(shlex.split(command), capture_output=True, text=True, timeout=600,
                          env=procs.env, cwd=str(cwd))  # fmt: skip
-    if out.returncode == 1 and "not pushed: the live trial does not match the prediction" in (
-        out.stdout
-    ):
-        # The product's own refusal: on a loaded machine late commands add delay the model does
-        # not have, and the aggressive design (GM ~6.5 dB) answers it; nothing was pushed.
-        pytest.skip(f"the verification trial did not match the fitted model: {out.stdout}")
     assert out.returncode == 0, out.stdout + out.stderr
     assert "pushed: yes" in out.stdout, out.stdout
     number = r"([-+.\deE]+)"
@@ -134,9 +124,7 @@ def test_the_readme_rig_path_runs_as_printed(procs, tmp_path):
     started = list(running.values())
     for command in commands[4:7]:
         run_trial(procs, command, tmp_path, started)
-    if missed := check_calibration(procs, commands[7], tmp_path, hidden):
-        # Known (issue 15 stays open): the rest is a design on that fitted model.
-        pytest.xfail(f"the calibration missed the fake rig's parameters: {missed}")
+    check_calibration(procs, commands[7], tmp_path, hidden)
 
     # The optimizer again, on the fitted model (Ctrl-C the first one: one per namespace).
     first = running.pop("sftb-optimizer")

@@ -22,6 +22,7 @@ import pytest
 from conftest import spin_until
 from rosbags.highlevel import AnyReader
 from test_bridge_node import Lines, free_udp_port, wait_for
+from test_readme_rig import realtime_allowed
 
 pytestmark = pytest.mark.ros
 
@@ -184,17 +185,17 @@ def test_udp_rig_trial_recorded_on_the_wall_clock_and_a_lost_rig_aborts(procs, r
     assert meta["status"] == "aborted" and "no measurement" in meta["message"]
 
 
-@pytest.mark.xfail(
-    strict=False,
-    reason=(
-        "known (issue 15 stays open): the in-process virtual-bus stand-in rig skipped 16-23 %"
-        " of its 2-ms samples in the fresh-clone runs, and a rig trial lacking more than 5 % "
-        "of its samples now fails, as it should"
-    ),
-)
 def test_can_rig_trial_on_the_virtual_bus(procs, ros_node, ros_env, tmp_path, monkeypatch):
     """The same rig class on python-can's virtual bus, with the bridge in this process (a
-    virtual bus links buses of one process only)."""
+    virtual bus links buses of one process only), both at the README's ``--rt-priority 50``.
+
+    Without it the rig's sample clock skipped 12 % of its 2-ms instants on this loaded 2-core
+    machine (p99 lateness 39 ms: the test process preempted by others), 6.4 % with only the
+    rig's thread real-time (it then waits for the GIL held by a preempted ordinary thread),
+    0.2 % with the rig, the bridge's reader and its executor real-time (max 5 ms late: the
+    GIL's switch interval; measured 2026-12-18)."""
+    if not realtime_allowed():
+        pytest.skip("the rig's and the bridge's threads need SCHED_FIFO, not permitted here")
     import can
     import rclpy
     from rclpy.context import Context
@@ -218,32 +219,39 @@ def test_can_rig_trial_on_the_virtual_bus(procs, ros_node, ros_env, tmp_path, mo
         "stats_period_s": 0.0,
     }
     context = Context()
-    rclpy.init(context=context, domain_id=int(ros_env["ROS_DOMAIN_ID"]))
-    bridge = BridgeNode(
-        "bridge", "/sftb", can_bus=bridge_bus, context=context,
-        parameter_overrides=[Parameter(k, value=v) for k, v in params.items()],
-    )  # fmt: skip
-    executor = SingleThreadedExecutor(context=context)
-    executor.add_node(bridge.node)
     stop = threading.Event()
-
-    def spin() -> None:
-        while not stop.is_set():
-            executor.spin_once(timeout_sec=0.02)
-
-    spinner = threading.Thread(target=spin, daemon=True)
     rig = FakeRig(RigPhysics(FAKE_RIG_DEFAULTS, PERIOD_S, seed=1), CanTransport(rig_bus, layout))
+    # The threads started here (DDS's, the bridge's reader, its executor, the rig's sample
+    # clock) inherit SCHED_FIFO 50, as the README's processes; the processes started after
+    # (controller, optimizer, sftb-trial) run as in test_udp_rig_trial_...
+    policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
+    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
     try:
+        rclpy.init(context=context, domain_id=int(ros_env["ROS_DOMAIN_ID"]))
+        bridge = BridgeNode(
+            "bridge", "/sftb", can_bus=bridge_bus, context=context,
+            parameter_overrides=[Parameter(k, value=v) for k, v in params.items()],
+        )  # fmt: skip
+        executor = SingleThreadedExecutor(context=context)
+        executor.add_node(bridge.node)
+
+        def spin() -> None:
+            while not stop.is_set():
+                executor.spin_once(timeout_sec=0.02)
+
+        spinner = threading.Thread(target=spin, daemon=True)
         bridge.start()
         spinner.start()
         rig.start()
+    finally:
+        os.sched_setscheduler(0, policy, param)
+    try:
         start_controller_and_optimizer(procs, ros_node, tmp_path)
         out = run(procs, "sftb-trial", *chirp_args(1.0), "--trial-id", "can-ok", "--json")
-        assert out.returncode == 0, out.stdout + out.stderr
+        clock = f"the rig: {rig.samples} samples sent, {rig.skipped} instants skipped (late)"
+        assert out.returncode == 0, out.stdout + out.stderr + clock
         result = json.loads(out.stdout)
-        assert result["status"] == "ok", result["message"]
-        # In one process the rig's sample clock shares the GIL with the bridge and this test's
-        # executor: on the loaded CI machine it skipped half its samples (261 of 501).
+        assert result["status"] == "ok", (result["message"], clock)
         check_rig_recording(result, 1.0)
         assert rig.commands >= result["samples"]
         assert math.isfinite(result["iae"])

@@ -26,7 +26,13 @@ leaves a hole, never a shifted sample). The controller answered nothing there, s
 held the last command: the model holds it over a gap of at most 10 samples
 (``MAX_GAP_PERIODS``; a longer one is refused) (or uses a command recorded at a
 missing sample's grid time) and the residual skips the missing samples; a rig's sample that
-no recorded command answers holds the command before it too. A command stamped
+no recorded command answers holds the command before it too. A command that acted late (the bridge's
+``late_command`` topic, sensor_msgs/TimeReference: the stamp of the sample it answers and the
+sample instant it acted from, recorded with the trial) is placed when it acted: the rig
+applies the newest command that has arrived, so the one before stays in force until then,
+and a command overtaken by the next one never acts (measured on a loaded machine: trials
+with 54-725 late commands of ~800 fitted with a residual 7-76 x the noise as recorded, 1.0 x
+placed). A command stamped
 inside the trial but off the grid (e.g. the controller's safe answer to a silent rig) is a
 command the model cannot place: such a recording is refused, naming the stamp.
 
@@ -215,9 +221,13 @@ class RecordedTrial:
     grid_index: np.ndarray | None = field(default=None, repr=False)
     """Each sample's place on the period grid from the first sample (None: 0, 1, 2, ...)."""
     grid_command_v: np.ndarray | None = field(default=None, repr=False)
-    """The command over every grid period (held over gaps) [V] (None: ``command_v``)."""
+    """The command acting over every grid period (held over gaps, late ones placed when they
+    acted) [V] (None: ``command_v``)."""
     unanswered: int = 0
     """A rig trial's samples no recorded command answers (the last command held) [count]."""
+    late_commands: int = 0
+    """A rig trial's commands that acted one or more samples late (the bridge's
+    ``late_command``; the model applies each when it acted) [count]."""
     at_rest: bool = True
     """Started at rest (a twin's trial); else in equilibrium under its first command with
     an unknown load-cell state (a rig's trial, see the module docstring)."""
@@ -306,7 +316,10 @@ def read_trial(
         If the file cannot be read, lacks a topic, or its samples are uneven or unanswered.
     """
     ns = "/" + namespace.strip("/")
-    topics = {name: f"{ns}/{name}" for name in ("load_cell", "command", "controller_state")}
+    topics = {
+        name: f"{ns}/{name}"
+        for name in ("load_cell", "command", "controller_state", "late_command")
+    }
     try:
         messages = read_messages(path, topics.values())
         metadata = read_metadata(path).get(TRIAL_METADATA, {})
@@ -370,7 +383,9 @@ def read_trial(
         )
     grid_index = np.concatenate([[0], np.cumsum(periods)])
     grid_command = _grid_commands(path, stamps, grid_index, commands, period_ns)
+    late = _late_slots(grouped["late_command"], stamps, grid_index, period_ns)
     unanswered = int(missing.size)  # a rig's: the controller did not answer, the rig held
+    on_grid = bool(grid_index[-1] + 1 > stamps.size or unanswered or late)
     if delay is None:
         delay = int(json.loads(metadata["delay"])) if "delay" in metadata else 1
     if delay < 0:
@@ -390,9 +405,10 @@ def read_trial(
             (float(samples[int(s)].variance) for s in stamps), default=0.0
         ),
         at_rest=not rig,
-        grid_index=grid_index if grid_index[-1] + 1 > stamps.size or unanswered else None,
-        grid_command_v=grid_command if grid_index[-1] + 1 > stamps.size or unanswered else None,
+        grid_index=grid_index if on_grid else None,
+        grid_command_v=_as_acted(grid_command, late) if on_grid else None,
         unanswered=unanswered,
+        late_commands=len(late),
     )
 
 
@@ -425,6 +441,45 @@ def _grid_commands(
     for i in range(1, out.size):  # the rig holds the last command over a gap
         if math.isnan(out[i]):
             out[i] = out[i - 1]
+    return out
+
+
+def _late_slots(
+    records: list, stamps: np.ndarray, grid_index: np.ndarray, period_ns: int
+) -> dict[int, int]:
+    """Grid slot of each late command's sample -> how many periods late it acted [count]
+    (the bridge's ``late_command``: ``time_ref`` the sample instant it acted from, one
+    period after its sample's stamp when on time)."""
+    slot = {int(s): int(g) for s, g in zip(stamps, grid_index, strict=True)}
+    out = {}
+    for r in records:
+        k = slot.get(_stamp_ns(r.message))
+        acts_ns = int(r.message.time_ref.sec) * 1_000_000_000 + int(r.message.time_ref.nanosec)
+        late = round((acts_ns - _stamp_ns(r.message)) / period_ns) - 1
+        if k is not None and late > 0:
+            out[k] = max(late, out.get(k, 0))
+    return out
+
+
+def _as_acted(grid_command: np.ndarray, late: dict[int, int]) -> np.ndarray:
+    """The command acting over each grid period when some arrived late [V]: the rig applies
+    the newest command that has arrived (slot ``m``'s from ``m + late[m]`` on), so a late
+    command leaves the one before in force, and one overtaken by the next never acts."""
+    if not late:
+        return grid_command
+    arrives = np.arange(grid_command.size)
+    for k, n in late.items():
+        arrives[k] += n
+    out = np.empty_like(grid_command)
+    newest = -1
+    by_arrival = sorted(range(grid_command.size), key=lambda m: (arrives[m], m))
+    i = 0
+    for j in range(grid_command.size):
+        while i < len(by_arrival) and arrives[by_arrival[i]] <= j:
+            newest = max(newest, by_arrival[i])
+            i += 1
+        # before any command arrived the rig held the one before the recording: the first
+        out[j] = grid_command[max(newest, 0)]
     return out
 
 
@@ -960,6 +1015,13 @@ def main(argv: list[str] | None = None) -> int:
                 print(
                     f"sftb-calibrate: note: {trial.path}: {trial.unanswered} sample(s) with no "
                     "recorded answer: the command before is held over them",
+                    file=sys.stderr,
+                )
+            if trial.late_commands:
+                print(
+                    f"sftb-calibrate: note: {trial.path}: {trial.late_commands} command(s) "
+                    "reached the rig late (the bridge's late_command): the model applies each "
+                    "from the sample it acted at",
                     file=sys.stderr,
                 )
             if trial.missing:

@@ -296,6 +296,9 @@ class FakeRig:
         Sample instants missed because the process was late [count].
     commands : int
         Commands received [count].
+    stale : int
+        Sample instants at which no command had arrived since the previous one (the loop's
+        answer was late: the actuator held the one before) [count].
     silent : threading.Event
         Set: send no samples (the physics keeps running); clear: resume.
     """
@@ -304,7 +307,7 @@ class FakeRig:
         if not (math.isfinite(io_delay_s) and io_delay_s >= 0.0):
             raise ValueError(f"io_delay: must be finite and >= 0 s (got {io_delay_s!r})")
         self.physics, self.transport, self.io_delay_s = physics, transport, float(io_delay_s)
-        self.samples = self.skipped = self.commands = 0
+        self.samples = self.skipped = self.commands = self.stale = 0
         self.command_v = SAFE_COMMAND_V
         self.silent = threading.Event()
         self._pending: deque[tuple[float, float]] = deque()  # (arrival [s], command [V])
@@ -354,8 +357,11 @@ class FakeRig:
             next_s += period
 
     def _apply_due(self, instant_s: float) -> None:
+        fresh = False
         while self._pending and self._pending[0][0] + self.io_delay_s <= instant_s:
             self.command_v = self._pending.popleft()[1]
+            fresh = True
+        self.stale += not fresh and self.commands > 0
 
 
 def _parse_set(items: Sequence[str]) -> dict[str, float]:
@@ -448,7 +454,8 @@ def main(argv: list[str] | None = None) -> int:
     rig.stop()
     transport.close()
     print(f"sftb-fake-rig: {rig.samples} samples sent, {rig.skipped} skipped (late), "
-          f"{rig.commands} commands", file=sys.stderr)  # fmt: skip
+          f"{rig.commands} commands, {rig.stale} sample instants without a new one",
+          file=sys.stderr)  # fmt: skip
     return 0
 
 

@@ -8,9 +8,16 @@ each valid sample from the rig stamped on the rig's sample clock when it carries
 number (see :mod:`sftb_sim.bridge.core`), else with its receive time (node clock); each command is
 calibrated, range-checked and sent to the rig from the executor thread.  Malformed frames
 and out-of-range or non-finite readings are counted and never published; the counters are
-logged every ``stats_period_s`` and at exit.  Watchdogs (see :mod:`sftb_sim.bridge.core`)
-put the actuator to ``safe_command_v`` when the rig or the controller goes silent, and the
-bridge sends the safe value once more when it exits.
+logged every ``stats_period_s`` and at exit.  A command the bridge sends on more than one
+period after its sample's stamp (it acts on the rig one or more samples later than the loop's
+delay says) is published on ``late_command`` (the stats' ``late_commands`` count those that
+arrived that late)
+(sensor_msgs/TimeReference: ``header`` the command's, so its stamp is the sample it answers;
+``time_ref`` the first sample instant after it was sent, ``stamp + ceil(latency / period) *
+period``, from which the rig acts on it), so that a recording tells when each command acted
+(``sftb-calibrate`` places them so); on time, nothing is published.  Watchdogs (see
+:mod:`sftb_sim.bridge.core`) put the actuator to ``safe_command_v`` when the rig or the
+controller goes silent, and the bridge sends the safe value once more when it exits.
 
 Transports: :mod:`sftb_sim.bridge.daq` (CAN, UDP, NI-DAQmx, LabJack); frame layouts and
 calibration: :mod:`sftb_sim.bridge.codec`.  A test runs the bridge in-process on a
@@ -342,7 +349,7 @@ class BridgeNode:
     ) -> None:
         import rclpy.node
         from rcl_interfaces.msg import ParameterDescriptor
-        from sensor_msgs.msg import FluidPressure
+        from sensor_msgs.msg import FluidPressure, TimeReference
 
         from sftb_msgs.msg import ActuatorCommand
 
@@ -387,6 +394,10 @@ class BridgeNode:
 
         reliable = sample_qos()
         self.pub_sample = node.create_publisher(FluidPressure, "load_cell", sample_writer_qos(True))
+        self.pub_late = node.create_publisher(
+            TimeReference, "late_command", sample_writer_qos(True)
+        )
+        self._late_msg = TimeReference(source="sftb-bridge")
         node.create_subscription(ActuatorCommand, "command", self._on_command, reliable)
 
     # --- life cycle -------------------------------------------------------------------------
@@ -504,6 +515,15 @@ class BridgeNode:
             )
             return
         self._send(out)
+        # Late: sent more than a period after its sample (the rig first, then this check).
+        sent_ns = self.node.get_clock().now().nanoseconds
+        period_ns = round(self.params["period"] * 1e9)
+        if stamp_ns and not msg.safe and sent_ns - stamp_ns > period_ns:
+            late = self._late_msg
+            late.header = msg.header
+            acts_ns = stamp_ns - (-(sent_ns - stamp_ns) // period_ns) * period_ns
+            late.time_ref.sec, late.time_ref.nanosec = divmod(acts_ns, 1_000_000_000)
+            self.pub_late.publish(late)
 
     def _watchdog(self) -> None:
         if not self._running:
