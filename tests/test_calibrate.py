@@ -24,6 +24,7 @@ from sftb_optimizer.calibrate import (
 )
 from sftb_optimizer.mcap_io import TrialRecording
 from sftb_optimizer.simulate import simulate_trial
+from sftb_optimizer.trial_checks import late_command_note
 from sftb_sim.plant import PlantParameters, load_params_file, write_params_file
 from sftb_sim.twin_core import LOCKSTEP_MAX_IN_FLIGHT, unit_noise
 
@@ -474,3 +475,8 @@ def test_late_commands_act_when_the_bridge_says(tmp_path, capsys):
     assert np.max(np.abs(as_sent - y)) > 0.01 * scale  # the late commands matter
     assert main([str(path), "--fit", "b1"]) in (0, 1)
     assert "80 command(s) reached the rig late" in capsys.readouterr().err
+    # What the optimizer adds to a verification's verdict on the rig.
+    assert late_command_note(str(path), "/sftb") == (
+        "80 command(s) acted late on the rig in its recording"
+    )
+    assert late_command_note(str(path), "/other") == ""

@@ -102,7 +102,7 @@ def run_codesign(procs, command: str, cwd: Path) -> tuple[float, float, float]:
     assert "pushed: yes" in out.stdout, out.stdout
     number = r"([-+.\deE]+)"
     start, final = re.search(rf"objective {number} -> {number}", out.stdout).groups()
-    tolerance = re.search(rf"within the tolerance {number}\)", out.stdout).group(1)
+    tolerance = re.search(rf"within the tolerance {number}[;)]", out.stdout).group(1)
     return float(start), float(final), float(tolerance)
 
 

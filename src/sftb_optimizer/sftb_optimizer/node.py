@@ -54,6 +54,7 @@ from sftb_optimizer.trial_checks import (
     check_new_trial_id,
     check_starts,
     floors_at_least,
+    late_command_note,
     rig_sample_problem,
     start_violations,
     trial_timeout_s,
@@ -1132,9 +1133,11 @@ class OptimizerNode:
         )
         if live_value is not None:
             out.live_iae = float(live_value)
+            late = late_command_note(out.mcap_path, self.namespace) if self.source == "rig" else ""
             messages.append(
                 f"live {config.objective} {live_value:.6g} vs predicted {predicted:.6g} "
-                f"({'within' if matches else 'outside'} the tolerance {tolerance:.3g})"
+                f"({'within' if matches else 'outside'} the tolerance {tolerance:.3g}"
+                + (f"; {late}, which the prediction does not have)" if late else ")")
             )
         reasons = []
         if goal.push:

@@ -365,3 +365,33 @@ def rig_sample_problem(stamps_ns: np.ndarray, period_s: float) -> str:
             f"most {MAX_MISSING_FRACTION:.0%}): the loop did not keep its period"
         )
     return ""
+
+
+def late_command_note(mcap_path: str, namespace: str) -> str:
+    """What a rig trial's recording says about commands that acted late ("" when none).
+
+    The bridge publishes each command it sent on more than a period after its sample
+    (``late_command``, see :mod:`sftb_sim.bridge.node`); a prediction assumes every command
+    acts one sample after its sample, so a live result with many is not the model's loop.
+
+    Parameters
+    ----------
+    mcap_path
+        The trial's recording.
+    namespace
+        The loop's namespace.
+
+    Returns
+    -------
+    str
+        E.g. ``"37 command(s) acted late on the rig in its recording"``, or "".
+    """
+    from sftb_optimizer.mcap_io import McapFormatError, summarize
+
+    topic = f"/{namespace.strip('/')}/late_command".replace("//", "/")
+    try:
+        counts = {t.topic: t.count for t in summarize(mcap_path).topics}
+    except (McapFormatError, OSError):
+        return ""
+    late = counts.get(topic, 0)
+    return f"{late} command(s) acted late on the rig in its recording" if late else ""
