@@ -135,14 +135,17 @@ def check_mcap_readable(path: str) -> dict[str, int]:
 
 def test_udp_rig_trial_recorded_on_the_wall_clock_and_a_lost_rig_aborts(procs, ros_node, tmp_path):
     bridge_port = free_udp_port()
+    # Real time as in the README where permitted: on this loaded machine an ordinary fake
+    # rig skipped 5.6 % of its 2-ms instants once (a trial lacking > 5 % fails).
+    rt = ["--rt-priority", "50"] if realtime_allowed() else []
     rig = procs.start(
-        "sftb-fake-rig", "--port", "0", "--bridge-port", str(bridge_port), "--period",
+        "sftb-fake-rig", *rt, "--port", "0", "--bridge-port", str(bridge_port), "--period",
         str(PERIOD_S), "--io-delay", "0.0002", "--pressure-gain", str(GAIN_PA),
         "--pressure-offset", str(OFFSET_PA),
     )  # fmt: skip
     ready = json.loads(rig.stdout.readline())["ready"]
     bridge = procs.start(
-        "sftb-bridge", "--ros-args", "-p", "adapter:=udp", "-p", f"period:={PERIOD_S}",
+        "sftb-bridge", *rt, "--ros-args", "-p", "adapter:=udp", "-p", f"period:={PERIOD_S}",
         "-p", f"udp_bind_port:={bridge_port}", "-p", f"udp_peer_port:={ready['port']}",
         "-p", f"pressure_gain:={GAIN_PA}", "-p", f"pressure_offset:={OFFSET_PA}",
         "-p", f"watchdog_periods:={WATCHDOG_PERIODS}",
