@@ -41,7 +41,8 @@ import time
 from pathlib import Path
 
 import numpy as np
-from bench_live import start, stop
+
+from sftb_sim.supervise import ProcessGroup
 
 #: Samples at each end of the run left out of the loss count [s], after the last of the
 #: recorder's subscriptions started and before the first ended (SIGINT stops them in turn).
@@ -190,11 +191,12 @@ def main() -> int:
         gains = ["-p", "kp:=5e-8", "-p", "ki:=5e-7"] if args.period <= 2e-4 else [
             "-p", "kp:=1e-8", "-p", "ki:=5e-8"
         ]  # fmt: skip
+        group, quiet = ProcessGroup(env), Path(os.devnull)
         procs = {
-            "twin": start(env, "sftb-twin", *rt),
-            "controller": start(env, "sftb-controller", *rt, *gains),
-            "recorder": start(
-                env, "sftb-mcap", "record", "--out", str(out), stdout=subprocess.PIPE
+            "twin": group.start("sftb-twin", *rt, log=quiet),
+            "controller": group.start("sftb-controller", *rt, *gains, log=quiet),
+            "recorder": group.start(
+                "sftb-mcap", "record", "--out", str(out), stderr=subprocess.DEVNULL
             ),
         }
         rss: dict[str, list[int]] = {name: [] for name in procs}
@@ -219,8 +221,8 @@ def main() -> int:
                 time.sleep(1.0)
         finally:
             # The recorder first, so that it does not log the loop's shutdown as losses.
-            stop([procs["recorder"]])
-            stop([procs["controller"], procs["twin"]])
+            group.stop([procs["recorder"]])
+            group.stop_all()
         result = analyse(out, args.period)
 
     base = {name: v[min(max(len(v) // 10, 10), len(v) - 1)] for name, v in rss.items()}

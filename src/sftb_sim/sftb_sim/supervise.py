@@ -44,13 +44,16 @@ class ProcessGroup:
             The command and its arguments.
         log
             File for its stdout and stderr together (created, truncated); None: both are
-            pipes in text mode, for the caller to read.
+            pipes in text mode, for the caller to read (or what ``stdout`` / ``stderr``
+            say: a pipe nobody reads fills and blocks the process).
         **kwargs
             Further :class:`subprocess.Popen` arguments (``env``, ``cwd`` ...).
         """
         env = kwargs.pop("env", self.env)
         if log is None:
-            streams: dict[str, Any] = {"stdout": subprocess.PIPE, "stderr": subprocess.PIPE}
+            streams: dict[str, Any] = {
+                name: kwargs.pop(name, subprocess.PIPE) for name in ("stdout", "stderr")
+            }
             proc = subprocess.Popen(
                 list(args), env=env, text=True, start_new_session=True, **streams, **kwargs
             )
@@ -77,8 +80,7 @@ class ProcessGroup:
         return path.read_text(errors="replace")[-chars:]
 
     def stop_all(self, dump_stacks: bool = False) -> None:
-        """End every process still running: SIGINT to its session, SIGKILL after
-        :data:`STOP_GRACE_S`; each one is waited for (no zombies, no stale DDS peers).
+        """End every process still running (:meth:`stop`).
 
         Parameters
         ----------
@@ -86,14 +88,27 @@ class ProcessGroup:
             First ask each running process for its threads' stacks (SIGUSR1, which the
             project's nodes print to stderr): what a hung node was doing.
         """
-        running = [p for p in self.started if p.poll() is None]
+        self.stop(self.started, dump_stacks)
+
+    def stop(self, procs: Sequence[subprocess.Popen], dump_stacks: bool = False) -> None:
+        """End ``procs`` (of this group): SIGINT to each one's session, SIGKILL after
+        :data:`STOP_GRACE_S`; each one is waited for (no zombies, no stale DDS peers).
+
+        Parameters
+        ----------
+        procs
+            The processes to end, e.g. a recorder before the loop it records.
+        dump_stacks
+            As for :meth:`stop_all`.
+        """
+        running = [p for p in procs if p.poll() is None]
         if dump_stacks and running:
             for proc in running:
                 _signal(proc, signal.SIGUSR1, group=False)
             time.sleep(STACKS_S)
         for proc in running:
             _signal(proc, signal.SIGINT)
-        for proc in self.started:
+        for proc in procs:
             try:
                 proc.wait(timeout=STOP_GRACE_S)
             except subprocess.TimeoutExpired:
