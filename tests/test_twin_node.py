@@ -97,10 +97,18 @@ def test_lockstep_runs_ahead_by_the_delay_and_retransmits_the_unanswered(procs, 
     for m, stamp in zip(got, stamps(), strict=True):
         assert first.setdefault(stamp, m.fluid_pressure) == m.fluid_pressure  # same values
 
+    episode = got[0].header.frame_id  # a command answers a sample by echoing its header
+    assert episode == "load_cell#1"  # the twin's first episode
+    stale = ActuatorCommand(command_v=1e-3)
+    stale.header.frame_id = "load_cell#0"  # stamped 0 too, of another episode: not an answer
+    pub.publish(stale)
+    settle(0.3)
+    assert set(stamps()) <= {k * period_ns for k in range(out)}
     for answered in range(2):
         got.clear()
         cmd = ActuatorCommand()
         cmd.header.stamp.nanosec = answered * period_ns
+        cmd.header.frame_id = episode
         cmd.command_v = 1e-3
         pub.publish(cmd)
         settle(0.5)  # the next sample at once, then retransmissions of the unanswered
@@ -167,7 +175,7 @@ def test_commands_beyond_the_actuator_envelope_are_clipped_and_counted(procs, ro
             return
         got[stamp] = msg.fluid_pressure
         cmd = ActuatorCommand(command_v=answer["u"])
-        cmd.header.stamp = msg.header.stamp
+        cmd.header = msg.header  # stamp and episode, as the controller answers
         pub.publish(cmd)
 
     ros_node.create_subscription(FluidPressure, "/sftb/load_cell", on_sample, sample_qos())

@@ -41,7 +41,10 @@ message rate rather than one round trip per step, with the same samples (the ari
 not depend on when a command arrives). Commands are taken in stamp order. Samples that get no
 answer within ``retransmit_s`` of wall time are published again on the channels still waiting
 (same stamps, same values), so a lost message or a late-starting controller never stalls the
-loop.
+loop. Every episode (the start, each reset) has its own sample frame id,
+``load_cell#<episode>`` (:func:`episode_frame_id`), and a command answers a sample by echoing
+its header: a command of an earlier episode still in flight at a reset (stamped 0 too) is
+ignored, not taken as the answer to the new episode's sample 0.
 Real time: a wall-clock timer at the period; the twin advances over the real elapsed time
 (whole periods, each channel's latest command held) and counts late steps.
 """
@@ -143,6 +146,12 @@ PLANT_PARAMETERS = tuple(
 )
 
 
+def episode_frame_id(prefix: str, episode: int) -> str:
+    """The frame id of an episode's load-cell samples, e.g. ``left/load_cell#3``; a
+    controller echoes it in its command."""
+    return f"{prefix}load_cell#{episode}"
+
+
 def build_parser() -> argparse.ArgumentParser:
     """Command-line interface of ``sftb-twin``."""
     return node_parser(
@@ -215,6 +224,8 @@ class TwinNode:
         self.remaining = int(cfg["run_steps"]) or -1  # samples still to publish; -1: forever
         self.late_steps = 0
         self.rejected_commands = 0
+        self.stale_commands = 0  # answers to an earlier episode's samples (lockstep)
+        self.episode = 1  # the samples' episode: the start, then one more per reset
         self.clipped_commands = 0  # outside ACTUATOR_LIMITS_V, clipped (since the last reset)
         self.ignored_commands = 0  # while a foreign node published on a command topic
         self.controller_name = cfg["controller"]
@@ -277,7 +288,7 @@ class TwinNode:
 
         prefix = f"{name}/" if name else ""
         sample = FluidPressure()
-        sample.header.frame_id = f"{prefix}load_cell"
+        sample.header.frame_id = episode_frame_id(prefix, self.episode)
         node, qos = self.node, self._qos
         channel = _Channel(
             name,
@@ -556,6 +567,10 @@ class TwinNode:
         self.clipped_commands = self.ignored_commands = 0
         if self.chain is not None:
             response.message += f", disturbances: {', '.join(signals) or 'none'}"
+        self.episode += 1
+        for channel in self.channels:
+            prefix = f"{channel.name}/" if channel.name else ""
+            channel.msg.header.frame_id = episode_frame_id(prefix, self.episode)
         self.node.get_logger().info(response.message)
         if self.mode == "lockstep":
             self._start_lockstep()
@@ -625,6 +640,9 @@ class TwinNode:
             return
         if self.mode == "realtime":
             channel.command_v = self._clip(u)
+            return
+        if msg.header.frame_id != channel.msg.header.frame_id:
+            self.stale_commands += 1  # an answer to an earlier episode's sample
             return
         stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
         if not channel.unanswered or stamp_ns != channel.unanswered[0][0]:
