@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 
 from sftb_controller.node import EXAMPLE_GAINS
+from sftb_optimizer.optimizer_client import client_node
 from sftb_sim.rosutil import apply_network_defaults
 from sftb_sim.supervise import ProcessGroup
 
@@ -139,46 +140,37 @@ def ready_checks(profile: str, namespace: str) -> list[tuple[str, str, str]]:
     return checks
 
 
-def wait_ready(group: ProcessGroup, checks: list[tuple[str, str, str]], timeout_s: float) -> str:
-    """Wait until every check holds; "" when ready, else what is missing (or who exited)."""
-    import rclpy
-    from rclpy.context import Context
+def wait_ready(
+    group: ProcessGroup, node, checks: list[tuple[str, str, str]], timeout_s: float
+) -> str:
+    """Wait until every check holds, spinning ``node``; "" when ready, else what is missing
+    (or who exited)."""
     from rclpy.executors import SingleThreadedExecutor
-    from rclpy.signals import SignalHandlerOptions
 
-    context = Context()
-    # Ctrl-C stays a KeyboardInterrupt for main(), which stops the nodes.
-    rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.NO)
-    try:
-        node = rclpy.create_node("sftb_up", context=context, start_parameter_services=False)
-        executor = SingleThreadedExecutor(context=context)
-        executor.add_node(node)
-        deadline = time.monotonic() + timeout_s
-        missing = list(checks)
-        while missing:
-            if dead := group.exited():
-                return "; ".join(
-                    f"{' '.join(p.args)} exited with {p.returncode}:\n{group.log_tail(p)}"
-                    for p in dead
-                )
-            if time.monotonic() > deadline:
-                return "not on the graph after {:g} s: {}".format(
-                    timeout_s, ", ".join(f"{what} ({name})" for _, name, what in missing)
-                )
-            executor.spin_once(timeout_sec=0.2)
-            services = {name for name, _ in node.get_service_names_and_types()}
-            missing = [
-                (kind, name, what)
-                for kind, name, what in missing
-                if not (
-                    name in services
-                    if kind == "service"
-                    else node.count_publishers(name) > 0 and node.count_subscribers(name) > 0
-                )
-            ]
-        return ""
-    finally:
-        rclpy.try_shutdown(context=context)
+    executor = SingleThreadedExecutor(context=node.context)
+    executor.add_node(node)
+    deadline = time.monotonic() + timeout_s
+    missing = list(checks)
+    while missing:
+        if dead := group.exited():
+            return "; ".join(group.exit_report(p) for p in dead)
+        if time.monotonic() > deadline:
+            return "not on the graph after {:g} s: {}".format(
+                timeout_s, ", ".join(f"{what} ({name})" for _, name, what in missing)
+            )
+        executor.spin_once(timeout_sec=0.2)
+        services = {name for name, _ in node.get_service_names_and_types()}
+        missing = [
+            (kind, name, what)
+            for kind, name, what in missing
+            if not (
+                name in services
+                if kind == "service"
+                else node.count_publishers(name) > 0 and node.count_subscribers(name) > 0
+            )
+        ]
+    executor.remove_node(node)
+    return ""
 
 
 def next_steps(profile: str) -> str:
@@ -250,7 +242,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"sftb-up {args.profile}: starting {len(commands)} nodes; logs in {out / 'logs'}")
     try:
         start_loop(group, commands, out / "logs")
-        problem = wait_ready(group, ready_checks(args.profile, args.namespace), args.ready_timeout)
+        checks = ready_checks(args.profile, args.namespace)
+        with client_node("sftb-up") as node:  # Ctrl-C stays a KeyboardInterrupt for us
+            problem = wait_ready(group, node, checks, args.ready_timeout)
         if problem:
             print(f"sftb-up: the loop did not come up: {problem}", file=sys.stderr)
             return 1
@@ -262,11 +256,7 @@ def main(argv: list[str] | None = None) -> int:
         while not (dead := group.exited()):
             time.sleep(0.2)
         for proc in dead:
-            print(
-                f"sftb-up: {' '.join(proc.args)} exited with {proc.returncode}; stopping the "
-                f"others. Its log ends:\n{group.log_tail(proc)}",
-                file=sys.stderr,
-            )
+            print(f"sftb-up: {group.exit_report(proc)}\nstopping the others", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print("sftb-up: stopping them all", file=sys.stderr)

@@ -79,6 +79,10 @@ class ProcessGroup:
             return ""
         return path.read_text(errors="replace")[-chars:]
 
+    def exit_report(self, proc: subprocess.Popen) -> str:
+        """That ``proc`` exited, with its exit code and the end of its log."""
+        return f"{' '.join(proc.args)} exited with {proc.returncode}:\n{self.log_tail(proc)}"
+
     def stop_all(self, dump_stacks: bool = False) -> None:
         """End every process still running (:meth:`stop`).
 

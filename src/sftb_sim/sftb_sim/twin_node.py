@@ -146,10 +146,10 @@ PLANT_PARAMETERS = tuple(
 )
 
 
-def episode_frame_id(prefix: str, episode: int) -> str:
-    """The frame id of an episode's load-cell samples, e.g. ``left/load_cell#3``; a
-    controller echoes it in its command."""
-    return f"{prefix}load_cell#{episode}"
+def episode_frame_id(channel: str, episode: int) -> str:
+    """The frame id of an episode's load-cell samples on ``channel`` ("" for the SFTB's),
+    e.g. ``left/load_cell#3``; a controller echoes it in its command."""
+    return f"{channel}/load_cell#{episode}" if channel else f"load_cell#{episode}"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -288,7 +288,7 @@ class TwinNode:
 
         prefix = f"{name}/" if name else ""
         sample = FluidPressure()
-        sample.header.frame_id = episode_frame_id(prefix, self.episode)
+        sample.header.frame_id = episode_frame_id(name, self.episode)
         node, qos = self.node, self._qos
         channel = _Channel(
             name,
@@ -569,8 +569,7 @@ class TwinNode:
             response.message += f", disturbances: {', '.join(signals) or 'none'}"
         self.episode += 1
         for channel in self.channels:
-            prefix = f"{channel.name}/" if channel.name else ""
-            channel.msg.header.frame_id = episode_frame_id(prefix, self.episode)
+            channel.msg.header.frame_id = episode_frame_id(channel.name, self.episode)
         self.node.get_logger().info(response.message)
         if self.mode == "lockstep":
             self._start_lockstep()
