@@ -323,3 +323,22 @@ def test_a_lockstep_twin_holding_after_the_trial_is_routine_a_silence_mid_trial_
     assert not realtime.trip_is_routine(last_ns, TS)  # a rig's silence is always a fault
     assert not realtime.trip_is_routine(0, TS)
     assert realtime.trip_is_routine(None, TS)  # the bridge or the rig is not up yet
+
+
+def test_a_twins_own_sample_0_before_the_trials_does_not_use_up_the_handshake():
+    """A twin that has just come up sends its sample 0; the trial's reset follows at once
+    with another sample 0. Both start the episode (the trial's last, from rest); once the
+    episode moves past stamp 0 the handshake is spent and a stray stamp-0 sample is dropped
+    (a fresh-clone run looped for 36 s on the trial's dropped sample 0)."""
+    sup = supervisor()
+    sup.setpoint_pa = 1000.0
+    for k in range(5):
+        sup.on_sample(k * 100_000, 0.0)  # the loop before the trial
+    sup.arm()
+    assert sup.on_sample(0, 3.0).fault_code == FAULT_NONE  # the new twin's own sample 0
+    trial = sup.on_sample(0, 7.0)  # the trial's sample 0
+    fresh = supervisor()
+    fresh.setpoint_pa = 1000.0
+    assert trial == fresh.on_sample(0, 7.0)  # from rest
+    assert sup.on_sample(100_000, 7.0).fault_code == FAULT_NONE
+    assert sup.on_sample(0, 9.0) is None  # no handshake left

@@ -255,6 +255,7 @@ class LoopSupervisor:
         self._safe_v = float(safe_command_v)
         self._max_gap_ns = max_gap_s * 1e9
         self._armed = False  # the trial's handshake: the next stamp-0 sample starts an episode
+        self._arm_used = False  # a stamp-0 sample has started an episode under the handshake
         self._resync = False  # the partner was silent: the next sample may start anywhere
         self.unsafe_reason: str | None = None  # gains found unsafe: answer safe until set
         self.foreign_reason: str | None = None  # a foreign publisher on a loop topic
@@ -277,8 +278,18 @@ class LoopSupervisor:
         return self._safe_v
 
     def arm(self) -> None:
-        """Let the next sample stamped 0 start an episode (the trial's handshake)."""
-        self._armed = True
+        """Let the next sample stamped 0 start an episode (the trial's handshake). It holds
+        until that episode moves past stamp 0: a twin that has just come up can send its own
+        sample 0 just before the trial's, which then starts the episode again."""
+        self._armed, self._arm_used = True, False
+
+    def _use_arm(self, stamp_ns: int) -> None:
+        """The handshake after an answered sample: used by a stamp-0 one, spent once the
+        episode it started moves on (an earlier episode's late samples leave it as it is)."""
+        if stamp_ns == 0:
+            self._arm_used = self._armed
+        elif self._arm_used:
+            self._armed = self._arm_used = False
 
     def resync(self) -> None:
         """Let the next sample start anywhere, stamp 0 or far ahead (the partner was silent
@@ -419,7 +430,7 @@ class LoopSupervisor:
             return None
         if held:  # retransmissions included: the answers given before are not safe now
             self._newest_ns = stamp_ns if restart else max(stamp_ns, newest or 0)
-            self._armed = self._armed and stamp_ns != 0
+            self._use_arm(stamp_ns)
             self._resync = False
             if self.foreign_reason is not None:
                 return self.fault(
@@ -434,7 +445,9 @@ class LoopSupervisor:
                 f"measurement at {stamp_ns} ns is not finite ({pressure_pa})", pressure_pa,
             )  # fmt: skip
         if restart:
+            armed, used = self._armed, self._arm_used
             self.reset()  # a new episode (stamp 0, handshake) or a resynchronised stream
+            self._armed, self._arm_used = armed, used
             gap = ""
         elif newest is not None and (stamp_ns < newest or answered is not None):
             what = "went backwards" if stamp_ns < newest else "repeated with another value"
@@ -443,7 +456,7 @@ class LoopSupervisor:
                 f"measurement stamp {what} ({stamp_ns} ns after {newest} ns)", pressure_pa,
             )  # fmt: skip
         self._newest_ns = stamp_ns
-        self._armed = self._armed and stamp_ns != 0  # the handshake's episode has started
+        self._use_arm(stamp_ns)
         self._resync = False
         code, text = (FAULT_STAMP_ORDER, gap) if gap else (FAULT_NONE, "")
         if self._pending_rejection:
@@ -483,7 +496,7 @@ class LoopSupervisor:
         self.pi.reset()
         self._recent.clear()
         self._newest_ns = None
-        self._armed = self._resync = False
+        self._armed = self._resync = self._arm_used = False
 
 
 __all__ = [
