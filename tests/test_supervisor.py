@@ -342,3 +342,21 @@ def test_a_twins_own_sample_0_before_the_trials_does_not_use_up_the_handshake():
     assert trial == fresh.on_sample(0, 7.0)  # from rest
     assert sup.on_sample(100_000, 7.0).fault_code == FAULT_NONE
     assert sup.on_sample(0, 9.0) is None  # no handshake left
+
+
+def test_sample_0_sent_again_after_a_safe_hold_starts_the_loop():
+    """A controller that comes up holds safe until its model's publisher is named; the twin,
+    which ignored that answer (the controller's own writer not yet named either), sends
+    sample 0 again: it must be answered from rest, not dropped as an unannounced episode
+    (a fresh-clone run stalled on it for 60 s)."""
+    sup = supervisor()
+    sup.setpoint_pa = 1000.0
+    sup.hold_safe("a new model awaits its publisher's name")
+    assert sup.on_sample(0, 5.0).fault_code == FAULT_GAINS_UNSAFE
+    assert sup.on_sample(0, 5.0).fault_code == FAULT_GAINS_UNSAFE  # again, still held
+    sup.reconfigure(sup.pi.config)  # the model is judged: the gains pass, the hold ends
+    fresh = supervisor()
+    fresh.setpoint_pa = 1000.0
+    assert sup.on_sample(0, 5.0) == fresh.on_sample(0, 5.0)
+    assert sup.on_sample(100_000, 6.0) == fresh.on_sample(100_000, 6.0)
+    assert sup.on_sample(0, 7.0) is None  # a stepped stamp 0 again: no episode unannounced

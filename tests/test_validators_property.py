@@ -442,8 +442,10 @@ def test_samples_never_give_a_bad_command_and_bad_ones_change_nothing(events, lo
             stamp == 0
             and newest is not None
             and not (stamp in recent and recent[stamp].measurement_pa == pressure)
+            and not (newest == 0 and stamp not in recent)
         ):
-            # no trial handshake: a stamp-0 sample is dropped, the law untouched (issue 13)
+            # no trial handshake: a stamp-0 sample is dropped, the law untouched (issue 13),
+            # unless stamp 0 is still the newest and its answer was a fault (sent again)
             assert out is None and sup.pi.integral_v == integral
             rejected = True
             continue

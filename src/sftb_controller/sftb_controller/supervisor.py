@@ -416,7 +416,11 @@ class LoopSupervisor:
             return answered  # lockstep retransmission: answer again, don't step twice
         newest = self._newest_ns
         restart = newest is not None and (stamp_ns == 0 or stamp_ns - newest > self._max_gap_ns)
-        if restart and not (self._resync or (self._armed and stamp_ns == 0)):
+        # Stamp 0 again after an answer that was not stepped (a safe hold's, a fault's, one
+        # forgotten at a gain change): the partner may not have taken it and sends it again,
+        # so it starts the episode as a first stamp 0 does (dropping it stalled the loop).
+        again = stamp_ns == 0 and newest == 0 and answered is None
+        if restart and not (self._resync or again or (self._armed and stamp_ns == 0)):
             self.rejected_samples += 1
             why = (
                 "stamped 0 without a trial's handshake (not an episode start)"
