@@ -7,7 +7,7 @@ Run from the repository root (after ``. ros_ws/env.sh``)::
 Run with ``--profile`` to print where the co-design's time goes (cProfile, process time,
 the 25 most expensive calls by cumulative time) after the figures.
 
-Problem: the defaults of :class:`sftb_optimizer.codesign.CodesignConfig` (integrated mode,
+Problem: the defaults of :class:`sftb_optimizer.design.codesign.CodesignConfig` (integrated mode,
 relative ceilings on the true 1-50 Hz band, deployed loop at Ts = 1e-4 s with one sample of
 delay, GM >= 6 dB, PM >= 45 deg, 8 starts), from the thesis's nominal design (its gains
 halved until the floor holds). Goal: <= 5 s wall time on 2 cores and <= 1.5 x its
@@ -65,11 +65,11 @@ import numpy as np
 import scipy.optimize
 from timing import best_time, machine_flop_rate
 
-import sftb_optimizer.codesign as codesign_module
+import sftb_optimizer.design.codesign as codesign_module
 from sftb_controller.chirp import thesis_chirp
 from sftb_controller.loops import LoopResponse
 from sftb_controller.margins import loop_margins, margin_grid
-from sftb_optimizer.codesign import (
+from sftb_optimizer.design.codesign import (
     DESIGN_VARIABLES,
     CodesignConfig,
     margin_clearance,
@@ -77,8 +77,8 @@ from sftb_optimizer.codesign import (
     sensitivity_ceilings,
     stabilise_gains,
 )
-from sftb_optimizer.sensitivity import max_sensitivities
-from sftb_optimizer.simulate import simulate_trial
+from sftb_optimizer.design.sensitivity import max_sensitivities
+from sftb_optimizer.design.simulate import simulate_trial
 from sftb_sim.plant import PlantParameters
 
 GOAL_S = 5.0

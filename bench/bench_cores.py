@@ -38,8 +38,8 @@ from scipy.integrate import solve_ivp
 from timing import best_time, machine_flop_rate
 
 from sftb_controller.chirp import thesis_chirp
-from sftb_optimizer.sensitivity import sensitivity_functions
-from sftb_optimizer.simulate import simulate_batch, simulate_trial
+from sftb_optimizer.design.sensitivity import sensitivity_functions
+from sftb_optimizer.design.simulate import simulate_batch, simulate_trial
 from sftb_sim.plant import (
     SENSITIVITY_NAMES,
     PlantParameters,

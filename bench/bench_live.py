@@ -114,7 +114,7 @@ def lockstep(node, trials: int, pids: list[int]) -> tuple[list[float], list[floa
     CPU time per step [s] of the processes ``pids`` and of this one (the client), summed
     over the timed trials."""
     from sftb_controller.chirp import thesis_chirp
-    from sftb_optimizer.live import LoopClient
+    from sftb_optimizer.ros.live import LoopClient
 
     client = LoopClient(node)
     client.wait_ready()
@@ -144,7 +144,7 @@ def realtime(node, executor, duration_s: float, period_s: float) -> tuple[int, i
     from rclpy.serialization import deserialize_message
 
     from sftb_msgs.msg import ControllerState
-    from sftb_optimizer.mcap_io import leading_stamp_ns
+    from sftb_optimizer.recording.mcap_io import leading_stamp_ns
     from sftb_sim.rosutil import sample_qos
 
     raw: list[bytes] = []

@@ -75,7 +75,7 @@ def bench_writer(samples: int = 50_000) -> None:
     from mcap.writer import Writer
     from rclpy.serialization import serialize_message
 
-    from sftb_optimizer.mcap_io import McapWriter, channel_metadata, message_definition
+    from sftb_optimizer.recording.mcap_io import McapWriter, channel_metadata, message_definition
 
     msgs = loop_messages()
     cdr = {}
@@ -172,8 +172,8 @@ def record_once(rate: float, executor_name: str, batch: int) -> tuple[dict, dict
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.experimental import EventsExecutor
 
-    from sftb_optimizer.mcap_io import McapWriter, summarize
-    from sftb_optimizer.recorder import Recorder
+    from sftb_optimizer.recording.mcap_io import McapWriter, summarize
+    from sftb_optimizer.recording.recorder import Recorder
 
     context = Context()
     rclpy.init(context=context)
@@ -252,8 +252,8 @@ def trial_once(client, record_node, how: str, seed: int) -> tuple[float, float, 
     process's CPU time per step [s], whether every sample of each loop topic is in the
     file)."""
     from sftb_controller.chirp import thesis_chirp
-    from sftb_optimizer.mcap_io import TrialRecording, read_messages
-    from sftb_optimizer.recorder import Recorder, RecorderThread
+    from sftb_optimizer.recording.mcap_io import TrialRecording, read_messages
+    from sftb_optimizer.recording.recorder import Recorder, RecorderThread
 
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "trial.mcap"
@@ -288,7 +288,7 @@ def bench_trials(trials: int) -> None:
     import rclpy
     from rclpy.context import Context
 
-    from sftb_optimizer.live import LoopClient
+    from sftb_optimizer.ros.live import LoopClient
     from sftb_sim.rosutil import apply_network_defaults
 
     apply_network_defaults()

@@ -113,8 +113,8 @@ def analyse(path: Path, period_s: float) -> dict[str, float]:
     from rclpy.serialization import deserialize_message
 
     from sftb_msgs.msg import ControllerState
-    from sftb_optimizer.mcap_cli import RECORDING_METADATA
-    from sftb_optimizer.mcap_io import leading_stamp_ns, read_metadata
+    from sftb_optimizer.cli.mcap_cli import RECORDING_METADATA
+    from sftb_optimizer.recording.mcap_io import leading_stamp_ns, read_metadata
 
     stamps: dict[str, list[int]] = {"load_cell": [], "command": [], "controller_state": []}
     received: dict[int, int] = {}

@@ -1,4 +1,9 @@
-"""Shared fixtures: an isolated ROS environment and processes cleaned up by PID."""
+"""Shared fixtures: an isolated ROS environment and processes cleaned up by PID.
+
+The folder says the kind: ``tests/unit`` starts no ROS process, every test in ``tests/ros``
+gets the ``ros`` marker here (its loops run on the wall clock: one at a time), and
+``tests/support`` holds the fakes, peers and checks both use (on the path by pyproject).
+"""
 
 from __future__ import annotations
 
@@ -17,7 +22,8 @@ from sftb_sim.rosutil import apply_network_defaults
 from sftb_sim.supervise import ProcessGroup
 
 ROOT = Path(__file__).resolve().parents[1]
-TESTS = ROOT / "tests"
+SUPPORT = ROOT / "tests" / "support"
+ROS_TESTS = ROOT / "tests" / "ros"
 
 # The test process's own participants run with the project's defaults too (Fast DDS reads
 # its profiles file once, when the process creates its first participant).
@@ -25,6 +31,15 @@ apply_network_defaults()
 
 # One DDS domain per test session, so concurrent runs on a machine don't see each other.
 SESSION_DOMAIN_ID = str(random.Random(os.getpid()).randrange(100, 200))
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """The ``ros`` marker from the folder: every test under ``tests/ros`` has it, no other."""
+    for item in items:
+        if item.path.is_relative_to(ROS_TESTS):
+            item.add_marker(pytest.mark.ros)
+        elif item.get_closest_marker("ros") is not None:
+            raise pytest.UsageError(f"{item.nodeid}: a ROS test belongs in tests/ros")
 
 
 @pytest.fixture(scope="session", autouse=True)
@@ -111,6 +126,43 @@ def ros_node(ros_env: dict[str, str]):
     finally:
         node.destroy_node()
         rclpy.shutdown(context=context)
+
+
+#: Gains of the loop fixture: GM 18.7 dB, PM 53 deg on the nominal deployed loop (1e-4 s, d = 1).
+LOOP_KP, LOOP_KI = 7e-8, 7e-7
+
+
+@pytest.fixture
+def twin_loop(procs: Processes, ros_node):
+    """Start the lockstep loop and wait until it has met: ``twin_loop(twin=..., kp=...)``.
+
+    Starts ``sftb-twin`` (``twin``: its ``-p name:=value`` arguments), ``sftb-controller``
+    with ``kp``, ``ki`` and ``controller`` arguments and, with ``optimizer_out``, an
+    ``sftb-optimizer`` writing there; returns name -> process once the graph shows what
+    ``sftb-up twin`` waits for (the test fails naming what is missing, or who exited).
+    """
+    from sftb_optimizer.cli.up import ready_checks, wait_ready
+
+    def start(*, twin=(), controller=(), kp=LOOP_KP, ki=LOOP_KI, optimizer_out=None):
+        started = {
+            "twin": procs.start("sftb-twin", "--ros-args", *twin),
+            "controller": procs.start(
+                "sftb-controller", "--ros-args", "-p", f"kp:={kp}", "-p", f"ki:={ki}",
+                *controller,
+            ),
+        }  # fmt: skip
+        checks = ready_checks("twin", "/sftb")
+        if optimizer_out is None:
+            checks = [c for c in checks if not c[1].startswith("/sftb/optimizer/")]
+        else:
+            started["optimizer"] = procs.start(
+                "sftb-optimizer", "--ros-args", "-p", f"out_dir:={optimizer_out}"
+            )
+        if problem := wait_ready(procs, ros_node, checks, 60.0):
+            pytest.fail(f"the lockstep loop did not come up: {problem}")
+        return started
+
+    return start
 
 
 def spin_until(node, predicate, timeout_s: float = 30.0, what: str = "a condition") -> None:

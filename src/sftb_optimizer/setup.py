@@ -18,15 +18,15 @@ setup(
     license="Apache-2.0",
     entry_points={
         "console_scripts": [
-            "sftb-codesign = sftb_optimizer.cli:main",
-            "sftb-mcap = sftb_optimizer.mcap_cli:main",
-            "sftb-optimizer = sftb_optimizer.node:main",
-            "sftb-demo = sftb_optimizer.demo:main",
-            "sftb-calibrate = sftb_optimizer.calibrate:main",
-            "sftb-disturbance = sftb_optimizer.disturbance_cli:main",
-            "sftb-trial = sftb_optimizer.trial_cli:main",
-            "sftb-optimize = sftb_optimizer.optimize_cli:main",
-            "sftb-up = sftb_optimizer.up:main",
+            "sftb-codesign = sftb_optimizer.cli.codesign_cli:main",
+            "sftb-mcap = sftb_optimizer.cli.mcap_cli:main",
+            "sftb-optimizer = sftb_optimizer.ros.node:main",
+            "sftb-demo = sftb_optimizer.cli.demo:main",
+            "sftb-calibrate = sftb_optimizer.calibration.calibrate:main",
+            "sftb-disturbance = sftb_optimizer.cli.disturbance_cli:main",
+            "sftb-trial = sftb_optimizer.cli.trial_cli:main",
+            "sftb-optimize = sftb_optimizer.cli.optimize_cli:main",
+            "sftb-up = sftb_optimizer.cli.up:main",
         ]
     },
 )

@@ -22,7 +22,7 @@ Anti-windup modes:
 
 The per-sample arithmetic lives in the numba kernel :func:`pi_step`, which the controller
 node (through :class:`PIController`) and the optimizer's jitted loop simulation
-(``sftb_optimizer.simulate``) both call, so live and offline trials run the same code.
+(``sftb_optimizer.design.simulate``) both call, so live and offline trials run the same code.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-# Disturbance-rejection figures of one channel (sftb_optimizer.disturbance.disturbance_metrics).
+# Disturbance-rejection figures of one channel (sftb_optimizer.design.disturbance.disturbance_metrics).
 string channel
 float64 kp                      # proportional gain [V/Pa]
 float64 ki                      # integral gain [V/(Pa*s)]

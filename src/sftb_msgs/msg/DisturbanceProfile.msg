@@ -1,4 +1,4 @@
-# A disturbance-rejection trial (sftb_optimizer.disturbance.DisturbanceTrial): hold a constant
+# A disturbance-rejection trial (sftb_optimizer.design.disturbance.DisturbanceTrial): hold a constant
 # reference from rest while the disturbance signals act.
 float64 reference_pa         # constant pressure reference [Pa] (> 0; 0: the nominal one)
 float64 duration_s           # trial duration [s]; 0: the description's nominal trial (its

@@ -2,7 +2,7 @@
 string STATUS_OK = "ok"
 string STATUS_ABORTED = "aborted"
 string STATUS_FAILED = "failed"
-string STATUS_UNSTABLE = "unstable"   # diverged or persistently saturated (sftb_optimizer.trial_checks)
+string STATUS_UNSTABLE = "unstable"   # diverged or persistently saturated (sftb_optimizer.trials.checks)
 
 std_msgs/Header header          # stamp: when the trial ended
 string trial_id

@@ -63,7 +63,7 @@ similarity ``x = state_scale * z`` with each displacement scaled by its static v
 output pressure :data:`sftb_sim.plant.REFERENCE_PRESSURE_PA` and each velocity by that times
 ``sqrt(K_ii/m_i)``, computed as :func:`sftb_sim.plant.plant_scale` does. The shipped SFTB
 file reproduces :func:`sftb_sim.plant.physical_state_space`, its derivatives and
-:func:`sftb_sim.plant.plant_with_sensor` bit for bit (``tests/test_chain.py``).
+:func:`sftb_sim.plant.plant_with_sensor` bit for bit (``tests/unit/test_chain.py``).
 """
 
 from __future__ import annotations

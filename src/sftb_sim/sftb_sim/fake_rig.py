@@ -394,7 +394,8 @@ def build_parser() -> argparse.ArgumentParser:
         "bridge's UDP datagrams on loopback: its own physics and parameters (default: Table 1 "
         "with sensor_gain 1.1, b1 115, k12 15760.8, noise_variance 4), sensor noise, I/O delay.",
     )
-    # (name, type, default, help): every default shown in --help (tests/test_cli_conventions.py)
+    # (name, type, default, help): every default shown in --help
+    # (tests/unit/test_cli_conventions.py)
     for name, kind, default, text in (
         ("--host", str, "127.0.0.1", "loopback address of both ends"),
         ("--port", int, 15801, "where commands arrive (0: any free port)"),

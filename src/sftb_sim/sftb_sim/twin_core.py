@@ -13,7 +13,7 @@ of ``numpy.random.Generator(PCG64(noise_seed)).standard_normal`` (:func:`unit_no
 
 The numba kernels :func:`measure_kernel` and :func:`advance_kernel` are the only
 implementation of this arithmetic: :class:`DiscreteTwin` (used by the twin node, once per
-sample) and the optimizer's jitted trial loop (``sftb_optimizer.simulate``) both call them,
+sample) and the optimizer's jitted trial loop (``sftb_optimizer.design.simulate``) both call them,
 on the matrices of :func:`discrete_matrices` and the same noise draws, so a
 lockstep trial through ROS reproduces the offline trial bit for bit.
 

@@ -1,0 +1,1 @@
+"""Calibration: fitting the plant's parameters to recorded trials."""

@@ -1,0 +1,1 @@
+"""Pure design code: simulation, co-design, sensitivities, robustness, metrics, disturbances."""

@@ -1,0 +1,1 @@
+"""Pure decisions about live trials: requests, names, bounds and verdicts."""

@@ -1,0 +1,1 @@
+"""Views: plots, loop views, exports of the loop and the HTML report."""

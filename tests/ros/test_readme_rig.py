@@ -1,0 +1,142 @@
+"""The README's "Next to a rig" commands, exactly as printed, against the real entry points."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shlex
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+from conftest import ROOT
+
+pytestmark = pytest.mark.slow
+
+LONG_RUNNING = ("sftb-fake-rig", "sftb-bridge", "sftb-controller", "sftb-optimizer")
+
+
+def readme_commands() -> list[str]:
+    """The indented command block of the README's "### Next to a rig" section."""
+    text = (ROOT / "README.md").read_text(encoding="utf-8")
+    section = text.split("### Next to a rig", 1)[1].split("\n### ", 1)[0]
+    block = re.search(r"\n\n((?:    \S.*\n)+)", section)
+    assert block, "no command block in the README's Next to a rig section"
+    return [line.strip() for line in block.group(1).splitlines()]
+
+
+def realtime_allowed() -> bool:
+    try:
+        param = os.sched_getparam(0)
+        policy = os.sched_getscheduler(0)
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+        os.sched_setscheduler(0, policy, param)
+        return True
+    except PermissionError:
+        return False
+
+
+#: The rule for "not absurdly wide": each fitted parameter's 95 % interval within +-10 % of
+#: its value (three 1-s chirps at 2e-3 s gave +-1 % to +-3.4 % on 2026-12-18); an interval that
+#: holds the truth only by being vague fails.
+MAX_CI_HALF_WIDTH = 0.10
+
+
+def fitted_parameters(report: str) -> dict[str, tuple[float, float, float]]:
+    """``name: (value, ci_low, ci_high)`` from sftb-calibrate's printed table."""
+    rows = report.split("95% CI high", 1)[1].splitlines()[1:]
+    out = {}
+    for row in rows:
+        fields = row.split()
+        if len(fields) < 6 or fields[0].startswith(("warning", "note", "verdict")):
+            break
+        out[fields[0]] = tuple(float(v) for v in fields[2:5])
+    return out
+
+
+def run_trial(procs, command: str, cwd: Path, started: list) -> float:
+    """Run a README ``sftb-trial`` command; its IAE [Pa*s]."""
+    deadline = time.monotonic() + 120
+    while True:  # sftb-trial waits 10 s for the optimizer: on a loaded machine it may start slower
+        out = subprocess.run(shlex.split(command), capture_output=True, text=True,
+                             timeout=180, env=procs.env, cwd=str(cwd))  # fmt: skip
+        if out.returncode != 2 or time.monotonic() > deadline:
+            break
+        assert all(p.poll() is None for p in started), out.stderr
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "(rig): ok" in out.stdout
+    trial_id = command.split("--trial-id", 1)[1].split()[0]
+    assert (cwd / "out_rig" / f"{trial_id}.mcap").is_file()
+    return float(re.search(r"IAE ([-+.\deE]+) Pa\*s", out.stdout).group(1))
+
+
+def check_calibration(procs, command: str, cwd: Path, hidden: dict[str, float]) -> None:
+    """The calibration runs, its intervals hold the fake rig's hidden parameters and are
+    narrow (MAX_CI_HALF_WIDTH)."""
+    out = subprocess.run(shlex.split(command), capture_output=True, text=True, timeout=300,
+                         env=procs.env, cwd=str(cwd))  # fmt: skip
+    if out.returncode == 1 and "the loop stalled there" in out.stderr:
+        # The documented refusal (sftb_optimizer.calibration.calibrate.MAX_GAP_PERIODS): the
+        # loaded machine stalled the loop for longer than 10 samples during a trial; no fit can
+        # be judged.
+        pytest.skip(f"a recorded trial has a stall the calibration refuses: {out.stderr}")
+    assert out.returncode == 0, out.stdout + out.stderr
+    fitted = fitted_parameters(out.stdout)
+    names = command.split("--fit", 1)[1].split()[0].split(",")
+    assert sorted(fitted) == sorted(names), out.stdout
+    for name, (value, low, high) in fitted.items():
+        assert low <= hidden[name] <= high, (name, hidden[name], out.stdout + out.stderr)
+        assert high - value <= MAX_CI_HALF_WIDTH * value, out.stdout
+        assert value - low <= MAX_CI_HALF_WIDTH * value, out.stdout
+    assert (cwd / command.split("--out", 1)[1].split()[0]).is_file()
+
+
+def run_codesign(procs, command: str, cwd: Path) -> tuple[float, float, float]:
+    """Run the README's ``sftb-optimize ... --push``: pushed; (predicted IAE at the starting
+    gains, at the design, the verification tolerance) [Pa*s] from its summary."""
+    out = subprocess.run(shlex.split(command), capture_output=True, text=True, timeout=600,
+                         env=procs.env, cwd=str(cwd))  # fmt: skip
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "pushed: yes" in out.stdout, out.stdout
+    number = r"([-+.\deE]+)"
+    start, final = re.search(rf"objective {number} -> {number}", out.stdout).groups()
+    tolerance = re.search(rf"within the tolerance {number}[;)]", out.stdout).group(1)
+    return float(start), float(final), float(tolerance)
+
+
+def test_the_readme_rig_path_runs_as_printed(procs, tmp_path):
+    commands = readme_commands()
+    programs = [c.split()[0] for c in commands]
+    assert programs == [
+        *LONG_RUNNING, *["sftb-trial"] * 3, "sftb-calibrate",
+        "sftb-optimizer", "sftb-trial", "sftb-optimize", "sftb-trial",
+    ], programs  # fmt: skip
+    assert "model_file:=" in commands[8] and "--push" in commands[10]
+    if "--rt-priority" in " ".join(commands) and not realtime_allowed():
+        pytest.skip("the README's commands use --rt-priority; SCHED_FIFO is not permitted here")
+    running: dict[str, subprocess.Popen] = {}
+    for command in commands[:4]:
+        running[command.split()[0]] = procs.start(*shlex.split(command), cwd=str(tmp_path))
+    # The oracle for the calibration: the parameters the fake rig says it runs with.
+    hidden = json.loads(running["sftb-fake-rig"].stdout.readline())["ready"]["parameters"]
+    started = list(running.values())
+    for command in commands[4:7]:
+        run_trial(procs, command, tmp_path, started)
+    check_calibration(procs, commands[7], tmp_path, hidden)
+
+    # The optimizer again, on the fitted model (Ctrl-C the first one: one per namespace).
+    first = running.pop("sftb-optimizer")
+    os.killpg(first.pid, signal.SIGINT)
+    first.wait(timeout=30)
+    started = [*running.values(), procs.start(*shlex.split(commands[8]), cwd=str(tmp_path))]
+    iae_start = run_trial(procs, commands[9], tmp_path, started)  # the starting gains
+    predicted_start, predicted_final, tolerance = run_codesign(procs, commands[10], tmp_path)
+    iae_tuned = run_trial(procs, commands[11], tmp_path, started)  # the pushed gains, fresh
+    # Each live IAE lies within the verification tolerance of its prediction when the model
+    # is right, so the live improvement is the predicted one within twice that tolerance.
+    assert iae_start - iae_tuned >= (predicted_start - predicted_final) - 2 * tolerance, (
+        iae_start, iae_tuned, predicted_start, predicted_final, tolerance,
+    )  # fmt: skip
