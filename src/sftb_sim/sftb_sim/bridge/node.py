@@ -59,11 +59,14 @@ from sftb_sim.bridge.daq import (
 from sftb_sim.contracts import ACTUATOR_LIMITS_V, SAFE_COMMAND_V
 from sftb_sim.rosutil import (
     PUBLISHER_DISCOVERY_S,
+    NodeParameter,
     UnknownParameterError,
     add_rt_priority_argument,
     apply_network_defaults,
     apply_rt_priority,
+    declare_parameters,
     freeze_startup_heap,
+    node_parser,
     other_publishers,
     parameter_type_reason,
     reject_unknown_parameters,
@@ -81,8 +84,8 @@ if TYPE_CHECKING:
 #: Longest a reader-thread read blocks [s] (bounds the shutdown time).
 READ_TIMEOUT_S = 0.05
 
-#: Every ROS parameter of the bridge: name, default, description (all fixed at start).
-PARAMETERS: tuple[tuple[str, Any, str], ...] = (
+#: Every ROS parameter of the bridge, each fixed at start (as ``--help`` prints them).
+_TABLE: tuple[tuple[str, Any, str], ...] = (
     ("adapter", "can", f"rig transport: {' | '.join(ADAPTERS)}"),
     ("period", 1e-4, "nominal sample period of the rig = controller period [s]"),
     ("watchdog_periods", 20, "no valid sample for this many periods -> safe command [periods]"),
@@ -157,7 +160,8 @@ PARAMETERS: tuple[tuple[str, Any, str], ...] = (
     ("labjack_dac", "DAC0", "LabJack analog output register"),
     ("labjack_dac_range", [0.0, 5.0], "LabJack DAC output range [V]"),
 )
-DEFAULTS: dict[str, Any] = {name: default for name, default, _ in PARAMETERS}
+PARAMETERS: tuple[NodeParameter, ...] = tuple(NodeParameter(*row) for row in _TABLE)
+DEFAULTS: dict[str, Any] = {spec.name: spec.default for spec in PARAMETERS}
 
 
 class BridgeConfigError(ValueError):
@@ -166,19 +170,14 @@ class BridgeConfigError(ValueError):
 
 def build_parser() -> argparse.ArgumentParser:
     """Command-line interface of ``sftb-bridge``."""
-    lines = [f"  {name} (default {default!r}): {doc}" for name, default, doc in PARAMETERS]
-    parser = argparse.ArgumentParser(
-        prog="sftb-bridge",
-        description="Bridge between the SFTB controller and a real rig: publishes load_cell "
-        "[Pa] from the rig's load cell and sends each command [V] to its actuator, over CAN "
-        "(python-can, built-in layout or DBC), UDP, NI-DAQmx or LabJack. Parameters are ROS "
-        "parameters (--ros-args -p name:=value or --params-file FILE).",
-        epilog="ROS parameters:\n" + "\n".join(lines),
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+    return node_parser(
+        "sftb-bridge",
+        "Bridge between the SFTB controller and a real rig: publishes load_cell [Pa] from the "
+        "rig's load cell and sends each command [V] to its actuator, over CAN (python-can, "
+        "built-in layout or DBC), UDP, NI-DAQmx or LabJack.",
+        PARAMETERS,
+        "bridge",
     )
-    parser.add_argument("--namespace", default="/sftb", help="node namespace (default /sftb)")
-    parser.add_argument("--name", default="bridge", help="node name (default bridge)")
-    return parser
 
 
 def _typed(name: str, value: Any) -> Any:
@@ -348,7 +347,6 @@ class BridgeNode:
         parameter_overrides: list | None = None,
     ) -> None:
         import rclpy.node
-        from rcl_interfaces.msg import ParameterDescriptor
         from sensor_msgs.msg import FluidPressure, TimeReference
 
         from sftb_msgs.msg import ActuatorCommand
@@ -357,17 +355,8 @@ class BridgeNode:
             name, namespace=namespace, context=context, parameter_overrides=parameter_overrides
         )
         try:
-            p = {
-                pname: _typed(
-                    pname,
-                    node.declare_parameter(
-                        pname,
-                        default,
-                        ParameterDescriptor(description=doc, read_only=True, dynamic_typing=True),
-                    ).value,
-                )
-                for pname, default, doc in PARAMETERS
-            }
+            declared = declare_parameters(node, PARAMETERS, dynamic_typing=True)
+            p = {pname: _typed(pname, value) for pname, value in declared.items()}
             self.adapter = adapter_from(p, can_bus)
             calibration = calibration_from(p).within(self.adapter.value_range)
             self.core = BridgeCore(
