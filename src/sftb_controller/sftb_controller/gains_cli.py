@@ -15,9 +15,10 @@ import socket
 import sys
 
 from sftb_controller.node import SOURCE_PARAMETER
+from sftb_sim.contracts import CONTROLLER_NODE, DEFAULT_NAMESPACE, qualified_name
 from sftb_sim.rosutil import add_renamed_option, apply_network_defaults
 
-DEFAULT_NODE = "/sftb/controller"
+DEFAULT_NODE = qualified_name(DEFAULT_NAMESPACE, CONTROLLER_NODE)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -19,6 +19,8 @@ from typing import Any
 
 import numpy as np
 
+from sftb_sim.contracts import DEFAULT_NAMESPACE, qualified_name
+
 #: The project's Fast DDS profiles: user data over UDPv4 on 127.0.0.1 (never shared
 #: memory), reliable writers heartbeat every 20 ms (see the file).
 FASTDDS_PROFILES = Path(__file__).with_name("fastdds_profiles.xml")
@@ -342,7 +344,7 @@ def publisher_nodes(node: Any, topic: str) -> list[str]:
     return sorted(
         UNKNOWN_NODE
         if _RMW_UNKNOWN_NODE in i.node_name + i.node_namespace
-        else f"{i.node_namespace.rstrip('/')}/{i.node_name}"
+        else qualified_name(i.node_namespace, i.node_name)
         for i in infos
     )
 
@@ -417,7 +419,7 @@ def other_publishers(
     """
     import time
 
-    me = f"{node.get_namespace().rstrip('/')}/{node.get_name()}"
+    me = qualified_name(node.get_namespace(), node.get_name())
     deadline = time.monotonic() + discovery_s
     named_by = None
     while True:
@@ -510,7 +512,11 @@ def node_parser(
         formatter_class=argparse.RawDescriptionHelpFormatter,
         description=textwrap.fill(description, 88) + "\n\n" + parameters_help(table),
     )
-    parser.add_argument("--namespace", default="/sftb", help="node namespace (default /sftb)")
+    parser.add_argument(
+        "--namespace",
+        default=DEFAULT_NAMESPACE,
+        help=f"node namespace (default {DEFAULT_NAMESPACE})",
+    )
     parser.add_argument("--name", default=name, help=f"node name (default {name})")
     return parser
 

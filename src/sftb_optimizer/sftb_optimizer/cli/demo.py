@@ -31,10 +31,20 @@ from typing import Any
 from sftb_controller.chirp import thesis_chirp
 from sftb_optimizer.cli.up import loop_commands, start_loop
 from sftb_optimizer.ros.live import wait_known_by
+from sftb_sim.contracts import (
+    CONTROLLER_STATE_TOPIC,
+    DEFAULT_NAMESPACE,
+    OPTIMIZE_ACTION,
+    OPTIMIZER_NODE,
+    RUN_TRIAL_SERVICE,
+    qualified_name,
+)
 from sftb_sim.plant import PlantParameters
 from sftb_sim.rosutil import apply_network_defaults, make_executor
 from sftb_sim.supervise import ProcessGroup
 
+#: The optimizer the demo drives (the loop in the default namespace).
+OPTIMIZER = qualified_name(DEFAULT_NAMESPACE, OPTIMIZER_NODE)
 #: The thesis's published figures (Chapter 4, Table 7): IAE of the chirp trial [Pa*s].
 THESIS_IAE = {"nominal": 1418.0, "controller": 1368.0, "integrated": 937.0}
 NOMINAL_GAINS = (1.4e-6, 3.3e-5)
@@ -79,8 +89,10 @@ class Demo:
         self.node = rclpy.create_node("sftb_demo")
         self.executor = make_executor(self.node.context)
         self.executor.add_node(self.node)
-        self.run_trial_client = self.node.create_client(RunTrial, "/sftb/optimizer/run_trial")
-        self.optimize_client = ActionClient(self.node, Optimize, "/sftb/optimizer/optimize")
+        self.run_trial_client = self.node.create_client(
+            RunTrial, f"{OPTIMIZER}/{RUN_TRIAL_SERVICE}"
+        )
+        self.optimize_client = ActionClient(self.node, Optimize, f"{OPTIMIZER}/{OPTIMIZE_ACTION}")
         self.out = out
 
     def spin_until(self, done, timeout_s: float, what: str) -> None:
@@ -93,7 +105,7 @@ class Demo:
     def wait_ready(self) -> None:
         self.spin_until(self.run_trial_client.service_is_ready, 60, "the optimizer")
         self.spin_until(self.optimize_client.server_is_ready, 60, "the optimize action")
-        wait_known_by(self.node, self.spin_until, "/sftb/optimizer", 60)
+        wait_known_by(self.node, self.spin_until, OPTIMIZER, 60)
 
     def trial(self, trial_id: str):
         from sftb_msgs.srv import RunTrial
@@ -364,7 +376,12 @@ def _plots(out: Path, summary: dict[str, Any]) -> None:
     for label, path in sources.items():
         if not path or not Path(path).exists():
             continue
-        states = [m.message for m in read_messages(path, ["/sftb/controller_state"])]
+        states = [
+            m.message
+            for m in read_messages(
+                path, [qualified_name(DEFAULT_NAMESPACE, CONTROLLER_STATE_TOPIC)]
+            )
+        ]
         # A watchdog's safe state (a stalled sample under load) has no measurement: not a sample.
         states = [s for s in states if math.isfinite(s.measurement_pa)]
         trials[label] = {

@@ -27,6 +27,7 @@ from sftb_optimizer.ros.optimizer_client import (
     print_json,
     wait_for_optimizer,
 )
+from sftb_sim.contracts import RUN_DISTURBANCE_TRIAL_SERVICE
 
 #: How to start what a disturbance trial needs.
 HINT = (
@@ -159,7 +160,9 @@ def main(argv: list[str] | None = None) -> int:
     profile.noise_seed, profile.band_fraction = args.seed, args.band_fraction
     profile.signals = [DisturbanceSignal(**fields) for fields in args.step + args.periodic]
     with client_node("sftb-disturbance") as node:
-        client = node.create_client(RunDisturbanceTrial, f"{node_name}/run_disturbance_trial")
+        client = node.create_client(
+            RunDisturbanceTrial, f"{node_name}/{RUN_DISTURBANCE_TRIAL_SERVICE}"
+        )
         if not wait_for_optimizer(
             "sftb-disturbance", node, client.wait_for_service, node_name, args.timeout, HINT
         ):

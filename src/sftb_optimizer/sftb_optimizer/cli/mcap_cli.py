@@ -31,6 +31,7 @@ from sftb_optimizer.recording.mcap_io import (
     recover,
     summarize,
 )
+from sftb_sim.contracts import DEFAULT_NAMESPACE
 from sftb_sim.rosutil import add_renamed_option
 
 RECORDING_METADATA = "sftb_recording"
@@ -66,7 +67,9 @@ def build_parser() -> argparse.ArgumentParser:
         description="Record every topic under NAMESPACE (hidden topics excluded) and /clock, "
         "raw CDR, log time = the sample stamp.",
     )
-    record.add_argument("--namespace", default="/sftb", help="namespace (default /sftb)")
+    record.add_argument(
+        "--namespace", default=DEFAULT_NAMESPACE, help=f"namespace (default {DEFAULT_NAMESPACE})"
+    )
     record.add_argument("--out", type=Path, required=True, metavar="FILE", help="MCAP file")
     record.add_argument(
         "--duration", type=float, metavar="S", help="stop after S seconds of wall time"

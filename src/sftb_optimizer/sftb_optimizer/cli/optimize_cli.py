@@ -35,6 +35,7 @@ from sftb_optimizer.ros.optimizer_client import (
     wait_for_optimizer,
 )
 from sftb_optimizer.trials.checks import MAX_STARTS, MAX_TRIAL_DURATION_S
+from sftb_sim.contracts import OPTIMIZE_ACTION
 
 PROG = "sftb-optimize"
 #: Wait for the optimizer to answer a cancel request (or accept a goal) [s].
@@ -399,7 +400,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     profile.fill_msg(goal.profile)
     with client_node(PROG) as node:
-        client = ActionClient(node, Optimize, f"{node_name}/optimize")
+        client = ActionClient(node, Optimize, f"{node_name}/{OPTIMIZE_ACTION}")
         if not wait_for_optimizer(PROG, node, client.wait_for_server, node_name, args.timeout):
             return 2
         return _run(node, client, goal, args, node_name)

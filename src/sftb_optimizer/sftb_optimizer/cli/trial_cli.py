@@ -40,6 +40,7 @@ from sftb_optimizer.trials.checks import (
     expected_wall_s,
     validate_trial_id,
 )
+from sftb_sim.contracts import RUN_TRIAL_SERVICE
 
 PROG = "sftb-trial"
 #: A trial expected to run longer than this is announced before it starts [s].
@@ -206,7 +207,7 @@ def main(argv: list[str] | None = None) -> int:
         request.gains.kp, request.gains.ki = args.kp, args.ki
     deadline = time.monotonic() + args.timeout
     with client_node(PROG) as node:
-        client = node.create_client(RunTrial, f"{node_name}/run_trial")
+        client = node.create_client(RunTrial, f"{node_name}/{RUN_TRIAL_SERVICE}")
         if not wait_for_optimizer(PROG, node, client.wait_for_service, node_name, args.timeout):
             return 2
         try:

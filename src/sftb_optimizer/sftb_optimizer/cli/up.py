@@ -17,6 +17,18 @@ from pathlib import Path
 
 from sftb_controller.node import EXAMPLE_GAINS
 from sftb_optimizer.ros.optimizer_client import client_node
+from sftb_sim.contracts import (
+    CONTROLLER_NODE,
+    DEFAULT_NAMESPACE,
+    LOAD_CELL_TOPIC,
+    OPTIMIZE_ACTION,
+    OPTIMIZER_NODE,
+    RESET_SERVICE,
+    RUN_TRIAL_SERVICE,
+    SET_PROFILE_SERVICE,
+    TWIN_NODE,
+    qualified_name,
+)
 from sftb_sim.rosutil import apply_network_defaults
 from sftb_sim.supervise import ProcessGroup
 
@@ -44,7 +56,7 @@ def loop_commands(
     gains: tuple[float, float] | None = None,
     rt_priority: int = 0,
     fake_rig: bool = False,
-    namespace: str = "/sftb",
+    namespace: str = DEFAULT_NAMESPACE,
 ) -> dict[str, list[str]]:
     """The commands that start ``profile``'s nodes: name -> argv, in start order.
 
@@ -82,7 +94,7 @@ def loop_commands(
         }  # fmt: skip
         for channel in RFTB_CHANNELS:
             commands[f"controller-{channel}"] = [
-                "sftb-controller", "--namespace", f"{namespace.rstrip('/')}/{channel}",
+                "sftb-controller", "--namespace", qualified_name(namespace, channel),
                 "--ros-args", *gain_args(kp, ki), "-p", period,
             ]  # fmt: skip
         commands["optimizer"] = [
@@ -124,22 +136,25 @@ def start_loop(
 def ready_checks(profile: str, namespace: str) -> list[tuple[str, str, str]]:
     """What must be on the graph before the loop is ready: (kind, name, what) with kind
     ``service`` (it answers) or ``loop`` (the topic has a publisher and a subscriber)."""
-    ns = namespace.rstrip("/")
+    optimizer = qualified_name(namespace, OPTIMIZER_NODE)
     checks = [
-        ("service", f"{ns}/optimizer/run_trial", "the optimizer"),
-        ("service", f"{ns}/optimizer/optimize/_action/send_goal", "the optimizer's action"),
+        ("service", f"{optimizer}/{RUN_TRIAL_SERVICE}", "the optimizer"),
+        ("service", f"{optimizer}/{OPTIMIZE_ACTION}/_action/send_goal", "the optimizer's action"),
     ]
-    if profile == "rftb":
-        for channel in RFTB_CHANNELS:
-            checks.append(
-                ("service", f"{ns}/{channel}/controller/set_profile", f"controller {channel}")
-            )
-            checks.append(("loop", f"{ns}/{channel}/load_cell", f"the {channel} channel's loop"))
-        return [("service", f"{ns}/twin/reset", "the twin"), *checks]
-    checks.append(("service", f"{ns}/controller/set_profile", "the controller"))
-    checks.append(("loop", f"{ns}/load_cell", "the loop (load_cell to the controller)"))
-    if profile == "twin":
-        checks.append(("service", f"{ns}/twin/reset", "the twin"))
+    if profile != "rig":  # a rig has no twin
+        checks.insert(
+            0, ("service", f"{qualified_name(namespace, TWIN_NODE)}/{RESET_SERVICE}", "the twin")
+        )
+    for channel in RFTB_CHANNELS if profile == "rftb" else ("",):
+        loop = qualified_name(namespace, channel) if channel else namespace
+        who = f"controller {channel}" if channel else "the controller"
+        what = (
+            f"the {channel} channel's loop" if channel else "the loop (load_cell to the controller)"
+        )
+        checks.append(
+            ("service", f"{qualified_name(loop, CONTROLLER_NODE)}/{SET_PROFILE_SERVICE}", who)
+        )
+        checks.append(("loop", qualified_name(loop, LOAD_CELL_TOPIC), what))
     return checks
 
 
@@ -201,7 +216,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--out", default="out", help="folder of the recordings and logs (OUT/logs; default out)"
     )
-    parser.add_argument("--namespace", default="/sftb", help="the loop's namespace (default /sftb)")
+    parser.add_argument(
+        "--namespace", default=DEFAULT_NAMESPACE,
+        help=f"the loop's namespace (default {DEFAULT_NAMESPACE})",
+    )  # fmt: skip
     parser.add_argument(
         "--kp", type=float, help="the controllers' proportional gain at start [V/Pa] (default: "
         "the profile's safe example)",

@@ -68,7 +68,7 @@ from sftb_optimizer.recording.mcap_io import (
     leading_stamp_ns,
     message_definition,
 )
-from sftb_sim.contracts import LOCKSTEP_MAX_IN_FLIGHT
+from sftb_sim.contracts import LOCKSTEP_MAX_IN_FLIGHT, qualified_name
 
 __all__ = [
     "CLOCK_PENDING",
@@ -104,7 +104,7 @@ CLOCK_PENDING = 4096
 
 
 def _node_name(info) -> str:
-    return f"{info.node_namespace.rstrip('/')}/{info.node_name}"
+    return qualified_name(info.node_namespace, info.node_name)
 
 
 @dataclass

@@ -19,9 +19,10 @@ from contextlib import contextmanager
 from typing import Any, NoReturn
 
 from sftb_controller.chirp import CHIRP_KINDS, ChirpError, ChirpProfile, thesis_chirp
+from sftb_sim.contracts import DEFAULT_NAMESPACE, OPTIMIZER_NODE, qualified_name
 from sftb_sim.rosutil import add_renamed_option, apply_network_defaults, message_to_dict
 
-DEFAULT_NODE = "/sftb/optimizer"
+DEFAULT_NODE = qualified_name(DEFAULT_NAMESPACE, OPTIMIZER_NODE)
 #: Longest wait for the optimizer's service or action to appear [s].
 DISCOVERY_S = 10.0
 #: After this long without the optimizer asked for, one found elsewhere on the graph ends
@@ -301,7 +302,7 @@ def wait_for_optimizer(
 
 def _graph_nodes(node: Any) -> list[str]:
     """Full names of the nodes on the graph (sorted)."""
-    return sorted(f"{ns.rstrip('/')}/{name}" for name, ns in node.get_node_names_and_namespaces())
+    return sorted(qualified_name(ns, name) for name, ns in node.get_node_names_and_namespaces())
 
 
 def elsewhere(node: Any, node_name: str) -> list[str]:

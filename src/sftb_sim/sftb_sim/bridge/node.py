@@ -56,7 +56,7 @@ from sftb_sim.bridge.daq import (
     UdpAdapter,
     can_bus_factory,
 )
-from sftb_sim.contracts import ACTUATOR_LIMITS_V, SAFE_COMMAND_V
+from sftb_sim.contracts import ACTUATOR_LIMITS_V, DEFAULT_NAMESPACE, SAFE_COMMAND_V
 from sftb_sim.rosutil import (
     PUBLISHER_DISCOVERY_S,
     NodeParameter,
@@ -341,7 +341,7 @@ class BridgeNode:
     def __init__(
         self,
         name: str = "bridge",
-        namespace: str = "/sftb",
+        namespace: str = DEFAULT_NAMESPACE,
         can_bus: can.BusABC | None = None,
         context: rclpy.context.Context | None = None,
         parameter_overrides: list | None = None,
