@@ -27,7 +27,8 @@ import pytest
 from conftest import ROOT, SUPPORT
 from fake_rig import FakeRig, bridge_parameters, pressure_of_count
 
-from sftb_sim.rosutil import REALTIME_WRITER_DEPTH, sample_qos
+from sftb_sim.contracts import REALTIME_WRITER_DEPTH
+from sftb_sim.rosutil import sample_qos
 
 FAKE_DAQ = str(SUPPORT / "fake_daq.py")
 PERIOD_S = 0.002

@@ -29,7 +29,6 @@ from sftb_controller.supervisor import (
     LoopSupervisor,
     check_gains,
 )
-from sftb_controller.validation import finite_float
 from sftb_optimizer.cli import codesign_cli as cli
 from sftb_optimizer.design.codesign import TABLE4_BOUNDS, CodesignConfig, sensitivity_ceilings
 from sftb_optimizer.design.robustness import GROUPS, UncertaintySet
@@ -43,6 +42,7 @@ from sftb_sim.plant import (
     load_params_file,
     static_gain_pa_per_v,
 )
+from sftb_sim.validation import finite_float
 
 TS = 1e-4
 TS_NS = 100_000

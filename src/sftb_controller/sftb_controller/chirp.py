@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from sftb_controller.validation import finite_float
+from sftb_sim.validation import finite_float
 
 __all__ = [
     "CHIRP_KINDS",

@@ -227,7 +227,7 @@ class ControllerNode:
 
     def _read_fixed(self, p: dict) -> None:
         """Check and keep the read-only parameters; SystemExit names the field and rule."""
-        from sftb_controller.validation import finite_float
+        from sftb_sim.validation import finite_float
 
         self.mode = p["mode"]
         if self.mode not in MODES:

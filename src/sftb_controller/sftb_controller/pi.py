@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from sftb_controller.validation import finite_float
+from sftb_sim.validation import finite_float
 
 __all__ = [
     "ANTI_WINDUP_MODES",

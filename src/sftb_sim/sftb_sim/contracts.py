@@ -71,3 +71,25 @@ OPTIMIZE_ACTION = "optimize"
 def qualified_name(namespace: str, node: str) -> str:
     """The fully qualified name of ``node`` in ``namespace`` (``/sftb`` + ``twin``)."""
     return f"{namespace.rstrip('/')}/{node}"
+
+
+# --- QoS (rosutil builds the rclpy profiles from these) ----------------------------------
+# Every loop topic is reliable. Sample streams are volatile keep-last; latched topics (a
+# model, the pushed gains, a design) are transient-local with depth 1, so a reader that
+# joins later gets the value in force.
+
+#: History depth of the loop's sample streams (load_cell, command, controller_state,
+#: /clock) [messages]: one second at the default period. A reliable KEEP_LAST writer drops
+#: samples a slow reader has not acknowledged once its history is full, so the depth is
+#: what lets a recorder fall behind the lockstep loop for a while and lose nothing.
+SAMPLE_DEPTH = 10_000
+
+#: Writer history of the sample streams in real time [messages]. A Fast DDS writer with a
+#: history of 1000 or more stalls its process for 2-4 ms every 3 s (at each of its
+#: heartbeats, measured here): 0.42 % deadline misses at 1 kHz with 10 000, 0.05 % with 300.
+#: Readers keep :data:`SAMPLE_DEPTH`, which is what buffers a reader that falls behind; on
+#: the loopback the writer's history only serves retransmissions.
+REALTIME_WRITER_DEPTH = 200
+
+LATCHED_DEPTH = 1
+"""History of a latched topic [messages]: the value in force."""

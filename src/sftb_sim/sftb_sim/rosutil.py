@@ -19,7 +19,13 @@ from typing import Any
 
 import numpy as np
 
-from sftb_sim.contracts import DEFAULT_NAMESPACE, qualified_name
+from sftb_sim.contracts import (
+    DEFAULT_NAMESPACE,
+    LATCHED_DEPTH,
+    REALTIME_WRITER_DEPTH,
+    SAMPLE_DEPTH,
+    qualified_name,
+)
 
 #: The project's Fast DDS profiles: user data over UDPv4 on 127.0.0.1 (never shared
 #: memory), reliable writers heartbeat every 20 ms (see the file).
@@ -243,20 +249,6 @@ def make_executor(context: Any) -> Any:
     return EventsExecutor(context=context)
 
 
-#: History depth of the loop's sample streams (load_cell, command, controller_state,
-#: /clock) [messages]: one second at the default period. A reliable KEEP_LAST writer drops
-#: samples a slow reader has not acknowledged once its history is full, so the depth is
-#: what lets a recorder fall behind the lockstep loop for a while and lose nothing.
-SAMPLE_DEPTH = 10_000
-
-#: Writer history of the sample streams in real time [messages]. A Fast DDS writer with a
-#: history of 1000 or more stalls its process for 2-4 ms every 3 s (at each of its
-#: heartbeats, measured here): 0.42 % deadline misses at 1 kHz with 10 000, 0.05 % with 300.
-#: Readers keep :data:`SAMPLE_DEPTH`, which is what buffers a reader that falls behind; on
-#: the loopback the writer's history only serves retransmissions.
-REALTIME_WRITER_DEPTH = 200
-
-
 #: Longest time between two looks of a node's watchdog at its input [s].
 WATCHDOG_CHECK_S = 0.01
 
@@ -278,7 +270,8 @@ def watchdog_check_period(watchdog_s: float) -> float:
 
 
 def sample_qos(depth: int = SAMPLE_DEPTH) -> Any:
-    """QoS of the loop's sample streams: reliable, volatile, depth :data:`SAMPLE_DEPTH`.
+    """QoS of the loop's sample streams: reliable, volatile, depth
+    :data:`~sftb_sim.contracts.SAMPLE_DEPTH`.
 
     Parameters
     ----------
@@ -296,7 +289,7 @@ def latched_qos() -> Any:
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
     return QoSProfile(
-        depth=1,
+        depth=LATCHED_DEPTH,
         reliability=ReliabilityPolicy.RELIABLE,
         durability=DurabilityPolicy.TRANSIENT_LOCAL,
     )
@@ -304,7 +297,8 @@ def latched_qos() -> Any:
 
 def sample_writer_qos(realtime: bool) -> Any:
     """QoS of a node's sample-stream publishers: :func:`sample_qos`, with the writer history
-    :data:`REALTIME_WRITER_DEPTH` in real time and :data:`SAMPLE_DEPTH` in lockstep.
+    :data:`~sftb_sim.contracts.REALTIME_WRITER_DEPTH` in real time and
+    :data:`~sftb_sim.contracts.SAMPLE_DEPTH` in lockstep.
 
     Parameters
     ----------

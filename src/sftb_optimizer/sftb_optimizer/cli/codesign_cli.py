@@ -27,8 +27,8 @@ from typing import Any, NoReturn, TextIO
 
 from sftb_controller.chirp import THESIS_AMPLITUDE_PA, ChirpError, ChirpProfile, thesis_chirp
 from sftb_controller.margins import MIN_GAIN_MARGIN_DB, MIN_PHASE_MARGIN_DEG
-from sftb_controller.validation import finite_float
 from sftb_sim.plant import PARAMETER_NAMES, ParameterError, PlantParameters, load_params_file
+from sftb_sim.validation import finite_float
 
 GAIN_NAMES = ("kp", "ki")
 #: The thesis's nominal (manually tuned) gains, Table 7 [V/Pa], [V/(Pa*s)].

@@ -7,7 +7,6 @@ bands, margins and the closed-loop stability verdict, each labelled with its ban
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 from sftb_controller.chirp import ChirpProfile
@@ -16,10 +15,7 @@ from sftb_controller.margins import loop_margins
 from sftb_optimizer.design.sensitivity import BANDS, max_sensitivities
 from sftb_optimizer.design.simulate import simulate_trial
 from sftb_sim.plant import PlantParameters
-
-
-def _finite_or_none(value: float) -> float | None:
-    return value if math.isfinite(value) else None
+from sftb_sim.validation import finite_or_none
 
 
 def evaluate_design(
@@ -67,11 +63,11 @@ def evaluate_design(
     poles = closed_loop_poles(params, kp, ki, loop, period_s, delay)
     m = sim.metrics
     return {
-        "iae": _finite_or_none(m.iae),
-        "ise": _finite_or_none(m.ise),
-        "itae": _finite_or_none(m.itae),
-        "itse": _finite_or_none(m.itse),
-        "max_abs_error_pa": _finite_or_none(m.max_abs_error_pa),
+        "iae": finite_or_none(m.iae),
+        "ise": finite_or_none(m.ise),
+        "itae": finite_or_none(m.itae),
+        "itse": finite_or_none(m.itse),
+        "max_abs_error_pa": finite_or_none(m.max_abs_error_pa),
         "samples": int(sim.t_s.size),
         "stable": bool(poles.stable),
         "stable_run": bool(sim.stable_run),

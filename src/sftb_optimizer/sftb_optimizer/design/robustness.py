@@ -24,6 +24,7 @@ from sftb_controller.chirp import ChirpProfile
 from sftb_controller.margins import MIN_GAIN_MARGIN_DB, MIN_PHASE_MARGIN_DEG, loop_margins
 from sftb_optimizer.design.simulate import simulate_batch
 from sftb_sim.plant import PlantParameters
+from sftb_sim.validation import finite_or_none
 
 __all__ = [
     "GROUPS",
@@ -262,10 +263,6 @@ class RobustnessReport:
         }
 
 
-def _finite(value: float) -> float | None:
-    return float(value) if math.isfinite(value) else None
-
-
 def robustness_report(
     params: PlantParameters,
     kp: float,
@@ -328,9 +325,11 @@ def robustness_report(
     indices = {}
     for name in INDEX_NAMES:
         values = getattr(batch, name)[1:]
-        stats: dict[str, float | None] = {"worst": _finite(float(np.max(values)))}
+        stats: dict[str, float | None] = {"worst": finite_or_none(float(np.max(values)))}
         for q in PERCENTILES:
-            stats[f"p{q:g}"] = _finite(float(np.percentile(values, q, method="inverted_cdf")))
+            stats[f"p{q:g}"] = finite_or_none(
+                float(np.percentile(values, q, method="inverted_cdf"))
+            )
         indices[name] = stats
     return RobustnessReport(
         uncertainty=uncertainty,
@@ -338,10 +337,10 @@ def robustness_report(
         seed=int(seed),
         loop={"model": loop, "period_s": float(period_s), "delay": delay},
         floor={"min_gm_db": float(min_gm_db), "min_pm_deg": float(min_pm_deg)},
-        nominal={name: _finite(float(getattr(batch, name)[0])) for name in INDEX_NAMES},
+        nominal={name: finite_or_none(float(getattr(batch, name)[0])) for name in INDEX_NAMES},
         indices=indices,
         unstable_fraction=float(np.mean(~stable)),
-        gm_worst_db=_finite(float(np.min(gm[stable]))) if stable.any() else None,
-        pm_worst_deg=_finite(float(np.min(pm[stable]))) if stable.any() else None,
+        gm_worst_db=finite_or_none(float(np.min(gm[stable]))) if stable.any() else None,
+        pm_worst_deg=finite_or_none(float(np.min(pm[stable]))) if stable.any() else None,
         floor_held_fraction=float(np.mean(held)),
     )

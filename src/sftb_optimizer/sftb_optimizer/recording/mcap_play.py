@@ -28,7 +28,7 @@ ACK_TIMEOUT_S = 30.0
 def _qos(metadata: dict[str, str]):
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-    from sftb_sim.rosutil import SAMPLE_DEPTH
+    from sftb_sim.contracts import SAMPLE_DEPTH
 
     try:
         offered = yaml.safe_load(metadata.get("offered_qos_profiles", "[]")) or []
@@ -93,7 +93,7 @@ def play(
     from rosgraph_msgs.msg import Clock
 
     from sftb_optimizer.recording.recorder import _message_class
-    from sftb_sim.rosutil import SAMPLE_DEPTH
+    from sftb_sim.contracts import SAMPLE_DEPTH
 
     if not rate > 0:
         raise McapFormatError(f"--rate {rate:g}: must be > 0")

@@ -68,7 +68,13 @@ from sftb_optimizer.recording.mcap_io import (
     leading_stamp_ns,
     message_definition,
 )
-from sftb_sim.contracts import LOCKSTEP_MAX_IN_FLIGHT, qualified_name
+from sftb_sim.contracts import (
+    COMMAND_TOPIC,
+    CONTROLLER_STATE_TOPIC,
+    LOAD_CELL_TOPIC,
+    LOCKSTEP_MAX_IN_FLIGHT,
+    qualified_name,
+)
 
 __all__ = [
     "CLOCK_PENDING",
@@ -89,7 +95,7 @@ clock at reception (a rig, real time)."""
 LOOP_STAMPS = 65_536
 """Recent loop-sample stamps a ``/clock`` message is matched against [count] (6.5 s of the
 lockstep loop at 1e-4 s; a /clock message arrives within milliseconds of its sample)."""
-SAMPLE_TOPICS = ("load_cell", "command", "controller_state")
+SAMPLE_TOPICS = (LOAD_CELL_TOPIC, COMMAND_TOPIC, CONTROLLER_STATE_TOPIC)
 """Last name parts of the loop's sample topics: their stamps are the loop's time (a lockstep
 sample's). Other stamped topics (``gains``, ``plant_parameters`` ...) carry the wall-clock
 time they were published and are logged like topics without a stamp."""
@@ -216,7 +222,7 @@ class Recorder:
         time_base: str = "stamp",
         trial: bool = False,
         message_info: bool = False,
-        clock_follows: str | None = "load_cell",
+        clock_follows: str | None = LOAD_CELL_TOPIC,
         sample_topics: Sequence[str] = SAMPLE_TOPICS,
     ) -> None:
         from rclpy.callback_groups import MutuallyExclusiveCallbackGroup

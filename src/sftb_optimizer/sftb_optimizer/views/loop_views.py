@@ -41,6 +41,7 @@ from sftb_controller.loops import (
 from sftb_controller.margins import Margins, loop_margins, margin_grid
 from sftb_optimizer.views.plots import PlotError, _save
 from sftb_sim.plant import PlantParameters, discretize_zoh
+from sftb_sim.validation import finite_or_none
 
 __all__ = [
     "SETTLING_BAND",
@@ -541,9 +542,6 @@ def views_table(views: Sequence[LoopView]) -> list[dict[str, Any]]:
         settling_time_s, overshoot_pct, final_value``.
     """
 
-    def finite(value: float | None) -> float | None:
-        return value if value is not None and math.isfinite(value) else None
-
     rows = []
     for view in views:
         m, s = view.margins, view.step
@@ -553,9 +551,9 @@ def views_table(views: Sequence[LoopView]) -> list[dict[str, Any]]:
                 "kp": view.design.kp,
                 "ki": view.design.ki,
                 "stable": m.stable,
-                "gain_margin_db": finite(m.gain_db),
+                "gain_margin_db": finite_or_none(m.gain_db),
                 "phase_crossover_hz": m.phase_crossover_hz,
-                "phase_margin_deg": finite(m.phase_deg),
+                "phase_margin_deg": finite_or_none(m.phase_deg),
                 "gain_crossover_hz": m.gain_crossover_hz,
                 "peak_sensitivity": m.peak_sensitivity if m.stable else None,
                 "peak_complementary": view.peak_complementary if m.stable else None,

@@ -25,6 +25,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
 
+from sftb_sim.validation import finite_float
+
 __all__ = [
     "FRAME_LENGTHS",
     "Calibration",
@@ -118,13 +120,6 @@ class SignalCodec(Protocol):
         ...
 
 
-def _check_finite(name: str, value: float) -> float:
-    value = float(value)
-    if not math.isfinite(value):
-        raise CodecConfigError(f"{name}: must be finite (got {value!r})")
-    return value
-
-
 def _check_frame_id(frame_id: int, extended: bool) -> int:
     top = MAX_EXTENDED_ID if extended else MAX_STANDARD_ID
     if isinstance(frame_id, bool) or int(frame_id) != frame_id or not 0 <= frame_id <= top:
@@ -213,9 +208,9 @@ class FrameLayout:
             )
         if self.byte_order not in ("little", "big"):
             raise CodecConfigError(f"byte_order: 'little' or 'big' (got {self.byte_order!r})")
-        if _check_finite("scale", self.scale) == 0.0:
+        if finite_float("scale", self.scale, CodecConfigError) == 0.0:
             raise CodecConfigError("scale: must be non-zero")
-        _check_finite("offset", self.offset)
+        finite_float("offset", self.offset, CodecConfigError)
 
     @property
     def count_range(self) -> tuple[int, int]:
@@ -496,7 +491,7 @@ class Calibration:
 
     def __post_init__(self) -> None:
         for name in self.__dataclass_fields__:
-            _check_finite(name, getattr(self, name))
+            finite_float(name, getattr(self, name), CodecConfigError)
         for name in ("pressure_gain", "command_gain"):
             if getattr(self, name) == 0.0:
                 raise CodecConfigError(f"{name}: must be non-zero")

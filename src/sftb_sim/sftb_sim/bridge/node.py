@@ -56,7 +56,14 @@ from sftb_sim.bridge.daq import (
     UdpAdapter,
     can_bus_factory,
 )
-from sftb_sim.contracts import ACTUATOR_LIMITS_V, DEFAULT_NAMESPACE, SAFE_COMMAND_V
+from sftb_sim.contracts import (
+    ACTUATOR_LIMITS_V,
+    COMMAND_TOPIC,
+    DEFAULT_NAMESPACE,
+    LATE_COMMAND_TOPIC,
+    LOAD_CELL_TOPIC,
+    SAFE_COMMAND_V,
+)
 from sftb_sim.rosutil import (
     PUBLISHER_DISCOVERY_S,
     NodeParameter,
@@ -382,12 +389,14 @@ class BridgeNode:
         self._msg_type = FluidPressure
 
         reliable = sample_qos()
-        self.pub_sample = node.create_publisher(FluidPressure, "load_cell", sample_writer_qos(True))
+        self.pub_sample = node.create_publisher(
+            FluidPressure, LOAD_CELL_TOPIC, sample_writer_qos(True)
+        )
         self.pub_late = node.create_publisher(
-            TimeReference, "late_command", sample_writer_qos(True)
+            TimeReference, LATE_COMMAND_TOPIC, sample_writer_qos(True)
         )
         self._late_msg = TimeReference(source="sftb-bridge")
-        node.create_subscription(ActuatorCommand, "command", self._on_command, reliable)
+        node.create_subscription(ActuatorCommand, COMMAND_TOPIC, self._on_command, reliable)
 
     # --- life cycle -------------------------------------------------------------------------
 
@@ -399,7 +408,7 @@ class BridgeNode:
         BridgeConfigError
             Naming the other publishing node(s).
         """
-        if others := other_publishers(self.node, "load_cell", discovery_s):
+        if others := other_publishers(self.node, LOAD_CELL_TOPIC, discovery_s):
             raise BridgeConfigError(
                 f"load_cell: {self.node.resolve_topic_name('load_cell')} already has a "
                 f"publisher ({', '.join(others)}); one loop per namespace: stop it or start "

@@ -1,4 +1,5 @@
-"""Input checks shared by the controller package's validated configurations (pure)."""
+"""The one check of a number from outside (a parameter, a file, a message) and its report
+counterpart (pure): every package validates with these."""
 
 from __future__ import annotations
 
@@ -30,3 +31,11 @@ def finite_float(name: str, value: Any, error: type[ValueError] = ValueError) ->
     if not math.isfinite(out):
         raise error(f"{name}: must be finite (got {value!r})")
     return out
+
+
+def finite_or_none(value: float | None) -> float | None:
+    """``value`` as a float for a report, or None when it is missing or not finite (JSON
+    has no NaN or infinity)."""
+    if value is None or not math.isfinite(value):
+        return None
+    return float(value)
