@@ -599,9 +599,13 @@ def start_observer(procs, ns: str) -> tuple[subprocess.Popen, Lines]:
 @pytest.mark.slow
 def test_a_stopped_observer_changes_nothing_in_lockstep_trials(procs, ros_node, tmp_path):
     """Trials of the thesis chirp back to back while an observer is stopped (from 0.3 s
-    into the first, for 10 s or the first trial, whichever is longer): each with every
-    sample and the offline figure (a trial stalled for 5 s would end ``aborted``)."""
-    start(procs, tmp_path)
+    into the first, for 10 s or the first trial, whichever is longer), and one more while
+    the resumed observer catches up (its writers' repairs from their histories): each with
+    every sample and the offline figure (a trial stalled for 5 s would end ``aborted``),
+    and no stall of the loop as long as the controller's watchdog time (it would log the
+    trip at ERROR: only the routine holds between trials are INFO)."""
+    _, controller, _ = start(procs, tmp_path)
+    controller_log = Lines(controller.stderr)
     observer, observer_out = start_observer(procs, "/sftb")  # the loop holds: no data yet
     offline = simulate_trial(PlantParameters(), KP, KI, THESIS).metrics
     watch = LoopWatch(ros_node)
@@ -630,8 +634,12 @@ def test_a_stopped_observer_changes_nothing_in_lockstep_trials(procs, ros_node, 
         stopped_s = time.monotonic() - stopped_at
     finally:
         os.kill(observer.pid, signal.SIGCONT)
-    print(f"observer SIGSTOPped for {stopped_s:.1f} s: {trials} trial(s) meanwhile, each ok "
-          f"with iae {offline.iae:.6g} and {offline.samples} samples")  # fmt: skip
+    check(watch.run_trial.call_async(trial_request("observed-resumed")), "observed-resumed")
+    print(f"observer SIGSTOPped for {stopped_s:.1f} s: {trials} trial(s) meanwhile and one "
+          f"after it resumed, each ok with iae {offline.iae:.6g} and {offline.samples} "
+          "samples")  # fmt: skip
+    stalls = [line for line in controller_log.snapshot() if "ERROR" in line]
+    assert not stalls, stalls
     assert observer.poll() is None
 
 

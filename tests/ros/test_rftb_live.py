@@ -10,6 +10,7 @@ import subprocess
 import pytest
 from conftest import spin_until
 
+from sftb_optimizer.cli.up import RFTB_GAINS, RFTB_PERIOD_S
 from sftb_optimizer.design.disturbance import DisturbanceTrial, simulate_disturbance_trial
 from sftb_optimizer.ros.live import wait_known_by
 from sftb_sim.chain import (
@@ -18,8 +19,8 @@ from sftb_sim.chain import (
     load_description,
 )
 
-PERIOD_S = 1e-3  # the RFTB's loop is slow ("tenths of a second"): 1 ms keeps the trial short
-KP, KI = 5e-6, 4.8e-4  # the description's nominal gains, stable at this period
+PERIOD_S = RFTB_PERIOD_S  # the RFTB's loop is slow ("tenths of a second")
+KP, KI = RFTB_GAINS  # the description's nominal gains, stable at this period
 SEED = 5
 CHANNELS = ("left", "right")
 #: 1.0 s of simulated time (1001 samples per channel): the steady window is one revolution at

@@ -6,6 +6,7 @@ from __future__ import annotations
 import pytest
 
 from sftb_controller.loops import chain_closed_loop_poles, closed_loop_poles
+from sftb_optimizer.cli.up import RFTB_GAINS, RFTB_PERIOD_S
 from sftb_optimizer.design.disturbance import DisturbanceTrial
 from sftb_sim.chain import (
     DescriptionError,
@@ -15,8 +16,8 @@ from sftb_sim.chain import (
 )
 from sftb_sim.plant import PlantParameters
 
-PERIOD_S = 1e-3  # the RFTB's loop period of the live test
-KP, KI = 5e-6, 4.8e-4  # the description's nominal gains
+PERIOD_S = RFTB_PERIOD_S  # the RFTB's loop is slow ("tenths of a second")
+KP, KI = RFTB_GAINS  # the description's nominal gains, stable at this period
 TRIAL = DisturbanceTrial(
     reference_pa=5e4,
     duration_s=2.0,
