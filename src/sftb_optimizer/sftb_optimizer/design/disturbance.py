@@ -57,7 +57,6 @@ from sftb_sim.chain import (
     DisturbanceSignal,
     PeriodicDisturbance,
     StepDisturbance,
-    _signals_for,  # the twin's own check of a trial's signals against the rig
     channel_noise_seed,
     fill_signal_msg,
     signals_from_msgs,
@@ -217,7 +216,7 @@ class DisturbanceTrial:
             If a value breaks its rule (:class:`sftb_sim.chain.DescriptionError` for signals:
             an input the description does not have, the wrong kind, an rpm above ``max_rpm``).
         """
-        signals = _signals_for(description, signals_from_msgs(msg.signals))
+        signals = description.check_signals(signals_from_msgs(msg.signals))
         changes: dict[str, Any] = {"noise_seed": int(msg.noise_seed)}
         for name in ("reference_pa", "band_fraction", "settle_window_s"):
             if getattr(msg, name) != 0.0:
