@@ -43,8 +43,6 @@ from sftb_optimizer.design.simulate import simulate_batch, simulate_trial
 from sftb_sim.plant import (
     SENSITIVITY_NAMES,
     PlantParameters,
-    plant_state_space,
-    plant_with_sensor,
     state_space_derivatives,
 )
 from sftb_sim.twin_core import discrete_matrices, unit_noise
@@ -98,7 +96,7 @@ def verdict(seconds: float, goal_s: float) -> str:
 
 def loop_matrices(params: PlantParameters) -> tuple[np.ndarray, ...]:
     """Continuous loop X = [x, I]: X' = M X + bw (r - n), e = (r - n) - c X (no saturation)."""
-    ss = plant_with_sensor(params)
+    ss = params.plant_with_sensor()
     a, b, c = ss.A, ss.B[:, 0], ss.C[0]
     m = np.zeros((8, 8))
     m[:7, :7] = a - KP * np.outer(b, c)
@@ -276,7 +274,7 @@ def bench_batch() -> None:
 
 def naive_sensitivities(params: PlantParameters, omega: np.ndarray) -> np.ndarray:
     """S_p = (dG/dp) p / G by batched linear solves, one pair per parameter."""
-    ss = plant_state_space(params)
+    ss = params.plant_state_space()
     scale = ss.state_scale
     shifted = 1j * omega[:, None, None] * np.eye(6) - ss.A
     rb = np.linalg.solve(shifted, np.broadcast_to(ss.B.astype(complex), (omega.size, 6, 1)))

@@ -25,9 +25,7 @@ def control_margins(p, kp: float, ki: float, period_s: float, delay: int = 1):
     """GM [dB], PM [deg] (smallest, python-control's convention) of the deployed loop."""
     import control
 
-    from sftb_sim.plant import PlantParameters, plant_with_sensor
-
-    ps = plant_with_sensor(p) if isinstance(p, PlantParameters) else p.plant_with_sensor()
+    ps = p.plant_with_sensor()
     with _quiet():
         held = control.c2d(control.ss(ps.A, ps.B, ps.C, ps.D), period_s, "zoh")
         w = np.geomspace(1e-4, math.pi / period_s, GRID_POINTS)

@@ -79,7 +79,7 @@ def test_sftb_matrices_and_derivatives_equal_plant_py(p):
             model.derivatives(name), plant.state_space_derivatives(p, name), strict=True
         ):
             np.testing.assert_array_equal(mine, theirs, err_msg=name)
-    scaled, reference = model.plant_with_sensor(), plant.plant_with_sensor(p)
+    scaled, reference = model.plant_with_sensor(), p.plant_with_sensor()
     for attr in ("A", "B", "C", "D", "state_scale"):
         np.testing.assert_array_equal(getattr(scaled, attr), getattr(reference, attr), attr)
 
@@ -97,14 +97,16 @@ def test_sftb_equals_plant_py_anywhere(factors):
     ):
         np.testing.assert_allclose(mine, theirs, rtol=1e-15, atol=0.0)
     np.testing.assert_allclose(
-        model.plant_with_sensor().A, plant.plant_with_sensor(p).A, rtol=1e-14, atol=1e-300
+        model.plant_with_sensor().A, p.plant_with_sensor().A, rtol=1e-14, atol=1e-300
     )
 
 
 @pytest.fixture
 def chain_sensitivities(monkeypatch):
     """sensitivity.py evaluated on the chain model's matrices instead of plant.py's."""
-    monkeypatch.setattr(sensitivity, "plant_state_space", lambda p: chain_of(p).plant_state_space())
+    monkeypatch.setattr(
+        PlantParameters, "plant_state_space", lambda p: chain_of(p).plant_state_space()
+    )
     monkeypatch.setattr(
         sensitivity, "state_space_derivatives", lambda p, name: chain_of(p).derivatives(name)
     )
@@ -154,8 +156,8 @@ def test_chain_twin_matches_the_sftb_twin_with_delay_and_parameter_change():
     rng = np.random.default_rng(0)
     for k in range(600):
         if k == 300:
-            mine.set_model(chain_of(TABLE7))
-            theirs.set_parameters(TABLE7)
+            mine.set_plant(chain_of(TABLE7))
+            theirs.set_plant(TABLE7)
         assert mine.measure() == pytest.approx(theirs.measure(), rel=1e-9, abs=1e-9)
         u = float(rng.normal(0.0, 1e-3))
         mine.apply(u)
@@ -164,7 +166,7 @@ def test_chain_twin_matches_the_sftb_twin_with_delay_and_parameter_change():
     mine.reset()
     assert mine.sample_index == 0 and not np.any(mine.physical_state)
     with pytest.raises(ValueError, match="description"):
-        mine.set_model(RFTB.model())
+        mine.set_plant(RFTB.model())
 
 
 # ----------------------------------------------------------------------------------------------

@@ -19,7 +19,7 @@ from sftb_optimizer.views.loop_views import (
     write_loop_views,
 )
 from sftb_optimizer.views.plots import PlotError
-from sftb_sim.plant import PlantParameters, plant_with_sensor
+from sftb_sim.plant import PlantParameters
 
 control = pytest.importorskip("control")
 
@@ -32,7 +32,7 @@ THESIS = LoopDesign("thesis", NOMINAL, 1.4e-6, 3.3e-5)  # unstable when deployed
 
 def python_control_loop(design: LoopDesign, delay: int = 1):
     """L = C(z) z^-d (H G)_zoh in python-control, from the plant-and-sensor state space."""
-    ps = plant_with_sensor(design.params)
+    ps = design.params.plant_with_sensor()
     plant = control.c2d(control.ss(ps.A, ps.B, ps.C, ps.D), PERIOD_S, method="zoh")
     z = control.tf([1, 0], [1], PERIOD_S)
     pi = control.ss(design.kp + design.ki * PERIOD_S * z / (z - 1))

@@ -23,7 +23,6 @@ from sftb_sim.plant import (
     PlantParameters,
     discretize_zoh,
     physical_state_space,
-    plant_with_sensor,
 )
 
 NOMINAL = PlantParameters()
@@ -159,7 +158,7 @@ def test_nominal_without_delay_is_barely_stable():
 def test_deployed_time_domain_semantics():
     """u_k = Kp e_k + Ki Ts sum_{j<=k} e_j, applied over [t_{k+d}, t_{k+d+1}) through a hold."""
     period_s = 2e-4
-    ps = plant_with_sensor(NOMINAL)
+    ps = NOMINAL.plant_with_sensor()
     Ad, Bd = discretize_zoh(ps, period_s)
     rng = np.random.default_rng(1)
     steps = 40
@@ -242,7 +241,7 @@ def test_modal_form_reproduces_the_response_solved_directly(monkeypatch):
 
 
 def test_transition_matrix_matches_expm():
-    A = plant_with_sensor(TABLE7).A
+    A = TABLE7.plant_with_sensor().A
     for period_s in (1e-4, 1e-3):
         expected = scipy.linalg.expm(A * period_s)
         np.testing.assert_allclose(transition_matrix(A, period_s), expected, atol=1e-11)

@@ -11,7 +11,7 @@ import pytest
 
 from sftb_controller.loops import closed_loop_poles, loop_frequency_response, open_loop_modes
 from sftb_controller.margins import loop_margins, margin_grid
-from sftb_sim.plant import PlantParameters, plant_with_sensor
+from sftb_sim.plant import PlantParameters
 
 NOMINAL = PlantParameters()
 TABLE7 = PlantParameters(m1=0.746, m2=0.746, m3=1.373, k12=53058.0, ks=296.0)
@@ -77,7 +77,7 @@ def test_crossings_are_refined():
 
 def test_matches_python_control_on_the_continuous_loop():
     control = pytest.importorskip("control")
-    ps = plant_with_sensor(NOMINAL)
+    ps = NOMINAL.plant_with_sensor()
     L = control.series(control.ss(ps.A, ps.B, ps.C, ps.D), control.tf([KP, KI], [1, 0]))
     gm, pm, _, wpc, wgc, _ = control.stability_margins(L)
     m = loop_margins(NOMINAL, KP, KI, "continuous")
@@ -107,7 +107,7 @@ def test_matches_python_control_on_the_deployed_loop_with_a_lead_crossing():
     control = pytest.importorskip("control")
     kp, ki = SHORT_CHIRP_GAINS
     period_s = 1e-4
-    ps = plant_with_sensor(NOMINAL)
+    ps = NOMINAL.plant_with_sensor()
     plant = control.c2d(control.ss(ps.A, ps.B, ps.C, ps.D), period_s, method="zoh")
     z = control.tf([1, 0], [1], period_s)
     L = control.series(control.ss(kp + ki * period_s * z / (z - 1)), control.ss(1 / z), plant)

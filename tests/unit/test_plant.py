@@ -24,9 +24,6 @@ from sftb_sim.plant import (
     discretize_zoh,
     load_params_file,
     physical_state_space,
-    plant_state_space,
-    plant_with_sensor,
-    sensor_state_space,
     series,
     state_space_derivatives,
     write_params_file,
@@ -77,7 +74,7 @@ def test_physical_matrices_follow_eq_10_to_12():
 
 
 def test_nominal_open_loop_modes():
-    values = np.linalg.eigvals(plant_state_space(NOMINAL).A)
+    values = np.linalg.eigvals(NOMINAL.plant_state_space().A)
     values = values[values.imag > 0]
     natural_hz = np.abs(values) / (2 * math.pi)
     zeta = -values.real / np.abs(values)
@@ -91,7 +88,7 @@ def test_nominal_open_loop_modes():
 
 def test_scaling_is_a_similarity_and_states_are_order_one():
     A, B, C, D = physical_state_space(NOMINAL)
-    ss = plant_state_space(NOMINAL)
+    ss = NOMINAL.plant_state_space()
     T = ss.state_scale
     np.testing.assert_allclose(ss.A, np.diag(1 / T) @ A @ np.diag(T), rtol=1e-14)
     omega = np.array([1.0, 300.0, 1.6e4, 6.6e4])
@@ -116,7 +113,7 @@ def test_scaling_is_a_similarity_and_states_are_order_one():
 )
 def test_scaled_model_is_exact_and_well_conditioned_over_a_wide_design_space(factors):
     p = NOMINAL.replace(**{name: getattr(NOMINAL, name) * f for name, f in factors.items()})
-    ss = plant_state_space(p)
+    ss = p.plant_state_space()
     omega = np.array([1.0, 300.0, 5000.0])
     np.testing.assert_allclose(
         _response(ss.A, ss.B, ss.C, ss.D, omega),
@@ -127,28 +124,28 @@ def test_scaled_model_is_exact_and_well_conditioned_over_a_wide_design_space(fac
 
 
 def test_sensor_and_series():
-    sensor = sensor_state_space(NOMINAL.replace(sensor_gain=2.0, sensor_pole=0.5))
+    sensor = NOMINAL.replace(sensor_gain=2.0, sensor_pole=0.5).sensor_state_space()
     H = _response(sensor.A, sensor.B, sensor.C, sensor.D, [0.0, 0.5, 1e6])
     np.testing.assert_allclose(H, [0.0, 2.0 * 0.5j / (0.5j + 0.5), 2.0], atol=1e-5)
-    ps = plant_with_sensor(NOMINAL)
+    ps = NOMINAL.plant_with_sensor()
     assert ps.n_states == 7 and ps.state_scale.shape == (7,)
     omega = np.array([0.05, 10.0, 500.0, 2e4])
     G = _response(*physical_state_space(NOMINAL), omega)
     expected = G * 1j * omega / (1j * omega + 0.1)
     np.testing.assert_allclose(_response(ps.A, ps.B, ps.C, ps.D, omega), expected, rtol=1e-9)
-    doubled = series(sensor_state_space(NOMINAL), sensor_state_space(NOMINAL))
+    doubled = series(NOMINAL.sensor_state_space(), NOMINAL.sensor_state_space())
     assert doubled.n_states == 2
 
 
 @pytest.mark.parametrize("period_s", [1e-4, 1e-3])
 def test_discretize_zoh_matches_scipy(period_s):
-    ps = plant_with_sensor(NOMINAL)
+    ps = NOMINAL.plant_with_sensor()
     Ad, Bd = discretize_zoh(ps, period_s)
     Ar, Br, *_ = scipy.signal.cont2discrete((ps.A, ps.B, ps.C, ps.D), period_s, method="zoh")
     np.testing.assert_allclose(Ad, Ar, atol=1e-12)
     np.testing.assert_allclose(Bd, Br, atol=1e-12 * np.max(np.abs(Br)))
     # Exact on a first-order lag: a = exp(-T), b = 1 - exp(-T).
-    sensor = sensor_state_space(NOMINAL.replace(sensor_pole=1.0))
+    sensor = NOMINAL.replace(sensor_pole=1.0).sensor_state_space()
     a, b = discretize_zoh(sensor, 0.5)
     assert a[0, 0] == pytest.approx(math.exp(-0.5))
     assert b[0, 0] * sensor.state_scale[0] == pytest.approx(1 - math.exp(-0.5))
@@ -157,7 +154,7 @@ def test_discretize_zoh_matches_scipy(period_s):
 @pytest.mark.parametrize("bad", [0.0, -1e-4, math.nan, math.inf])
 def test_discretize_zoh_rejects_bad_period(bad):
     with pytest.raises(ValueError, match="period_s"):
-        discretize_zoh(plant_state_space(NOMINAL), bad)
+        discretize_zoh(NOMINAL.plant_state_space(), bad)
 
 
 @pytest.mark.parametrize("name", PARAMETER_NAMES)
@@ -354,7 +351,7 @@ def test_yaml_ros_forms(tmp_path):
 
 
 def test_discretisation_is_exact_against_expm_of_scaled_model():
-    ps = plant_with_sensor(NOMINAL)
+    ps = NOMINAL.plant_with_sensor()
     Ad, _ = discretize_zoh(ps, 1e-4)
     np.testing.assert_allclose(Ad, scipy.linalg.expm(ps.A * 1e-4), atol=1e-13)
     assert np.max(np.abs(np.linalg.eigvals(Ad))) < 1.0

@@ -107,7 +107,7 @@ def test_command_delay_and_parameter_change_keep_the_generators():
     a, b = ChainTwin(QUIET, 1e-4, 1, 0, signals), ChainTwin(QUIET, 1e-4, 1, 0, signals)
     run(a, 500)
     run(b, 500)
-    b.set_model(QUIET.replace(k_roller=2e4))  # same values: nothing changes
+    b.set_plant(QUIET.replace(k_roller=2e4))  # same values: nothing changes
     np.testing.assert_allclose(run(a, 12000), run(b, 12000), rtol=1e-9, atol=1e-9)
     a.reset()
     assert a.sample_index == 0 and not np.any(a.physical_state)

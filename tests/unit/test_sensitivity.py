@@ -22,7 +22,6 @@ from sftb_sim.plant import (
     PARAMETER_NAMES,
     SENSITIVITY_NAMES,
     PlantParameters,
-    plant_state_space,
     state_space_derivatives,
 )
 
@@ -45,7 +44,7 @@ def _as_printed(value: float, printed: str) -> str:
 
 def _plant_response(p, omega):
     """G(jw) by direct solves on the scaled model (the physical one loses ~6 digits)."""
-    ss = plant_state_space(p)
+    ss = p.plant_state_space()
     return np.array(
         [(ss.C @ np.linalg.solve(1j * w * np.eye(6) - ss.A, ss.B))[0, 0] for w in omega]
     )
@@ -147,7 +146,7 @@ def test_result_carries_its_band():
 def test_a_lightly_damped_mode_in_the_band_is_resolved():
     # m1 mode at about 20 Hz with zeta ~ 0.003: a sharp interior peak.
     p = NOMINAL.replace(k0=2000.0, k12=2000.0, m1=0.25, b1=0.1)
-    omega_mode = np.linalg.eigvals(plant_state_space(p).A)
+    omega_mode = np.linalg.eigvals(p.plant_state_space().A)
     omega_mode = omega_mode[(omega_mode.imag > 0) & (np.abs(omega_mode) < 300)][0]
     assert 2 * math.pi < omega_mode.imag < 100 * math.pi
     result = max_sensitivities(p, band="hz", names=("k12", "b1"))
@@ -194,7 +193,7 @@ def test_sensitivity_of_cs_is_minus_one_and_derivatives_are_consistent():
 
 def _direct_sensitivities(p, omega, names=SENSITIVITY_NAMES):
     """Reference: batched solves for R B and C R, then the analytic formula."""
-    ss = plant_state_space(p)
+    ss = p.plant_state_space()
     T = ss.state_scale
     shifted = 1j * omega[:, None, None] * np.eye(6) - ss.A
     right = np.linalg.solve(shifted, np.broadcast_to(ss.B.astype(complex), (omega.size, 6, 1)))

@@ -22,7 +22,7 @@ from sftb_optimizer.design.simulate import (
     simulate_batch,
     simulate_trial,
 )
-from sftb_sim.plant import PARAMETER_NAMES, PlantParameters, plant_with_sensor
+from sftb_sim.plant import PARAMETER_NAMES, PlantParameters
 from sftb_sim.twin_core import DiscreteTwin, last_sample_index, unit_noise
 
 NOMINAL = PlantParameters()
@@ -49,7 +49,7 @@ def reference_continuous(
 ) -> tuple[float, float]:
     """IAE and ISE of the thesis loop by DOP853 (rtol 1e-10, per-state atol on the scaled
     states), restarted at every noise hold so no step straddles a noise jump."""
-    ss = plant_with_sensor(params)
+    ss = params.plant_with_sensor()
     A, B, C = ss.A, ss.B[:, 0], ss.C[0]
     holds = round(profile.duration_s / hold_s)
     noise = math.sqrt(params.noise_variance) * unit_noise(profile.noise_seed, holds + 1)

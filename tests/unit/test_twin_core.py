@@ -11,7 +11,6 @@ import scipy.signal
 from sftb_sim.plant import (
     PlantParameters,
     physical_state_space,
-    plant_with_sensor,
 )
 from sftb_sim.twin_core import (
     CommandQueue,
@@ -163,7 +162,7 @@ def test_zoh_matches_scipy_discretisation_of_the_physical_model():
 
 def test_discrete_matrices_layout():
     ad_t, bd, c = discrete_matrices(PlantParameters(), 1e-4)
-    ss = plant_with_sensor(PlantParameters())
+    ss = PlantParameters().plant_with_sensor()
     assert ad_t.shape == (7, 7) and bd.shape == (7,) and c.shape == (7,)
     assert all(v.flags.c_contiguous for v in (ad_t, bd, c))
     np.testing.assert_array_equal(c, ss.C[0])
@@ -192,16 +191,16 @@ def test_reset_reproduces_a_trial():
     assert twin.noise_seed == 10 and trial() != first
 
 
-def test_set_parameters_keeps_the_physical_state():
+def test_set_plant_keeps_the_physical_state():
     twin = DiscreteTwin(PlantParameters(), 1e-4, 2, noise_seed=1)
     for k in range(200):
         twin.measure()
         twin.apply(1e-4 * (k % 7))
     before = twin.physical_state
     heavier = PlantParameters(m1=0.5, noise_variance=0.0)
-    twin.set_parameters(heavier)
+    twin.set_plant(heavier)
     np.testing.assert_allclose(twin.physical_state, before, rtol=1e-14, atol=0.0)
-    assert twin.params == heavier and twin.sample_index == 200
+    assert twin.plant == heavier and twin.sample_index == 200
     # Same parameters again: the trajectory continues as if nothing happened.
     a = DiscreteTwin(PlantParameters(), 1e-4, 1, noise_seed=2)
     b = DiscreteTwin(PlantParameters(), 1e-4, 1, noise_seed=2)
@@ -209,7 +208,7 @@ def test_set_parameters_keeps_the_physical_state():
         for twin_ in (a, b):
             twin_.measure()
             twin_.apply(1e-4)
-    b.set_parameters(PlantParameters())
+    b.set_plant(PlantParameters())
     for _ in range(100):
         assert a.measure() == pytest.approx(b.measure(), rel=1e-12, abs=1e-9)
         a.apply(2e-4)

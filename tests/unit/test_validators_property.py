@@ -41,7 +41,6 @@ from sftb_sim.plant import (
     ParameterError,
     PlantParameters,
     load_params_file,
-    static_gain_pa_per_v,
 )
 
 TS = 1e-4
@@ -382,7 +381,7 @@ def test_chirp_sweep_rules(kind, f0, f1, duration):
 )
 def test_chirp_reach_rule(amplitude, offset, u_lim):
     """The reference's range must lie within ``DC gain * [u_min, u_max]``."""
-    gain = static_gain_pa_per_v(NOMINAL)
+    gain = NOMINAL.static_gain_pa_per_v()
     profile = ChirpProfile("linear", 1.0, 50.0, 1.0, amplitude, offset)
     ok = gain * u_lim[0] <= offset - abs(amplitude) and offset + abs(amplitude) <= gain * u_lim[1]
     try:
@@ -396,7 +395,7 @@ def test_chirp_reach_rule(amplitude, offset, u_lim):
 
 
 def test_chirp_reach_of_the_thesis_trial_and_bad_arguments():
-    gain = static_gain_pa_per_v(NOMINAL)
+    gain = NOMINAL.static_gain_pa_per_v()
     assert gain == pytest.approx(1.358e7, rel=1e-3)
     ChirpProfile().check_reach(gain, -10.0, 10.0)  # 52 kPa of 136 MPa
     with pytest.raises(ChirpError, match=r"amplitude_pa: .* exceeds the actuator's reach"):

@@ -198,10 +198,10 @@ class ChirpProfile:
         Rule: the reference's range ``[offset - |A|, offset + |A|]`` must lie within the
         steady-state pressures ``G*u`` that commands ``u_min_v <= u <= u_max_v`` can hold
         through the DC gain ``G`` of the plant (e.g.
-        :func:`sftb_sim.plant.static_gain_pa_per_v`, about 1.36e7 Pa/V for Table 1 with
-        +-10 V).  A chirp's frequencies lie above DC, where a resonant plant may need more
-        or less command, so this is the necessary condition the controller can check before
-        a trial, not a guarantee that the loop tracks without saturating.
+        :meth:`sftb_sim.plant.PlantParameters.static_gain_pa_per_v`, about 1.36e7 Pa/V for
+        Table 1 with +-10 V).  A chirp's frequencies lie above DC, where a resonant plant may
+        need more or less command, so this is the necessary condition the controller can check
+        before a trial, not a guarantee that the loop tracks without saturating.
 
         Parameters
         ----------

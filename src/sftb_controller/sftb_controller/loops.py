@@ -38,14 +38,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 
-from sftb_sim.chain import ChainModel
-from sftb_sim.plant import (
-    PlantParameters,
-    StateSpace,
-    discretize_zoh,
-    plant_with_sensor,
-    sensor_state_space,
-)
+from sftb_sim.plant import Plant, StateSpace, discretize_zoh
 
 LOOPS = ("continuous", "deployed")
 """Loop models: the thesis's continuous-time PI, or the sampled PI with hold and delay."""
@@ -140,7 +133,7 @@ def _effective_gains(kp: float, ki: float) -> tuple[float, float]:
 # Closed-loop models
 
 
-def closed_loop_continuous(p: PlantParameters, kp: float, ki: float) -> StateSpace:
+def closed_loop_continuous(p: Plant, kp: float, ki: float) -> StateSpace:
     """Continuous closed loop with the thesis's PI, inputs [r, n], outputs [e, u].
 
     Parameters
@@ -158,7 +151,7 @@ def closed_loop_continuous(p: PlantParameters, kp: float, ki: float) -> StateSpa
         outputs e [Pa], u [V]. One eigenvalue is exactly 0 when there is an integrator.
     """
     kp, ki = check_gains(kp, ki)
-    ps = plant_with_sensor(p)
+    ps = p.plant_with_sensor()
     n = ps.n_states
     # e = [1, -1] [r, n] - Cps z
     e_state = -ps.C
@@ -193,7 +186,7 @@ def closed_loop_continuous(p: PlantParameters, kp: float, ki: float) -> StateSpa
 
 
 def closed_loop_deployed(
-    p: PlantParameters, kp: float, ki: float, period_s: float = 1e-4, delay: int = 1
+    p: Plant, kp: float, ki: float, period_s: float = 1e-4, delay: int = 1
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Discrete closed loop as deployed, inputs [r_k, n_k], outputs [e_k, u_k].
 
@@ -219,7 +212,7 @@ def closed_loop_deployed(
     """
     kp, ki = check_gains(kp, ki)
     period_s, delay = check_timing(period_s, delay)
-    return _deployed_loop(plant_with_sensor(p), kp, ki, period_s, delay)
+    return _deployed_loop(p.plant_with_sensor(), kp, ki, period_s, delay)
 
 
 def _deployed_loop(
@@ -276,30 +269,23 @@ class _LoopRealisation:
     C_F: np.ndarray  # (1, 7): K times the (unscaled) sensor state
 
 
-def _realisation(p: PlantParameters | ChainModel) -> _LoopRealisation:
+def _realisation(p: Plant) -> _LoopRealisation:
     """The cancellation-free realisation of the SFTB or of a chain channel (capacitive cell)."""
-    if isinstance(p, ChainModel):
-        ps = p.plant_with_sensor()
-        gain = p.value(p.description.sensor.gain)
-        scale = p.sensor_state_space().state_scale[0]
-    else:
-        ps = plant_with_sensor(p)
-        gain, scale = p.sensor_gain, sensor_state_space(p).state_scale[0]
+    ps = p.plant_with_sensor()
     C_F = np.zeros((1, ps.n_states))
-    C_F[0, -1] = gain * scale
+    C_F[0, -1] = p.sensor_gain * p.sensor_state_space().state_scale[0]
     return _LoopRealisation(A=ps.A, B=ps.B, C_F=C_F)
 
 
-def _loop_modes(p: PlantParameters | ChainModel) -> tuple:
+def _loop_modes(p: Plant) -> tuple:
     """``(realisation, eig, C_F V, V^{-1} B)`` of :class:`LoopResponse`'s modal form (the last
-    three None without safe modes), once per SFTB plant and conditioning limit (the tests vary
-    it): a search evaluates each plant with many gain pairs. Same arrays, read-only."""
-    if isinstance(p, ChainModel):
-        return _compute_loop_modes(p)
+    three None without safe modes), once per plant and conditioning limit (the tests vary
+    it): a search evaluates each plant with many gain pairs. Same arrays, read-only. The SFTB's
+    parameters are cached by value, a chain model (immutable, no ``__eq__``) by identity."""
     return _cached_loop_modes(p, EIGENVECTOR_COND_LIMIT)
 
 
-def _compute_loop_modes(p: PlantParameters | ChainModel) -> tuple:
+def _compute_loop_modes(p: Plant) -> tuple:
     real = _realisation(p)
     eig = eigendecomposition(real.A)
     if eig is None:
@@ -309,7 +295,7 @@ def _compute_loop_modes(p: PlantParameters | ChainModel) -> tuple:
 
 
 @functools.lru_cache(maxsize=256)
-def _cached_loop_modes(p: PlantParameters, _limit: float) -> tuple:
+def _cached_loop_modes(p: Plant, _limit: float) -> tuple:
     out = _compute_loop_modes(p)
     real, eig = out[0], out[1] or ()
     for array in (real.A, real.B, real.C_F, *eig, *(a for a in out[2:] if a is not None)):
@@ -317,16 +303,17 @@ def _cached_loop_modes(p: PlantParameters, _limit: float) -> tuple:
     return out
 
 
-def _resistive(p: PlantParameters | ChainModel) -> bool:
+def _resistive(p: Plant) -> bool:
     """Whether the load cell is resistive (``K p/(s + p)``: no zero to cancel the integrator)."""
-    return isinstance(p, ChainModel) and p.description.sensor.kind != "capacitive"
+    return p.sensor_kind != "capacitive"
 
 
-def sensor_pole_rad_s(p: PlantParameters | ChainModel) -> float:
-    """The load cell's pole p [rad/s] of the SFTB or of a chain channel."""
-    if isinstance(p, ChainModel):
-        return p.value(p.description.sensor.pole)
-    return p.sensor_pole
+def _check_loop_of(p: Plant, loop: str) -> None:
+    """The cancellation-free forms need the capacitive cell's zero: a resistive cell (nothing
+    cancelled) has the deployed loop only."""
+    _check_loop(loop)
+    if _resistive(p) and loop != "deployed":
+        raise ValueError(f"loop: a resistive load cell has the deployed loop only (got {loop!r})")
 
 
 def eigendecomposition(A: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
@@ -392,8 +379,8 @@ class LoopResponse:
     cancellation-free form of the module docstring, from the eigen-decomposition of the scaled
     plant-and-sensor matrix (batched solves if its eigenvectors are ill-conditioned).
 
-    A chain channel (:class:`sftb_sim.chain.ChainModel`) has the deployed loop only; with a
-    resistive load cell (no zero at s = 0, nothing cancelled) L is evaluated directly,
+    A resistive load cell (a chain channel's; no zero at s = 0, nothing cancelled) has the
+    deployed loop only, and L is evaluated directly,
     ``C(z) z^{-d} (H G)_zoh(z)`` with ``C(z) = ((Kp + Ki Ts) z - Kp)/(z - 1)``, by batched
     solves.
 
@@ -411,7 +398,7 @@ class LoopResponse:
 
     def __init__(
         self,
-        p: PlantParameters | ChainModel,
+        p: Plant,
         kp: float,
         ki: float,
         loop: str,
@@ -419,15 +406,13 @@ class LoopResponse:
         delay: int = 1,
     ) -> None:
         kp, ki = _effective_gains(kp, ki)
-        _check_loop(loop)
+        _check_loop_of(p, loop)
         self.loop = loop
         if loop == "continuous":
             self.period_s, self.delay = None, None
         else:
             self.period_s, self.delay = check_timing(period_s, delay)
         self._integrating = None
-        if isinstance(p, ChainModel) and loop != "deployed":
-            raise ValueError(f"loop: a chain channel has the deployed loop only (got {loop!r})")
         if _resistive(p):
             ps = p.plant_with_sensor()
             self._poles = None
@@ -494,7 +479,7 @@ class LoopResponse:
 
 
 def loop_frequency_response(
-    p: PlantParameters,
+    p: Plant,
     kp: float,
     ki: float,
     omega_rad_s: np.ndarray,
@@ -526,9 +511,7 @@ def loop_frequency_response(
     return LoopResponse(p, kp, ki, loop, period_s, delay)(omega_rad_s)
 
 
-def sensed_plant_response_zoh(
-    p: PlantParameters, omega_rad_s: np.ndarray, period_s: float
-) -> np.ndarray:
+def sensed_plant_response_zoh(p: Plant, omega_rad_s: np.ndarray, period_s: float) -> np.ndarray:
     """Frequency response of the held, sampled plant and sensor ``(H G)_zoh(exp(j w Ts))``.
 
     Computed directly from :func:`sftb_sim.plant.discretize_zoh` by batched solves; used to
@@ -549,15 +532,13 @@ def sensed_plant_response_zoh(
         Complex response [Pa/V], same shape as ``omega_rad_s``.
     """
     omega = np.asarray(omega_rad_s, dtype=float)
-    ps = plant_with_sensor(p)
+    ps = p.plant_with_sensor()
     Ad, Bd = discretize_zoh(ps, period_s)
     z = np.exp(1j * omega.ravel() * period_s)
     return _resolvent_rows(Ad, Bd, ps.C, z)[:, 0].reshape(omega.shape)
 
 
-def open_loop_modes(
-    p: PlantParameters | ChainModel, loop: str, period_s: float = 1e-4
-) -> tuple[np.ndarray, np.ndarray]:
+def open_loop_modes(p: Plant, loop: str, period_s: float = 1e-4) -> tuple[np.ndarray, np.ndarray]:
     """Frequencies and half-bandwidths of the plant-and-sensor modes as the loop sees them.
 
     Parameters
@@ -576,7 +557,7 @@ def open_loop_modes(
         One entry per mode (complex pairs counted once).
     """
     _check_loop(loop)
-    A = p.plant_with_sensor().A if isinstance(p, ChainModel) else _realisation(p).A
+    A = p.plant_with_sensor().A
     values = np.linalg.eigvals(A)
     values = values[values.imag >= 0.0]
     if loop == "continuous":
@@ -624,7 +605,7 @@ class ClosedLoopPoles:
 
 
 def closed_loop_poles(
-    p: PlantParameters,
+    p: Plant,
     kp: float,
     ki: float,
     loop: str,
@@ -636,22 +617,38 @@ def closed_loop_poles(
     Parameters
     ----------
     p
-        Plant parameters.
+        Plant parameters, or a chain channel's model.
     kp, ki
         PI gains [V/Pa], [V/(Pa*s)].
     loop
-        ``"continuous"`` or ``"deployed"``.
+        ``"continuous"`` or ``"deployed"`` (a resistive load cell: ``"deployed"`` only).
     period_s, delay
         Controller period [s] and command delay [samples] (deployed loop only).
 
     Returns
     -------
     ClosedLoopPoles
-        The remaining poles (7 continuous, 7 + d deployed), the cancelled-mode count and the
-        verdict.
+        Capacitive load cell: the remaining poles (plant and sensor states, plus d deployed),
+        the cancelled-mode count and the verdict. Resistive load cell (no zero at s = 0,
+        nothing cancelled): every eigenvalue of the sampled loop of
+        :func:`closed_loop_deployed` (plant and sensor states, integrator, delay line).
     """
     kp, ki = _effective_gains(kp, ki)
-    _check_loop(loop)
+    _check_loop_of(p, loop)
+    if _resistive(p):
+        period_s, delay = check_timing(period_s, delay)
+        poles = np.linalg.eigvals(_deployed_loop(p.plant_with_sensor(), kp, ki, period_s, delay)[0])
+        radius = float(np.max(np.abs(poles)))
+        return ClosedLoopPoles(
+            loop="deployed",
+            poles=poles,
+            cancelled_modes=0,
+            stable=radius < 1.0,
+            max_real_part_rad_s=None,
+            spectral_radius=radius,
+            period_s=period_s,
+            delay=delay,
+        )
     real = _realisation(p)
     cancelled = 1 if ki > 0.0 else 0
     if loop == "continuous":
@@ -703,70 +700,8 @@ def _deployed_poles(
     )
 
 
-def chain_closed_loop_poles(
-    model, kp: float, ki: float, period_s: float = 1e-4, delay: int = 1
-) -> ClosedLoopPoles:
-    """Deployed closed-loop poles of one channel of a chain rig, and the stability verdict.
-
-    Parameters
-    ----------
-    model
-        The channel's :class:`sftb_sim.chain.ChainModel`.
-    kp, ki
-        PI gains [V/Pa], [V/(Pa*s)].
-    period_s, delay
-        Controller period [s] and command delay [samples].
-
-    Returns
-    -------
-    ClosedLoopPoles
-        Capacitive load cell: as :func:`closed_loop_poles` (the integrator mode, cancelled by
-        the sensor's zero at s = 0, excluded). Resistive load cell (no zero at s = 0, nothing
-        cancelled): every eigenvalue of the sampled loop of :func:`closed_loop_deployed`
-        (plant and sensor states, integrator, delay line).
-    """
-    kp, ki = _effective_gains(kp, ki)
-    period_s, delay = check_timing(period_s, delay)
-    ps = model.plant_with_sensor()
-    sensor = model.description.sensor
-    if sensor.kind == "capacitive":
-        C_F = np.zeros((1, ps.n_states))
-        C_F[0, -1] = model.value(sensor.gain) * model.sensor_state_space().state_scale[0]
-        real = _LoopRealisation(A=ps.A, B=ps.B, C_F=C_F)
-        return _deployed_poles(real, kp, ki, period_s, delay, 1 if ki > 0.0 else 0)
-    poles = np.linalg.eigvals(_deployed_loop(ps, kp, ki, period_s, delay)[0])
-    radius = float(np.max(np.abs(poles)))
-    return ClosedLoopPoles(
-        loop="deployed",
-        poles=poles,
-        cancelled_modes=0,
-        stable=radius < 1.0,
-        max_real_part_rad_s=None,
-        spectral_radius=radius,
-        period_s=period_s,
-        delay=delay,
-    )
-
-
-def lowest_frequency_rad_s(p: PlantParameters | ChainModel) -> float:
+def lowest_frequency_rad_s(p: Plant) -> float:
     """Bottom [rad/s] of the margin grid: 1e-3 times the load cell's pole, and 1e-6 times for a
     resistive cell (nothing cancels the PI integrator there: ``|L|`` crosses 1 again at a low
     frequency, about ``Ki`` times the loop's DC gain)."""
-    return (1e-6 if _resistive(p) else 1e-3) * sensor_pole_rad_s(p)
-
-
-def loop_poles(
-    p: PlantParameters | ChainModel,
-    kp: float,
-    ki: float,
-    loop: str = "deployed",
-    period_s: float = 1e-4,
-    delay: int = 1,
-) -> ClosedLoopPoles:
-    """Closed-loop poles of the SFTB (:func:`closed_loop_poles`) or of a chain channel
-    (:func:`chain_closed_loop_poles`, deployed loop only); same parameters."""
-    if isinstance(p, ChainModel):
-        if loop != "deployed":
-            raise ValueError(f"loop: a chain channel has the deployed loop only (got {loop!r})")
-        return chain_closed_loop_poles(p, kp, ki, period_s, delay)
-    return closed_loop_poles(p, kp, ki, loop, period_s, delay)
+    return (1e-6 if _resistive(p) else 1e-3) * p.sensor_pole

@@ -44,12 +44,11 @@ import scipy.optimize
 
 from sftb_controller.loops import (
     LoopResponse,
-    loop_poles,
+    closed_loop_poles,
     lowest_frequency_rad_s,
     open_loop_modes,
 )
-from sftb_sim.chain import ChainModel
-from sftb_sim.plant import PlantParameters
+from sftb_sim.plant import Plant
 
 MIN_GAIN_MARGIN_DB = 6.0
 """The gain-margin floor [dB] of the deployed loop: the controller refuses gains below it, the
@@ -138,7 +137,7 @@ class Margins:
 
 
 def margin_grid(
-    p: PlantParameters | ChainModel,
+    p: Plant,
     loop: str,
     period_s: float = 1e-4,
     points: int = MARGIN_GRID_POINTS,
@@ -183,7 +182,7 @@ def _refine(function: Callable[[float], float], a: float, b: float) -> float:
 
 
 def loop_margins(
-    p: PlantParameters | ChainModel,
+    p: Plant,
     kp: float,
     ki: float,
     loop: str = "deployed",
@@ -210,7 +209,7 @@ def loop_margins(
         See the module docstring for the conventions.
     """
     response = LoopResponse(p, kp, ki, loop, period_s, delay)
-    poles = loop_poles(p, kp, ki, loop, period_s, delay)
+    poles = closed_loop_poles(p, kp, ki, loop, period_s, delay)
     grid = margin_grid(p, loop, period_s)
     L = response(grid)
 

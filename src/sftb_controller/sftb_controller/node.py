@@ -383,17 +383,12 @@ class ControllerNode:
 
     def _set_profile(self, request, response) -> None:
         from sftb_controller.chirp import ChirpProfile
-        from sftb_sim.plant import PlantParameters, static_gain_pa_per_v
 
         try:
             profile = ChirpProfile.from_msg(request.profile) if request.profile.kind else None
             if profile is not None and self.plant is not None:  # a rig has no model to check
                 cfg = self.sup.pi.config
-                gain = (
-                    static_gain_pa_per_v(self.plant)
-                    if isinstance(self.plant, PlantParameters)
-                    else self.plant.static_gain_pa_per_v()
-                )
+                gain = self.plant.static_gain_pa_per_v()
                 profile.check_reach(gain, cfg.u_min_v, cfg.u_max_v)
         except ValueError as exc:
             response.success, response.message = False, f"profile rejected: {exc}"

@@ -28,9 +28,8 @@ from dataclasses import dataclass
 
 from sftb_controller.margins import MIN_GAIN_MARGIN_DB, MIN_PHASE_MARGIN_DEG, loop_margins
 from sftb_controller.pi import PIConfig, PIController
-from sftb_sim.chain import ChainModel
 from sftb_sim.contracts import LOCKSTEP_MAX_IN_FLIGHT, SAFE_COMMAND_V
-from sftb_sim.plant import PlantParameters
+from sftb_sim.plant import Plant
 from sftb_sim.twin_core import period_ns_from_s
 
 # The codes of sftb_msgs/ControllerState (FAULT_ACTUATOR = 4 is the bridge's).
@@ -95,7 +94,7 @@ def check_gains(
     kp: float,
     ki: float,
     envelope: GainEnvelope,
-    plant: PlantParameters | ChainModel | None,
+    plant: Plant | None,
     period_s: float,
     delay: int,
     min_gain_margin_db: float = MIN_GAIN_MARGIN_DB,
@@ -110,8 +109,8 @@ def check_gains(
     envelope
         Allowed ranges.
     plant
-        The loop's model when known, the SFTB's parameters or a channel's
-        :class:`sftb_sim.chain.ChainModel`: the deployed closed loop (this period and delay)
+        The loop's model when known (:class:`sftb_sim.plant.Plant`: the SFTB's parameters or a
+        chain channel's model): the deployed closed loop (this period and delay)
         must then be stable with a gain margin >= ``min_gain_margin_db`` and a phase margin
         >= ``min_phase_margin_deg`` (:func:`sftb_controller.margins.loop_margins`). ``None``
         checks the envelope only (a rig without a model).

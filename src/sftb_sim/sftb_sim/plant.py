@@ -28,7 +28,7 @@ import re
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol, Self
 
 import numpy as np
 import scipy.linalg
@@ -232,6 +232,78 @@ class PlantParameters:
             setattr(msg, name, value)
         return msg
 
+    @property
+    def sensor_kind(self) -> str:
+        """Kind of the load cell: ``"capacitive"`` (thesis Eq. 13, ``K s/(s + p)``)."""
+        return "capacitive"
+
+    def static_gain_pa_per_v(self) -> float:
+        """Steady-state pressure on the sample per volt of held command [Pa/V] (DC gain).
+
+        The gain of the mechanism, ``kc*x3/cs`` at rest for ``u = 1 V``; the capacitive load
+        cell's own DC gain (0) is not included, as the pressure a command can hold is meant.
+
+        Returns
+        -------
+        float
+            The DC gain, > 0 for every valid parameter set (about 1.36e7 Pa/V nominally).
+        """
+        return float(self.kc / self.cs * _static_displacements(self)[2])
+
+    def plant_state_space(self) -> StateSpace:
+        """Scaled state-space model of the mechanism, input u [V] to pressure [Pa] (Eq. 8-12).
+
+        Returns
+        -------
+        StateSpace
+            Six scaled states (see :func:`plant_scale`), one input, one output.
+        """
+        A, B, C, D = physical_state_space(self)
+        T = plant_scale(self)
+        return StateSpace(
+            A=A * T[np.newaxis, :] / T[:, np.newaxis],
+            B=B / T[:, np.newaxis],
+            C=C * T[np.newaxis, :],
+            D=D,
+            state_scale=T,
+            state_names=_PLANT_STATES,
+            input_names=_INPUT,
+            output_names=_PRESSURE,
+        )
+
+    def sensor_state_space(self) -> StateSpace:
+        """Capacitive load cell H(s) = K s/(s + p) (thesis Eq. 13), pressure [Pa] to sensed [Pa].
+
+        Realised as ``dx/dt = -p x + y``, sensed ``K (y - p x)``, with the state x [Pa*s] scaled by
+        ``REFERENCE_PRESSURE_PA / p``.
+
+        Returns
+        -------
+        StateSpace
+            One state, one input, one output (no noise).
+        """
+        scale = REFERENCE_PRESSURE_PA / self.sensor_pole
+        return StateSpace(
+            A=np.array([[-self.sensor_pole]]),
+            B=np.array([[1.0 / scale]]),
+            C=np.array([[-self.sensor_gain * self.sensor_pole * scale]]),
+            D=np.array([[self.sensor_gain]]),
+            state_scale=np.array([scale]),
+            state_names=("sensor state [Pa*s]",),
+            input_names=_PRESSURE,
+            output_names=("sensed pressure [Pa]",),
+        )
+
+    def plant_with_sensor(self) -> StateSpace:
+        """Mechanism followed by the load cell: command u [V] to sensed pressure [Pa], 7 states.
+
+        Returns
+        -------
+        StateSpace
+            Scaled states: the six of :meth:`plant_state_space`, then the sensor's. No noise.
+        """
+        return series(self.plant_state_space(), self.sensor_state_space())
+
 
 _TABLE1 = {f.name: f.default for f in dataclasses.fields(PlantParameters) if f.name != "model"}
 
@@ -420,6 +492,45 @@ class StateSpace:
         return self.A.shape[0]
 
 
+class Plant(Protocol):
+    """What the controller and the analyses need of a plant, the SFTB or a chain channel.
+
+    Satisfied by :class:`PlantParameters` (the SFTB) and :class:`sftb_sim.chain.ChainModel`
+    (one channel of a chain description); every model is in scaled states.
+    """
+
+    @property
+    def noise_variance(self) -> float:
+        """Variance of the sensor noise [Pa^2]."""
+
+    @property
+    def sensor_gain(self) -> float:
+        """Load-cell gain K [1]."""
+
+    @property
+    def sensor_pole(self) -> float:
+        """Load-cell pole p [rad/s]."""
+
+    @property
+    def sensor_kind(self) -> str:
+        """``"capacitive"`` (``K s/(s + p)``) or ``"resistive"`` (``K p/(s + p)``)."""
+
+    def static_gain_pa_per_v(self) -> float:
+        """Steady-state pressure per volt of held command [Pa/V] (the load cell's excluded)."""
+
+    def plant_state_space(self) -> StateSpace:
+        """The mechanism, command u [V] to pressure [Pa]."""
+
+    def sensor_state_space(self) -> StateSpace:
+        """The load cell, pressure [Pa] to sensed pressure [Pa]."""
+
+    def plant_with_sensor(self) -> StateSpace:
+        """Mechanism followed by the load cell, u [V] to sensed pressure [Pa] (no noise)."""
+
+    def replace(self, **changes: Any) -> Self:
+        """A validated copy with some parameters changed, by name."""
+
+
 _PLANT_STATES = ("x1 [m]", "x2 [m]", "x3 [m]", "v1 [m/s]", "v2 [m/s]", "v3 [m/s]")
 _INPUT = ("u: cam displacement command [V]",)
 _PRESSURE = ("pressure on the sample [Pa]",)
@@ -549,81 +660,6 @@ def _static_displacements(p: PlantParameters) -> np.ndarray:
     return np.linalg.solve(stiffness, np.array([p.k0, 0.0, 0.0]))
 
 
-def static_gain_pa_per_v(p: PlantParameters) -> float:
-    """Steady-state pressure on the sample per volt of held command [Pa/V] (DC gain).
-
-    The gain of the mechanism, ``kc*x3/cs`` at rest for ``u = 1 V``; the capacitive load
-    cell's own DC gain (0) is not included, as the pressure a command can hold is meant.
-
-    Parameters
-    ----------
-    p
-        Plant parameters.
-
-    Returns
-    -------
-    float
-        The DC gain, > 0 for every valid parameter set (about 1.36e7 Pa/V nominally).
-    """
-    return float(p.kc / p.cs * _static_displacements(p)[2])
-
-
-def plant_state_space(p: PlantParameters) -> StateSpace:
-    """Scaled state-space model of the mechanism, input u [V] to pressure [Pa] (Eq. 8-12).
-
-    Parameters
-    ----------
-    p
-        Plant parameters.
-
-    Returns
-    -------
-    StateSpace
-        Six scaled states (see :func:`plant_scale`), one input, one output.
-    """
-    A, B, C, D = physical_state_space(p)
-    T = plant_scale(p)
-    return StateSpace(
-        A=A * T[np.newaxis, :] / T[:, np.newaxis],
-        B=B / T[:, np.newaxis],
-        C=C * T[np.newaxis, :],
-        D=D,
-        state_scale=T,
-        state_names=_PLANT_STATES,
-        input_names=_INPUT,
-        output_names=_PRESSURE,
-    )
-
-
-def sensor_state_space(p: PlantParameters) -> StateSpace:
-    """Capacitive load cell H(s) = K s/(s + p) (thesis Eq. 13), pressure [Pa] to sensed [Pa].
-
-    Realised as ``dx/dt = -p x + y``, sensed ``K (y - p x)``, with the state x [Pa*s] scaled by
-    ``REFERENCE_PRESSURE_PA / p``.
-
-    Parameters
-    ----------
-    p
-        Plant parameters (``sensor_gain``, ``sensor_pole``).
-
-    Returns
-    -------
-    StateSpace
-        One state, one input, one output (no noise).
-    """
-    scale = REFERENCE_PRESSURE_PA / p.sensor_pole
-    return StateSpace(
-        A=np.array([[-p.sensor_pole]]),
-        B=np.array([[1.0 / scale]]),
-        C=np.array([[-p.sensor_gain * p.sensor_pole * scale]]),
-        D=np.array([[p.sensor_gain]]),
-        state_scale=np.array([scale]),
-        state_names=("sensor state [Pa*s]",),
-        input_names=_PRESSURE,
-        output_names=("sensed pressure [Pa]",),
-    )
-
-
 def series(first: StateSpace, second: StateSpace) -> StateSpace:
     """Connect two single-input single-output models in series (first feeds second).
 
@@ -654,19 +690,9 @@ def series(first: StateSpace, second: StateSpace) -> StateSpace:
 
 
 def plant_with_sensor(p: PlantParameters) -> StateSpace:
-    """Mechanism followed by the load cell: command u [V] to sensed pressure [Pa], 7 states.
-
-    Parameters
-    ----------
-    p
-        Plant parameters.
-
-    Returns
-    -------
-    StateSpace
-        Scaled states: the six of :func:`plant_state_space`, then the sensor's. No noise.
-    """
-    return series(plant_state_space(p), sensor_state_space(p))
+    """``p.plant_with_sensor()`` (:meth:`PlantParameters.plant_with_sensor`) as a function:
+    kept while :mod:`sftb_optimizer.design.simulate` maps it over plants."""
+    return p.plant_with_sensor()
 
 
 def discretize_zoh(ss: StateSpace, period_s: float) -> tuple[np.ndarray, np.ndarray]:

@@ -1,8 +1,9 @@
 """Sampled digital twin of the SFTB: the per-sample plant code shared by node and optimizer.
 
-The twin is the plant with its load cell (:func:`sftb_sim.plant.plant_with_sensor`, scaled
-states) discretised exactly for a zero-order-hold command at the controller period, with
-a command delay of ``d`` samples and additive sensor noise.  At sample ``k``::
+The twin is the plant with its load cell
+(:meth:`sftb_sim.plant.PlantParameters.plant_with_sensor`, scaled states) discretised exactly
+for a zero-order-hold command at the controller period, with a command delay of ``d`` samples
+and additive sensor noise.  At sample ``k``::
 
     y_k     = C x_k + n_k                     sensed pressure [Pa]          (measure)
     x_{k+1} = Ad x_k + Bd u_{k-d}             u_{k-d} = 0 for k < d          (apply)
@@ -29,12 +30,14 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 from numba import njit
 from numpy.random import PCG64, Generator
 
-from sftb_sim.plant import PlantParameters, discretize_zoh, plant_with_sensor
+from sftb_sim.plant import Plant, PlantParameters, discretize_zoh
 
 __all__ = [
     "N_STATES",
@@ -54,9 +57,9 @@ __all__ = [
 ]
 
 
-#: States of :func:`sftb_sim.plant.plant_with_sensor` (six mechanical, one load cell).  The
-#: kernels loop over this compile-time constant: fixed trip counts let LLVM unroll the
-#: products, which halves the cost of a sample against loops over a run-time size.
+#: States of :meth:`sftb_sim.plant.PlantParameters.plant_with_sensor` (six mechanical, one
+#: load cell).  The kernels loop over this compile-time constant: fixed trip counts let LLVM
+#: unroll the products, which halves the cost of a sample against loops over a run-time size.
 N_STATES: int = 7
 
 
@@ -260,7 +263,7 @@ def discrete_matrices(
         If the model has a direct feedthrough (the sample would depend on its own command)
         or not :data:`N_STATES` states.
     """
-    ss = plant_with_sensor(params)
+    ss = params.plant_with_sensor()
     if np.any(ss.D != 0.0) or ss.n_states != N_STATES:
         raise ValueError(
             f"plant_with_sensor: the kernels need D = 0 and {N_STATES} states "
@@ -406,7 +409,9 @@ class SampledTwin:
 
     Sample ``k`` is stamped ``k * period_ns``; a command delay of ``d`` samples is the
     :class:`CommandQueue`. Subclasses give :meth:`measure`, ``_step(command_v)`` (the
-    state over one period under a command) and ``reset``, which calls ``_restart``.
+    state over one period under a command), and the same API over their plant
+    (a :class:`sftb_sim.plant.Plant`): :attr:`plant`, :meth:`set_plant` (new parameters
+    without a restart) and :meth:`reset` (which calls ``_restart``).
 
     Parameters
     ----------
@@ -474,6 +479,24 @@ class SampledTwin:
 
     def measure(self) -> float:
         """Sensed pressure of the current sample [Pa] (the same value within a sample)."""
+        raise NotImplementedError
+
+    @property
+    def plant(self) -> Plant:
+        """The current plant (its parameters and noise variance)."""
+        raise NotImplementedError
+
+    def set_plant(self, plant: Plant) -> None:
+        """Change the plant's parameters without a restart (the physical state carries over)."""
+        raise NotImplementedError
+
+    def reset(
+        self,
+        noise_seed: int | None = None,
+        signals: Mapping[str, Any] | None = None,
+    ) -> None:
+        """Return to rest at k = 0 and restart the noise (new seed and disturbance signals
+        when given)."""
         raise NotImplementedError
 
     def _step(self, command_v: float) -> None:
@@ -563,11 +586,11 @@ class DiscreteTwin(SampledTwin):
     def _set_model(self, params: PlantParameters) -> None:
         self._params = params
         self._ad_t, self._bd, self._c = discrete_matrices(params, self.period_s)
-        self._scale = plant_with_sensor(params).state_scale
+        self._scale = params.plant_with_sensor().state_scale
         self._noise_std = noise_std_pa(params)
 
     @property
-    def params(self) -> PlantParameters:
+    def plant(self) -> PlantParameters:
         """Current plant parameters."""
         return self._params
 
@@ -590,7 +613,11 @@ class DiscreteTwin(SampledTwin):
     def _step(self, command_v: float) -> None:
         advance_kernel(self._ad_t, self._bd, self._x, self._work, self._no_delay, 0, command_v)
 
-    def reset(self, noise_seed: int | None = None) -> None:
+    def reset(
+        self,
+        noise_seed: int | None = None,
+        signals: Mapping[str, Any] | None = None,
+    ) -> None:
         """Return to rest (zero state, empty delay line, k = 0) and restart the noise.
 
         Parameters
@@ -598,11 +625,21 @@ class DiscreteTwin(SampledTwin):
         noise_seed : int, optional
             New seed for the following trials; by default the current seed, so every
             trial starts identically.
+        signals : Mapping, optional
+            Disturbance signals by input name, as :meth:`sftb_sim.chain.ChainTwin.reset`:
+            the SFTB has no disturbance inputs, so only None or an empty mapping.
+
+        Raises
+        ------
+        ValueError
+            If ``signals`` names an input (the twin is left unchanged).
         """
+        if signals:
+            raise ValueError(f"the SFTB has no disturbance inputs (got {', '.join(signals)})")
         self._x[:] = 0.0
         self._restart(noise_seed)
 
-    def set_parameters(self, params: PlantParameters) -> None:
+    def set_plant(self, params: PlantParameters) -> None:
         """Change the plant parameters without a restart.
 
         The physical state (displacements, velocities, sensor state), the commands not yet

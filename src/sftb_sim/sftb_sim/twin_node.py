@@ -193,8 +193,7 @@ class _Channel:
     @property
     def noise_variance(self) -> float:
         """Sensor noise variance [Pa^2] of the channel's current model."""
-        plant = self.twin.params if isinstance(self.twin, DiscreteTwin) else self.twin.model
-        return plant.noise_variance
+        return self.twin.plant.noise_variance
 
 
 class TwinNode:
@@ -355,9 +354,9 @@ class TwinNode:
         msg = self._plant_msg_type()
         msg.header.stamp = self.node.get_clock().now().to_msg()
         if self.chain is None:
-            channel.twin.params.fill_msg(msg)
+            channel.twin.plant.fill_msg(msg)
         else:
-            values = channel.twin.model.values
+            values = channel.twin.plant.values
             msg.model, msg.channel = self.chain.name, channel.name
             msg.description = self._description_text
             msg.names = list(values)
@@ -365,10 +364,7 @@ class TwinNode:
         channel.pub_params.publish(msg)
 
     def _change_model(self, channel: _Channel, params: Any, source: str) -> None:
-        if self.chain is None:
-            channel.twin.set_parameters(params)
-        else:
-            channel.twin.set_model(params)
+        channel.twin.set_plant(params)
         self._publish_params(channel)
         where = f" of channel {channel.name}" if channel.name else ""
         self.node.get_logger().info(f"plant parameters{where} applied ({source})")
@@ -379,7 +375,7 @@ class TwinNode:
             unknown = sorted(set(updates) - set(MODEL_PARAMETERS))
             if unknown:
                 raise ParameterError(f"{unknown[0]}: cannot be changed while running")
-            return {0: self.channels[0].twin.params.replace(**updates)}
+            return {0: self.channels[0].twin.plant.replace(**updates)}
         index = {c.name: i for i, c in enumerate(self.channels)}
         per_channel: dict[int, dict[str, Any]] = {}
         for full_name, value in updates.items():
@@ -388,7 +384,7 @@ class TwinNode:
                 raise ParameterError(f"{full_name}: cannot be changed while running")
             per_channel.setdefault(index[channel], {})[pname] = value
         return {
-            i: self.channels[i].twin.model.replace(**values) for i, values in per_channel.items()
+            i: self.channels[i].twin.plant.replace(**values) for i, values in per_channel.items()
         }
 
     def _on_set_parameters(self, changes):
@@ -542,10 +538,7 @@ class TwinNode:
                 )
             for index, channel in enumerate(self.channels):
                 seed = channel_noise_seed(request.noise_seed, index) if request.reseed else None
-                if self.chain is None:
-                    channel.twin.reset(seed)
-                else:
-                    channel.twin.reset(seed, signals)  # the first one validates the signals
+                channel.twin.reset(seed, signals)  # the first one validates the signals
         except DescriptionError as exc:
             response.success, response.message = False, f"reset refused: {exc}"
             self.node.get_logger().warning(response.message)

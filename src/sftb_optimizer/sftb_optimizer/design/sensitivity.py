@@ -40,7 +40,6 @@ from sftb_sim.plant import (
     SENSITIVITY_NAMES,
     PlantParameters,
     StateSpace,
-    plant_state_space,
     state_space_derivatives,
 )
 
@@ -159,7 +158,7 @@ def _plant_model(p: PlantParameters) -> StateSpace:
     co-design asks for the same plant's figures repeatedly: building the model is a large
     part of a small call. The same function on the same plant: the figures do not change.
     """
-    ss = plant_state_space(p)
+    ss = p.plant_state_space()
     for array in (ss.A, ss.B, ss.C, ss.state_scale):
         array.flags.writeable = False
     return ss
@@ -277,7 +276,7 @@ def sensitivities_at(
     omega = np.asarray(omega_rad_s, dtype=float).ravel()
     if omega.size != len(names):
         raise ValueError(f"omega_rad_s: one frequency per name ({len(names)}, got {omega.size})")
-    ss = plant_state_space(p)
+    ss = p.plant_state_space()
     left, right = _resolvent_products(ss.A, ss.B, ss.C, 1j * omega, solve=True)
     terms = [_scaled_derivatives(p, ss, name) for name in names]
     dA, dB, dC = (np.stack([t[k] for t in terms]) for k in range(3))

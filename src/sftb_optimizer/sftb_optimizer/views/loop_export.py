@@ -43,9 +43,6 @@ from sftb_controller.margins import loop_margins
 from sftb_sim.plant import (
     PlantParameters,
     discretize_zoh,
-    plant_state_space,
-    plant_with_sensor,
-    sensor_state_space,
 )
 
 __all__ = [
@@ -118,8 +115,8 @@ def deployed_loop_systems(
     """
     import control
 
-    plant, sensor = plant_state_space(params), sensor_state_space(params)
-    both = plant_with_sensor(params)
+    plant, sensor = params.plant_state_space(), params.sensor_state_space()
+    both = params.plant_with_sensor()
     Ad, Bd = discretize_zoh(both, period_s)
     systems: dict[str, Any] = {
         "plant": control.ss(

@@ -1,4 +1,5 @@
-"""The state-space model of a chain description at given parameter values.
+"""The state-space model of a chain description at given parameter values, a
+:class:`sftb_sim.plant.Plant` as the SFTB's :class:`sftb_sim.plant.PlantParameters` is.
 
 State and scaling as in :mod:`sftb_sim.plant`: ``x = [positions [m] of the bodies in file
 order, their velocities [m/s]]``, then the load-cell state [Pa*s]. Scaled models use the
@@ -6,7 +7,8 @@ similarity ``x = state_scale * z`` with each displacement scaled by its static v
 output pressure :data:`sftb_sim.plant.REFERENCE_PRESSURE_PA` and each velocity by that times
 ``sqrt(K_ii/m_i)``, computed as :func:`sftb_sim.plant.plant_scale` does. The shipped SFTB
 file reproduces :func:`sftb_sim.plant.physical_state_space`, its derivatives and
-:func:`sftb_sim.plant.plant_with_sensor` bit for bit (``tests/unit/test_chain.py``).
+:meth:`sftb_sim.plant.PlantParameters.plant_with_sensor` bit for bit
+(``tests/unit/test_chain.py``).
 """
 
 from __future__ import annotations
@@ -22,7 +24,6 @@ from sftb_sim.plant import (
     REFERENCE_PRESSURE_PA,
     PlantParameters,
     StateSpace,
-    sensor_state_space,
     series,
 )
 
@@ -80,6 +81,21 @@ class ChainModel:
     def noise_variance(self) -> float:
         """Variance of the sensor noise [Pa^2]."""
         return self.value(self.description.sensor.noise_variance)
+
+    @property
+    def sensor_gain(self) -> float:
+        """Load-cell gain K [1]."""
+        return self.value(self.description.sensor.gain)
+
+    @property
+    def sensor_pole(self) -> float:
+        """Load-cell pole p [rad/s]."""
+        return self.value(self.description.sensor.pole)
+
+    @property
+    def sensor_kind(self) -> str:
+        """Load-cell kind (:data:`sftb_sim.chain.SENSOR_KINDS`)."""
+        return self.description.sensor.kind
 
     def _index(self) -> dict[str, int]:
         return {b.name: i for i, b in enumerate(self.description.bodies)}
@@ -177,7 +193,7 @@ class ChainModel:
         A, B, C, D = (m.copy() for m in self._physical)
         if not with_sensor:
             return A, B, C, D
-        gain, pole = self._sensor_values()
+        gain, pole = self.sensor_gain, self.sensor_pole
         n = A.shape[0]
         A_s = np.zeros((n + 1, n + 1))
         A_s[:n, :n] = A
@@ -191,10 +207,6 @@ class ChainModel:
         else:
             C_s[0, n] = gain * pole
         return A_s, B_s, C_s, np.zeros((1, 1))
-
-    def _sensor_values(self) -> tuple[float, float]:
-        s = self.description.sensor
-        return self.value(s.gain), self.value(s.pole)
 
     def derivatives(
         self, name: str, with_sensor: bool = False
@@ -249,7 +261,7 @@ class ChainModel:
             dC[0, :n] += self._output_pattern() * (-rate / area**2)
         if not with_sensor:
             return dA, dB, dC
-        gain, pole = self._sensor_values()
+        gain, pole = self.sensor_gain, self.sensor_pole
         capacitive = d.sensor.kind == "capacitive"
         m = 2 * n
         dA_s = np.zeros((m + 1, m + 1))
@@ -298,13 +310,15 @@ class ChainModel:
         return np.concatenate([displacement, displacement * omega])
 
     def static_gain_pa_per_v(self) -> float:
-        """Steady-state pressure per volt of held command [Pa/V], the mechanism's DC gain
-        (the load cell's own excluded, as :func:`sftb_sim.plant.static_gain_pa_per_v`)."""
+        """Steady-state pressure per volt of held command [Pa/V], the mechanism's DC gain (the
+        load cell's own excluded, as :meth:`sftb_sim.plant.PlantParameters.static_gain_pa_per_v`).
+        """
         A, B, C, _ = self.physical_state_space()
         return float((-C @ np.linalg.solve(A, B))[0, 0])
 
     def plant_state_space(self) -> StateSpace:
-        """Scaled mechanism, command u [V] to pressure [Pa] (as :func:`plant.plant_state_space`)."""
+        """Scaled mechanism, command u [V] to pressure [Pa] (as
+        :meth:`sftb_sim.plant.PlantParameters.plant_state_space`)."""
         A, B, C, D = self.physical_state_space()
         T = self.state_scale()
         return StateSpace(
@@ -320,10 +334,11 @@ class ChainModel:
 
     def sensor_state_space(self) -> StateSpace:
         """The load cell, pressure [Pa] to sensed pressure [Pa], one state [Pa*s] scaled by
-        ``REFERENCE_PRESSURE_PA / p`` (capacitive: :func:`plant.sensor_state_space`)."""
-        gain, pole = self._sensor_values()
+        ``REFERENCE_PRESSURE_PA / p`` (capacitive:
+        :meth:`sftb_sim.plant.PlantParameters.sensor_state_space`)."""
+        gain, pole = self.sensor_gain, self.sensor_pole
         if self.description.sensor.kind == "capacitive":
-            return sensor_state_space(PlantParameters(sensor_gain=gain, sensor_pole=pole))
+            return PlantParameters(sensor_gain=gain, sensor_pole=pole).sensor_state_space()
         scale = REFERENCE_PRESSURE_PA / pole
         return StateSpace(
             A=np.array([[-pole]]),

@@ -119,7 +119,7 @@ class ChainTwin(SampledTwin):
         self._noise_std = math.sqrt(model.noise_variance)
 
     @property
-    def model(self) -> ChainModel:
+    def plant(self) -> ChainModel:
         """The current chain model."""
         return self._model
 
@@ -169,7 +169,7 @@ class ChainTwin(SampledTwin):
         self._x = self._x0.copy()
         self._restart(noise_seed)
 
-    def set_model(self, model: ChainModel) -> None:
+    def set_plant(self, model: ChainModel) -> None:
         """Change the parameters of the same description without a restart.
 
         The physical state, the disturbance generators, the commands not yet acting, the
