@@ -2,7 +2,9 @@
 
 Pure numpy/scipy: parameters with validation, ROS-style parameter files, the scaled state-space
 model of the mechanism and of the capacitive load cell, exact zero-order-hold discretisation
-and analytic derivatives of the physical state-space matrices.
+and analytic derivatives of the physical state-space matrices. :class:`Plant` is what the
+controller and the analyses use of a plant; :class:`PlantParameters` (the SFTB) and
+:class:`sftb_sim.chain.ChainModel` (a chain channel) both satisfy it.
 
 State of the mechanism (thesis Eq. 9): ``x = [x1, x2, x3, v1, v2, v3]``, downward displacements
 [m] and velocities [m/s] of the lever (m1), the stamp (m2) and the load cell (m3). Gravity is
