@@ -125,10 +125,10 @@ def test_substeps_converge():
 
 def test_continuous_closed_loop_agrees_with_loops_module():
     """Noise-free small-signal check against the other helper's closed-loop model."""
-    from sftb_optimizer.design.simulate import _linear_closed_loop, _plant_arrays
+    from sftb_optimizer.design.continuous_loop import linear_closed_loop, plant_arrays
 
-    a, b, c = _plant_arrays([NOMINAL])
-    m, _ = _linear_closed_loop(a, b, c, np.array([KP0]), np.array([KI0]))
+    a, b, c = plant_arrays([NOMINAL])
+    m, _ = linear_closed_loop(a, b, c, np.array([KP0]), np.array([KI0]))
     ours = np.sort_complex(np.linalg.eigvals(m[0]))
     theirs = np.sort_complex(np.linalg.eigvals(closed_loop_continuous(NOMINAL, KP0, KI0).A))
     np.testing.assert_allclose(ours, theirs, rtol=1e-9, atol=1e-9)
