@@ -22,7 +22,7 @@ setup(
             "sftb-mcap = sftb_optimizer.cli.mcap_cli:main",
             "sftb-optimizer = sftb_optimizer.ros.node:main",
             "sftb-demo = sftb_optimizer.cli.demo:main",
-            "sftb-calibrate = sftb_optimizer.calibration.calibrate:main",
+            "sftb-calibrate = sftb_optimizer.cli.calibrate_cli:main",
             "sftb-disturbance = sftb_optimizer.cli.disturbance_cli:main",
             "sftb-trial = sftb_optimizer.cli.trial_cli:main",
             "sftb-optimize = sftb_optimizer.cli.optimize_cli:main",

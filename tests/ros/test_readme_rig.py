@@ -79,7 +79,7 @@ def check_calibration(procs, command: str, cwd: Path, hidden: dict[str, float]) 
     out = subprocess.run(shlex.split(command), capture_output=True, text=True, timeout=300,
                          env=procs.env, cwd=str(cwd))  # fmt: skip
     if out.returncode == 1 and "the loop stalled there" in out.stderr:
-        # The documented refusal (sftb_optimizer.calibration.calibrate.MAX_GAP_PERIODS): the
+        # The documented refusal (sftb_optimizer.trials.checks.MAX_GAP_PERIODS): the
         # loaded machine stalled the loop for longer than 10 samples during a trial; no fit can
         # be judged.
         pytest.skip(f"a recorded trial has a stall the calibration refuses: {out.stderr}")

@@ -14,14 +14,9 @@ import numpy as np
 import pytest
 
 from sftb_controller.chirp import ChirpProfile
-from sftb_optimizer.calibration.calibrate import (
-    TWIN_SETTINGS,
-    CalibrationError,
-    calibrate,
-    main,
-    predict_load_cell,
-    read_trial,
-)
+from sftb_optimizer.calibration.calibrate import TWIN_SETTINGS, calibrate, predict_load_cell
+from sftb_optimizer.calibration.recordings import CalibrationError, read_trial
+from sftb_optimizer.cli.calibrate_cli import main
 from sftb_optimizer.design.simulate import simulate_trial
 from sftb_optimizer.recording.mcap_io import TrialRecording
 from sftb_optimizer.trials.checks import late_command_note
@@ -161,7 +156,7 @@ def test_cli_writes_a_params_file_the_twin_reads_and_a_plot(recordings, tmp_path
 def test_module_entry_point(recordings, tmp_path):
     out = tmp_path / "gain.yaml"
     done = subprocess.run(
-        [sys.executable, "-m", "sftb_optimizer.calibration.calibrate", str(recordings[0]), "--fit",
+        [sys.executable, "-m", "sftb_optimizer.cli.calibrate_cli", str(recordings[0]), "--fit",
          "sensor_gain", "--params", str(_start_file(tmp_path)), "--out", str(out), "--json"],
         capture_output=True, text=True, timeout=120,
     )  # fmt: skip
@@ -317,7 +312,8 @@ def test_report_says_what_the_data_do_not_determine_and_a_fit_that_stopped(
 
 
 def test_noise_level_is_the_std_of_white_noise_on_a_smooth_response():
-    from sftb_optimizer.calibration.calibrate import RecordedTrial, noise_level
+    from sftb_optimizer.calibration.calibrate import noise_level
+    from sftb_optimizer.calibration.recordings import RecordedTrial
 
     t = np.arange(20001) * 1e-4
     rng = np.random.default_rng(3)

@@ -61,7 +61,7 @@ def _readme_examples():
 ENTRY_POINTS = [
     "sftb_controller.node", "sftb_controller.gains_cli", "sftb_optimizer.cli.codesign_cli",
     "sftb_optimizer.cli.trial_cli", "sftb_optimizer.cli.optimize_cli",
-    "sftb_optimizer.calibration.calibrate",
+    "sftb_optimizer.cli.calibrate_cli",
     "sftb_optimizer.cli.disturbance_cli", "sftb_optimizer.cli.mcap_cli", "sftb_optimizer.cli.demo",
     "sftb_optimizer.ros.node", "sftb_sim.twin_node", "sftb_sim.bridge.node",
 ]  # fmt: skip

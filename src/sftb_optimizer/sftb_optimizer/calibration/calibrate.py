@@ -1,40 +1,7 @@
-"""``sftb-calibrate``: fit parameters of the SFTB twin to recorded trials (pure core and CLI).
+"""Fit parameters of the SFTB twin to recorded trials, pure.
 
-Usage::
-
-    sftb-calibrate TRIAL.mcap [TRIAL.mcap ...] --fit sensor_gain,b1,k12 \\
-        [--params START.yaml] [--out PARAMS.yaml] [--plot FIT.png]
-
-Data. Each MCAP file (as :mod:`sftb_optimizer.recording.mcap_io` writes them) holds one trial of the
-lockstep loop: ``load_cell`` (``sensor_msgs/FluidPressure``, the sensed pressure [Pa] of the
-sample stamped in its header), ``command`` (``sftb_msgs/ActuatorCommand``, the command [V]
-answering the sample of its stamp) and ``controller_state`` (the reference [Pa]), under the
-namespace ``/sftb``. A recording may hold earlier episodes: the trial is the last one. Each
-topic is cut on its own (receive times of different topics are not comparable: a recorder
-takes each topic in bursts): in receive order, its episode starts at the last message whose
-stamp went back (a twin reset) to one that is not a retransmission, or that repeats the
-episode's only stamp with other content (an episode that never passed its first sample).
-Retransmissions (the same content at one of the last ``LOCKSTEP_MAX_IN_FLIGHT`` stamps: the
-pipelined twin repeats every unanswered sample) count once. The samples must lie on the
-period's grid: each spacing a whole number of periods (within 10 % of the period); the period
-is the recording's ``sftb_trial`` metadata ``period_s`` (else the median spacing) and the
-command delay its ``delay`` (else ``--delay``, default 1).
-
-Gaps. A spacing of several periods is a gap: samples the rig skipped or a datagram lost on
-the way (the bridge stamps sequenced samples on the rig's sample clock, so a lost sample
-leaves a hole, never a shifted sample). The controller answered nothing there, so the rig
-held the last command: the model holds it over a gap of at most 10 samples
-(``MAX_GAP_PERIODS``; a longer one is refused) (or uses a command recorded at a
-missing sample's grid time) and the residual skips the missing samples; a rig's sample that
-no recorded command answers holds the command before it too. A command that acted late (the bridge's
-``late_command`` topic, sensor_msgs/TimeReference: the stamp of the sample it answers and the
-sample instant it acted from, recorded with the trial) is placed when it acted: the rig
-applies the newest command that has arrived, so the one before stays in force until then,
-and a command overtaken by the next one never acts (measured on a loaded machine: trials
-with 54-725 late commands of ~800 fitted with a residual 7-76 x the noise as recorded, 1.0 x
-placed). A command stamped
-inside the trial but off the grid (e.g. the controller's safe answer to a silent rig) is a
-command the model cannot place: such a recording is refused, naming the stamp.
+The recordings are read by :mod:`sftb_optimizer.calibration.recordings`; the command line
+``sftb-calibrate`` is :mod:`sftb_optimizer.cli.calibrate_cli`.
 
 Model. The twin's sampled plant (:func:`sftb_sim.twin_core.discrete_matrices`: the plant with
 its load cell, zero-order hold at the period), started at rest at the trial's first sample
@@ -75,24 +42,11 @@ sigma``; the loop's response is smooth at the sample rate and adds little). With
 model the residual is the noise itself (ratio 1); a model that does not explain the recording
 leaves a multiple of it.
 
-Recordings of another model are refused: the SFTB model fits only SFTB trials, so a recording
-whose ``sftb_trial`` metadata names another ``model`` (the optimizer writes it for chain
-twins, e.g. ``rftb``) or that holds a ``sftb_msgs/msg/ChainParameters`` topic of another model
-(a chain twin's latched description) is an error naming the model.
-
-Output. A ROS 2 parameter file the twin loads (``sftb-twin --ros-args --params-file FILE``):
-every plant field under node ``/**`` (``--out-node`` to choose), plus the twin settings of the
-``--params`` file (period, delay, ...). The plot overlays, per trial, the measured load cell,
-the twin at the start parameters and the fitted twin, with the residual below.
 """
 
 from __future__ import annotations
 
-import argparse
-import json
 import math
-import sys
-from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -102,55 +56,27 @@ import numpy as np
 import scipy.optimize
 from numba import njit
 
-from sftb_optimizer.recording.mcap_io import (
-    TRIAL_METADATA,
-    McapFormatError,
-    read_messages,
-    read_metadata,
-    summarize,
-)
-from sftb_optimizer.trials.checks import MAX_GAP_PERIODS
-from sftb_sim.contracts import LOCKSTEP_MAX_IN_FLIGHT
-from sftb_sim.plant import (
-    PARAMETER_NAMES,
-    ParameterError,
-    PlantParameters,
-    load_params_file,
-    write_params_file,
-)
-from sftb_sim.rosutil import add_renamed_option
-from sftb_sim.twin_core import (
-    N_STATES,
-    advance_kernel,
-    discrete_matrices,
-    measure_kernel,
-    period_ns_from_s,
-    period_s_from_ns,
-    time_from_stamp_ns,
-)
+from sftb_optimizer.calibration.recordings import CalibrationError, RecordedTrial
+from sftb_sim.plant import PARAMETER_NAMES, PlantParameters
+from sftb_sim.twin_core import N_STATES, advance_kernel, discrete_matrices, measure_kernel
 
 __all__ = [
     "BOUND_FACTOR",
     "CONFIDENCE_Z",
     "CORRELATION_FLAG",
     "FITTABLE",
-    "MAX_GAP_PERIODS",
     "RESIDUAL_RATIO",
     "REST_PREROLL_S",
     "SINGULAR_RATIO",
     "TWIN_SETTINGS",
     "UNDETERMINED_STD",
-    "CalibrationError",
     "CalibrationResult",
     "FittedParameter",
-    "RecordedTrial",
-    "build_parser",
     "calibrate",
     "calibration_figure",
-    "main",
+    "check_names",
     "noise_level",
     "predict_load_cell",
-    "read_trial",
 ]
 
 FITTABLE: tuple[str, ...] = (*PARAMETER_NAMES, "sensor_gain", "sensor_pole")
@@ -178,331 +104,12 @@ UNDETERMINED_STD = 1.0
 RESIDUAL_RATIO = 3.0
 """A fit whose residual RMS exceeds this many times the noise level is not usable."""
 
-SFTB_MODEL = "sftb"
-"""The model this tool fits (the name chain descriptions and the optimizer's metadata use)."""
-
-_CHAIN_SCHEMA = "sftb_msgs/msg/ChainParameters"
 _D4 = np.array([1.0, -4.0, 6.0, -4.0, 1.0])  # fourth difference: white noise var x 70
 _MAD_NORMAL = 0.6744897501960817  # median |x| of a standard normal x
 
 REST_PREROLL_S = 0.5
-"""A rig trial's first command is held this long before its first sample [s] (see above)."""
-
-_JITTER = 0.1  # accepted deviation of a sample spacing from the period [fraction of a period]
-
-
-class CalibrationError(ValueError):
-    """A recording cannot be used, or a fit cannot be set up; the message says why."""
-
-
-# ----------------------------------------------------------------------------------------------
-# Recordings
-
-
-@dataclass(frozen=True)
-class RecordedTrial:
-    """The samples of one recorded trial, aligned by stamp (sample ``k`` at ``t_s[k]``)."""
-
-    path: str
-    t_s: np.ndarray = field(repr=False)
-    """Sample times [s] since the trial's first sample."""
-    load_cell_pa: np.ndarray = field(repr=False)
-    """Recorded sensed pressure [Pa]."""
-    command_v: np.ndarray = field(repr=False)
-    """Command answering each sample [V]."""
-    reference_pa: np.ndarray = field(repr=False)
-    """Reference the controller used [Pa] (NaN where no controller state was recorded)."""
-    period_s: float
-    """Controller period [s]."""
-    delay: int
-    """Command delay [samples]."""
-    declared_noise_variance_pa2: float = 0.0
-    """Noise variance the load-cell messages declare (their ``variance``, largest) [Pa^2]."""
-    grid_index: np.ndarray | None = field(default=None, repr=False)
-    """Each sample's place on the period grid from the first sample (None: 0, 1, 2, ...)."""
-    grid_command_v: np.ndarray | None = field(default=None, repr=False)
-    """The command acting over every grid period (held over gaps, late ones placed when they
-    acted) [V] (None: ``command_v``)."""
-    unanswered: int = 0
-    """A rig trial's samples no recorded command answers (the last command held) [count]."""
-    late_commands: int = 0
-    """A rig trial's commands that acted one or more samples late (the bridge's
-    ``late_command``; the model applies each when it acted) [count]."""
-    at_rest: bool = True
-    """Started at rest (a twin's trial); else in equilibrium under its first command with
-    an unknown load-cell state (a rig's trial, see the module docstring)."""
-
-    @property
-    def samples(self) -> int:
-        """Number of samples."""
-        return int(self.t_s.size)
-
-    @property
-    def missing(self) -> int:
-        """Samples missing in gaps between the first and the last [count]."""
-        return 0 if self.grid_index is None else int(self.grid_index[-1]) + 1 - self.samples
-
-    @property
-    def gaps(self) -> int:
-        """Gaps (runs of missing samples) [count]."""
-        return 0 if self.grid_index is None else int(np.count_nonzero(np.diff(self.grid_index) > 1))
-
-
-def _stamp_ns(message: Any) -> int:
-    stamp = message.header.stamp
-    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
-
-
-def _last_episode(records: list) -> dict[int, Any]:
-    """The messages of one topic's last episode by stamp (the first of a repeated stamp).
-
-    In receive order: a message at one of the last ``LOCKSTEP_MAX_IN_FLIGHT`` distinct stamps
-    with the same content is a retransmission (the twin repeats every unanswered sample, the
-    controller its answers), and so is another message at the newest stamp once the episode has
-    passed its first (the lockstep watchdog's safe answer carries the last sample's stamp).
-    Any other message whose stamp does not go forward starts an episode: a stamp going back (a
-    twin reset), or another message at the episode's only stamp (an episode that never passed
-    its first sample).
-    """
-    out: dict[int, Any] = {}
-    recent: deque[int] = deque(maxlen=LOCKSTEP_MAX_IN_FLIGHT)
-    for r in sorted(records, key=lambda r: r.publish_time_ns):  # stable: file order on ties
-        stamp = _stamp_ns(r.message)
-        if recent and stamp <= recent[-1]:
-            if stamp in recent and (out[stamp] == r.message or stamp == recent[-1] != recent[0]):
-                continue
-            out.clear()
-            recent.clear()
-        out[stamp] = r.message
-        recent.append(stamp)
-    return out
-
-
-def _topics_hint(path: str | Path, name: str) -> str:
-    """What the recording holds instead: its ``.../name`` topics, else all its topics."""
-    try:
-        recorded = [t.topic for t in summarize(path).topics if t.count]
-    except McapFormatError:
-        return ""
-    matching = sorted(t for t in recorded if t.rsplit("/", 1)[-1] == name)
-    if matching:
-        return f" (it has {', '.join(matching)}: choose the namespace with --namespace)"
-    return f" (it records {', '.join(sorted(recorded)) or 'no messages'}: not a loop trial)"
-
-
-def read_trial(
-    path: str | Path,
-    namespace: str = "/sftb",
-    delay: int | None = None,
-) -> RecordedTrial:
-    """Read the last trial of a recording (see the module docstring for the rules).
-
-    Parameters
-    ----------
-    path
-        MCAP file.
-    namespace
-        Namespace of the loop's topics.
-    delay
-        Command delay [samples] when the recording's metadata has none (default 1).
-
-    Returns
-    -------
-    RecordedTrial
-
-    Raises
-    ------
-    CalibrationError
-        If the file cannot be read, lacks a topic, or its samples are uneven or unanswered.
-    """
-    ns = "/" + namespace.strip("/")
-    topics = {
-        name: f"{ns}/{name}"
-        for name in ("load_cell", "command", "controller_state", "late_command")
-    }
-    try:
-        messages = read_messages(path, topics.values())
-        metadata = read_metadata(path).get(TRIAL_METADATA, {})
-    except McapFormatError as exc:
-        raise CalibrationError(str(exc)) from None
-    _check_model(path, metadata)
-    grouped: dict[str, list] = {name: [] for name in topics}
-    for m in messages:
-        grouped[next(n for n, t in topics.items() if t == m.topic)].append(m)
-    if not grouped["load_cell"]:
-        raise CalibrationError(
-            f"{path}: no {topics['load_cell']} messages{_topics_hint(path, 'load_cell')}"
-        )
-    samples = _last_episode(grouped["load_cell"])
-    states = _last_episode(grouped["controller_state"])
-    # The commands; a recording without the command topic has them in the controller states.
-    commands = _last_episode(grouped["command"]) or states
-    if not commands:
-        raise CalibrationError(
-            f"{path}: no {topics['command']} (nor {topics['controller_state']}) messages"
-        )
-    stamps = np.array(sorted(samples), dtype=np.int64)
-    answered = np.array([int(s) in commands for s in stamps])
-    rig = metadata.get("source") == '"rig"'
-    if rig and answered.any():  # a rig's recording starts mid-stream: from its first answer
-        first = int(np.argmax(answered))
-        stamps, answered = stamps[first:], answered[first:]
-    if not answered[0]:
-        raise CalibrationError(f"{path}: no command answers the first sample ({stamps[0]} ns)")
-    last = int(np.flatnonzero(answered)[-1])  # unanswered samples at the end are dropped
-    missing = np.flatnonzero(~answered[: last + 1])
-    if missing.size and not rig:
-        raise CalibrationError(
-            f"{path}: no command answers the sample stamped {stamps[missing[0]]} ns "
-            f"({missing.size} such samples)"
-        )
-    stamps = stamps[: last + 1]
-    if stamps.size < 2:
-        raise CalibrationError(f"{path}: fewer than two answered samples")
-    spacing = np.diff(stamps)
-    period_ns = (
-        period_ns_from_s(float(json.loads(metadata["period_s"])))
-        if "period_s" in metadata
-        else int(np.median(spacing))
-    )
-    periods = np.maximum(np.rint(spacing / period_ns).astype(np.int64), 1)
-    uneven = np.flatnonzero(np.abs(spacing - periods * period_ns) > _JITTER * period_ns)
-    if uneven.size:
-        k = int(uneven[0])
-        raise CalibrationError(
-            f"{path}: samples not on a grid of {period_ns} ns: {spacing[k]} ns between the "
-            f"samples stamped {stamps[k]} and {stamps[k + 1]} ns"
-        )
-    if (long := np.flatnonzero(periods > MAX_GAP_PERIODS)).size:
-        k = int(long[0])
-        raise CalibrationError(
-            f"{path}: a gap of {int(periods[k]) - 1} samples after the sample stamped "
-            f"{stamps[k]} ns (at most {MAX_GAP_PERIODS - 1}): the loop stalled there, and a "
-            "watchdog's safe value, which the recording does not hold, may have acted; "
-            "record the trial again"
-        )
-    grid_index = np.concatenate([[0], np.cumsum(periods)])
-    grid_command = _grid_commands(path, stamps, grid_index, commands, period_ns)
-    late = _late_slots(grouped["late_command"], stamps, grid_index, period_ns)
-    unanswered = int(missing.size)  # a rig's: the controller did not answer, the rig held
-    on_grid = bool(grid_index[-1] + 1 > stamps.size or unanswered or late)
-    if delay is None:
-        delay = int(json.loads(metadata["delay"])) if "delay" in metadata else 1
-    if delay < 0:
-        raise CalibrationError(f"delay: must be >= 0 samples (got {delay})")
-    nan = float("nan")
-    return RecordedTrial(
-        path=str(path),
-        t_s=np.asarray(time_from_stamp_ns(stamps - stamps[0]), dtype=np.float64),
-        load_cell_pa=np.array([samples[int(s)].fluid_pressure for s in stamps]),
-        command_v=grid_command[grid_index],
-        reference_pa=np.array(
-            [states[int(s)].reference_pa if int(s) in states else nan for s in stamps]
-        ),
-        period_s=period_s_from_ns(period_ns),
-        delay=int(delay),
-        declared_noise_variance_pa2=max(
-            (float(samples[int(s)].variance) for s in stamps), default=0.0
-        ),
-        at_rest=not rig,
-        grid_index=grid_index if on_grid else None,
-        grid_command_v=_as_acted(grid_command, late) if on_grid else None,
-        unanswered=unanswered,
-        late_commands=len(late),
-    )
-
-
-def _grid_commands(
-    path: str | Path,
-    stamps: np.ndarray,
-    grid_index: np.ndarray,
-    commands: dict[int, Any],
-    period_ns: int,
-) -> np.ndarray:
-    """The command over every grid period [V]: the one answering each sample, in a gap the one
-    recorded at a missing sample's grid time, else the last one held (see the module
-    docstring); refuses a command stamped inside the trial off the grid."""
-    out = np.full(int(grid_index[-1]) + 1, np.nan)
-    out[grid_index] = [commands[int(s)].command_v if int(s) in commands else np.nan for s in stamps]
-    gaps = np.flatnonzero(np.diff(grid_index) > 1)
-    inside = np.array(sorted(c for c in commands if stamps[0] < c < stamps[-1]), dtype=np.int64)
-    known = np.isin(inside, stamps)
-    for c in inside[~known]:
-        k = int(np.searchsorted(stamps, c)) - 1  # the sample before it
-        slot = round((int(c) - int(stamps[k])) / period_ns)
-        if k not in gaps or abs(int(c) - int(stamps[k]) - slot * period_ns) > _JITTER * period_ns:
-            raise CalibrationError(
-                f"{path}: a command stamped {int(c)} ns is at no sample's grid time (between "
-                f"the samples stamped {int(stamps[k])} and {int(stamps[k + 1])} ns): the "
-                "controller answered something the recording does not hold (its safe answer "
-                "to a silent rig?); calibrate on trials that ran without faults"
-            )
-        out[int(grid_index[k]) + slot] = commands[int(c)].command_v
-    for i in range(1, out.size):  # the rig holds the last command over a gap
-        if math.isnan(out[i]):
-            out[i] = out[i - 1]
-    return out
-
-
-def _late_slots(
-    records: list, stamps: np.ndarray, grid_index: np.ndarray, period_ns: int
-) -> dict[int, int]:
-    """Grid slot of each late command's sample -> how many periods late it acted [count]
-    (the bridge's ``late_command``: ``time_ref`` the sample instant it acted from, one
-    period after its sample's stamp when on time)."""
-    slot = {int(s): int(g) for s, g in zip(stamps, grid_index, strict=True)}
-    out = {}
-    for r in records:
-        k = slot.get(_stamp_ns(r.message))
-        acts_ns = int(r.message.time_ref.sec) * 1_000_000_000 + int(r.message.time_ref.nanosec)
-        late = round((acts_ns - _stamp_ns(r.message)) / period_ns) - 1
-        if k is not None and late > 0:
-            out[k] = max(late, out.get(k, 0))
-    return out
-
-
-def _as_acted(grid_command: np.ndarray, late: dict[int, int]) -> np.ndarray:
-    """The command acting over each grid period when some arrived late [V]: the rig applies
-    the newest command that has arrived (slot ``m``'s from ``m + late[m]`` on), so a late
-    command leaves the one before in force, and one overtaken by the next never acts."""
-    if not late:
-        return grid_command
-    arrives = np.arange(grid_command.size)
-    for k, n in late.items():
-        arrives[k] += n
-    out = np.empty_like(grid_command)
-    newest = -1
-    by_arrival = sorted(range(grid_command.size), key=lambda m: (arrives[m], m))
-    i = 0
-    for j in range(grid_command.size):
-        while i < len(by_arrival) and arrives[by_arrival[i]] <= j:
-            newest = max(newest, by_arrival[i])
-            i += 1
-        # before any command arrived the rig held the one before the recording: the first
-        out[j] = grid_command[max(newest, 0)]
-    return out
-
-
-def _check_model(path: str | Path, metadata: dict[str, str]) -> None:
-    """Refuse a recording of another model than the SFTB (see the module docstring)."""
-    try:
-        model = json.loads(metadata.get("model", "null"))
-    except ValueError:
-        model = metadata["model"]
-    what = f"{json.loads(metadata['kind'])} trial" if "kind" in metadata else "trial"
-    if model is None:
-        try:
-            chains = [t.topic for t in summarize(path).topics if t.type_name == _CHAIN_SCHEMA]
-            models = sorted({m.message.model for m in read_messages(path, chains)})
-        except McapFormatError:
-            models = []
-        model = next((m for m in models if m != SFTB_MODEL), None)
-        what = f"trial of a chain twin ({', '.join(chains)})" if model else what
-    if model is not None and model != SFTB_MODEL:
-        raise CalibrationError(
-            f"{path}: a {what} of the {model} model; sftb-calibrate fits the SFTB twin's model "
-            "only (PlantParameters), not this recording's"
-        )
+"""A rig trial's first command is held this long before its first sample [s] (see the module
+docstring)."""
 
 
 # ----------------------------------------------------------------------------------------------
@@ -744,7 +351,7 @@ def _fourth_differences(trial: RecordedTrial) -> np.ndarray:
     return d4[np.isfinite(d4)]
 
 
-def _check_names(names: Sequence[str], start: PlantParameters) -> tuple[str, ...]:
+def check_names(names: Sequence[str], start: PlantParameters) -> tuple[str, ...]:
     names = tuple(dict.fromkeys(names))
     if not names:
         raise CalibrationError(f"--fit: name at least one parameter ({', '.join(FITTABLE)})")
@@ -803,7 +410,7 @@ def calibrate(
         raise CalibrationError(
             f"max_residual_ratio: must be finite and > 0 (got {max_residual_ratio!r})"
         )
-    names = _check_names(names, start)
+    names = check_names(names, start)
     if max_evaluations is not None and max_evaluations < 1:
         raise CalibrationError(f"max_evaluations: must be >= 1 (got {max_evaluations})")
     if not trials:
@@ -937,126 +544,3 @@ def calibration_figure(
     FigureCanvasAgg(fig)
     fig.savefig(path, format="png", dpi=120)
     return path
-
-
-# ----------------------------------------------------------------------------------------------
-# CLI
-
-
-def build_parser() -> argparse.ArgumentParser:
-    """Command-line interface of ``sftb-calibrate``."""
-    parser = argparse.ArgumentParser(
-        prog="sftb-calibrate",
-        description="Fit parameters of the SFTB twin to recorded trials (MCAP) by least squares "
-        "on the twin's sampled plant driven by the recorded commands; report the fit with ~95 % "
-        "confidence intervals and write a parameter file the twin loads. Exit 1, nothing "
-        "written, when a recording cannot be used (or is of another model, e.g. an RFTB "
-        "trial), or the fit is not usable: not converged, a parameter not determined, or the "
-        "residual RMS above --max-residual-ratio x the noise level.",
-    )
-    parser.add_argument("trials", nargs="+", type=Path, help="MCAP recordings of trials")
-    parser.add_argument(
-        "--fit",
-        action="append",
-        required=True,
-        metavar="NAMES",
-        help=f"comma-separated parameters to fit (repeatable), among {', '.join(FITTABLE)}",
-    )
-    parser.add_argument(
-        "--params", type=Path, help="start parameters: a ROS 2 parameter file (default nominal)"
-    )
-    parser.add_argument(
-        "--params-node", help="node entry to read from --params (if it holds several)"
-    )
-    parser.add_argument("--out", type=Path, help="write the fitted parameters here (ROS 2 YAML)")
-    parser.add_argument(
-        "--out-node", default="/**", metavar="NODE",
-        help="node name of the --out entry (default /**: every node)",
-    )  # fmt: skip
-    add_renamed_option(parser, "--node", "--out-node")
-    parser.add_argument("--plot", type=Path, help="write measured vs twin to this PNG")
-    parser.add_argument("--namespace", default="/sftb", help="topics' namespace (default /sftb)")
-    parser.add_argument(
-        "--delay", type=int, help="command delay [samples] if a recording does not say (default 1)"
-    )
-    parser.add_argument(
-        "--keep-noise", action="store_true",
-        help="keep the start's noise_variance (default: the residual variance)",
-    )  # fmt: skip
-    parser.add_argument(
-        "--max-evaluations", type=int, metavar="N",
-        help="most residual evaluations of the fit (default: scipy's, 100 per parameter)",
-    )  # fmt: skip
-    parser.add_argument(
-        "--max-residual-ratio", type=float, default=RESIDUAL_RATIO, metavar="K",
-        help="largest residual RMS of a usable fit, in multiples of the noise level (default "
-        f"{RESIDUAL_RATIO:g}; 1 is the noise itself)",
-    )  # fmt: skip
-    parser.add_argument("--json", action="store_true", help="print the result as JSON")
-    return parser
-
-
-def main(argv: list[str] | None = None) -> int:
-    """Entry point of ``sftb-calibrate``; returns the exit status (1 on a data or fit error,
-    or a fit that is not usable, :attr:`CalibrationResult.problems`: then no parameter file is
-    written)."""
-    args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
-    names = [n.strip() for item in args.fit for n in item.split(",") if n.strip()]
-    try:
-        start, extra = PlantParameters(), {}
-        if args.params is not None:
-            start, extra = load_params_file(
-                args.params, node=args.params_node, allowed_extra=TWIN_SETTINGS
-            )
-        _check_names(names, start)  # before the (slow) reading
-        trials = [read_trial(p, args.namespace, args.delay) for p in args.trials]
-        for trial in trials:
-            if trial.unanswered:
-                print(
-                    f"sftb-calibrate: note: {trial.path}: {trial.unanswered} sample(s) with no "
-                    "recorded answer: the command before is held over them",
-                    file=sys.stderr,
-                )
-            if trial.late_commands:
-                print(
-                    f"sftb-calibrate: note: {trial.path}: {trial.late_commands} command(s) "
-                    "reached the rig late (the bridge's late_command): the model applies each "
-                    "from the sample it acted at",
-                    file=sys.stderr,
-                )
-            if trial.missing:
-                print(
-                    f"sftb-calibrate: note: {trial.path}: {trial.missing} of "
-                    f"{trial.samples + trial.missing} samples missing in {trial.gaps} gap(s) (lost "
-                    "on the way or skipped by the rig): the command is held over them, the "
-                    "residual skips them",
-                    file=sys.stderr,
-                )
-        if args.plot is not None and not args.plot.parent.is_dir():
-            raise CalibrationError(f"--plot: folder {args.plot.parent} does not exist")
-        result = calibrate(
-            trials, names, start, keep_noise=args.keep_noise,
-            max_evaluations=args.max_evaluations, max_residual_ratio=args.max_residual_ratio,
-        )  # fmt: skip
-        if args.out is not None and not result.problems:
-            write_params_file(args.out, result.params, node=args.out_node, extra=extra)
-        if args.plot is not None:
-            calibration_figure(args.plot, trials, result)
-    except (CalibrationError, ParameterError, OSError) as exc:
-        print(f"sftb-calibrate: {exc}", file=sys.stderr)
-        return 1
-    print(json.dumps(result.to_json()) if args.json else result.report())
-    if args.plot is not None and not args.json:
-        print(f"plot: {args.plot.resolve()}")
-    if result.problems:
-        written = f": {args.out.resolve()} not written" if args.out is not None else ""
-        print(f"sftb-calibrate: {'; '.join(result.problems)}{written}", file=sys.stderr)
-        return 1
-    if args.out is not None and not args.json:
-        out = args.out.resolve()
-        print(f"wrote {out} (load with: sftb-twin --ros-args --params-file {out})")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
