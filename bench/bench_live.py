@@ -144,7 +144,7 @@ def realtime(node, executor, duration_s: float, period_s: float) -> tuple[int, i
     from rclpy.serialization import deserialize_message
 
     from sftb_msgs.msg import ControllerState
-    from sftb_optimizer.recording.mcap_io import leading_stamp_ns
+    from sftb_optimizer.recording.mcap_format import leading_stamp_ns
     from sftb_sim.rosutil import sample_qos
 
     raw: list[bytes] = []

@@ -75,7 +75,8 @@ def bench_writer(samples: int = 50_000) -> None:
     from mcap.writer import Writer
     from rclpy.serialization import serialize_message
 
-    from sftb_optimizer.recording.mcap_io import McapWriter, channel_metadata, message_definition
+    from sftb_optimizer.recording.mcap_format import channel_metadata, message_definition
+    from sftb_optimizer.recording.mcap_io import McapWriter
 
     msgs = loop_messages()
     cdr = {}
@@ -172,7 +173,8 @@ def record_once(rate: float, executor_name: str, batch: int) -> tuple[dict, dict
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.experimental import EventsExecutor
 
-    from sftb_optimizer.recording.mcap_io import McapWriter, summarize
+    from sftb_optimizer.recording.mcap_io import McapWriter
+    from sftb_optimizer.recording.mcap_read import summarize
     from sftb_optimizer.recording.recorder import Recorder
 
     context = Context()
@@ -252,7 +254,8 @@ def trial_once(client, record_node, how: str, seed: int) -> tuple[float, float, 
     process's CPU time per step [s], whether every sample of each loop topic is in the
     file)."""
     from sftb_controller.chirp import thesis_chirp
-    from sftb_optimizer.recording.mcap_io import TrialRecording, read_messages
+    from sftb_optimizer.recording.mcap_io import TrialRecording
+    from sftb_optimizer.recording.mcap_read import read_messages
     from sftb_optimizer.recording.recorder import Recorder, RecorderThread
 
     with tempfile.TemporaryDirectory() as tmp:

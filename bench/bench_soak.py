@@ -114,7 +114,8 @@ def analyse(path: Path, period_s: float) -> dict[str, float]:
 
     from sftb_msgs.msg import ControllerState
     from sftb_optimizer.cli.mcap_cli import RECORDING_METADATA
-    from sftb_optimizer.recording.mcap_io import leading_stamp_ns, read_metadata
+    from sftb_optimizer.recording.mcap_format import leading_stamp_ns
+    from sftb_optimizer.recording.mcap_read import read_metadata
 
     stamps: dict[str, list[int]] = {"load_cell": [], "command": [], "controller_state": []}
     received: dict[int, int] = {}

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from sftb_optimizer.recording.mcap_io import summarize
+from sftb_optimizer.recording.mcap_read import summarize
 
 BENCH = Path(__file__).resolve().parents[2] / "bench" / "bench_soak.py"
 

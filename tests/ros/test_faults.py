@@ -55,13 +55,8 @@ from test_optimizer_node import (
 from sftb_controller.chirp import ChirpProfile, thesis_chirp
 from sftb_controller.node import LOCKSTEP_WATCHDOG_FLOOR_S
 from sftb_optimizer.design.simulate import simulate_trial
-from sftb_optimizer.recording.mcap_io import (
-    CHUNK_SPAN_NS,
-    McapFormatError,
-    read_messages,
-    read_metadata,
-    summarize,
-)
+from sftb_optimizer.recording.mcap_format import CHUNK_SPAN_NS, McapFormatError
+from sftb_optimizer.recording.mcap_read import read_messages, read_metadata, summarize
 from sftb_optimizer.ros.live import wait_known_by
 from sftb_sim.contracts import LOCKSTEP_MAX_IN_FLIGHT
 from sftb_sim.plant import PlantParameters

@@ -65,7 +65,7 @@ def test_live_gain_change_is_bumpless_and_bad_gains_are_rejected(
     from test_mcap_cli import read_until_subscribed
 
     from sftb_msgs.msg import ControllerState, Setpoint
-    from sftb_optimizer.recording.mcap_io import read_messages
+    from sftb_optimizer.recording.mcap_read import read_messages
 
     twin_loop(twin=("-p", f"seed:={SEED}"))
     states: list = []

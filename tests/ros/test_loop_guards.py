@@ -102,7 +102,7 @@ def test_unstable_gains_never_end_ok_and_a_second_twin_exits(procs, ros_node, tm
         sat = np.array([states[k].saturated for k in sorted(states)][: result["samples"]])
         assert result["saturated_fraction"] == pytest.approx(sat.mean(), abs=2e-3)
         assert result["saturated_fraction"] > 0.05
-        from sftb_optimizer.recording.mcap_io import read_metadata
+        from sftb_optimizer.recording.mcap_read import read_metadata
 
         meta = read_metadata(str(path))
         meta = next(iter(meta.values())) if "status" not in meta else meta

@@ -8,8 +8,9 @@ from mcap.reader import make_reader
 from rosbags.highlevel import AnyReader
 from rosbags.rosbag2 import Reader as RosbagsReader
 
-from sftb_optimizer.recording import mcap_io
-from sftb_optimizer.recording.mcap_io import TrialRecording, read_messages, read_metadata
+from sftb_optimizer.recording import mcap_format
+from sftb_optimizer.recording.mcap_io import TrialRecording
+from sftb_optimizer.recording.mcap_read import read_messages, read_metadata
 from sftb_sim.rosutil import message_to_dict
 
 
@@ -103,8 +104,8 @@ def test_round_trip_of_dds_bytes_reads_identically_in_mcap_ros2_and_rosbags(ros_
         for topic, chunks in raw.items():
             name = f"{types[topic].__module__.split('.')[0]}/msg/{types[topic].__name__}"
             for i, cdr in enumerate(chunks):
-                stamped = mcap_io.has_leading_stamp(name)
-                log = mcap_io.leading_stamp_ns(cdr) if stamped else 10 + i
+                stamped = mcap_format.has_leading_stamp(name)
+                log = mcap_format.leading_stamp_ns(cdr) if stamped else 10 + i
                 rec.write(topic, name, cdr, log, 99)
         rec.add_metadata("sftb_trial", {"iae": 1418.25, "status": "ok"})
 
@@ -116,7 +117,7 @@ def test_round_trip_of_dds_bytes_reads_identically_in_mcap_ros2_and_rosbags(ros_
     for m in read_messages(path):
         template = expected[m.topic][len(via_mcap.get(m.topic, []))]
         via_mcap.setdefault(m.topic, []).append(plain(m.message, template))
-        if mcap_io.has_leading_stamp(m.type_name):
+        if mcap_format.has_leading_stamp(m.type_name):
             stamp = getattr(m.message, "header", m.message)
             stamp = getattr(stamp, "stamp", getattr(m.message, "clock", None))
             assert m.log_time_ns == stamp.sec * 1_000_000_000 + stamp.nanosec

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 from recording_checks import check_recording
 
-from sftb_optimizer.recording.mcap_io import read_messages, read_metadata, summarize
+from sftb_optimizer.recording.mcap_read import read_messages, read_metadata, summarize
 
 PERIOD_NS = 100_000  # the loop's period, 1e-4 s
 LOOP_TOPICS = ("/clock", "/sftb/load_cell", "/sftb/command", "/sftb/controller_state")

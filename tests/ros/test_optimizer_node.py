@@ -124,7 +124,7 @@ def test_run_trial_reproduces_the_offline_figure_and_records_it(procs, ros_node,
     assert (tmp_path / "t3.png").stat().st_size > 10_000
 
     # The recording opens in mcap_ros2 and in rosbags with identical values.
-    from sftb_optimizer.recording.mcap_io import read_messages, read_metadata
+    from sftb_optimizer.recording.mcap_read import read_messages, read_metadata
 
     path = result.mcap_path
     recorded = read_messages(path, ["/sftb/controller_state"])
@@ -322,7 +322,7 @@ def test_optimize_pushes_verified_gains(procs, ros_node, tmp_path):
     loop = ("/clock", "/sftb/load_cell", "/sftb/command", "/sftb/controller_state")
     check_recording(verify, (0, (n - 1) * 100_000), dict.fromkeys(loop, n))
     # The run as data: its convergence history and final design on topics.
-    from sftb_optimizer.recording.mcap_io import read_metadata
+    from sftb_optimizer.recording.mcap_read import read_metadata
 
     (run,) = [p for p in tmp_path.glob("optimize-controller-*.mcap") if p != verify]
     history = json.loads(read_metadata(run)["sftb_optimization"]["history"])

@@ -10,7 +10,8 @@ from collections import defaultdict
 import pytest
 from conftest import SUPPORT, spin_until
 
-from sftb_optimizer.recording.mcap_io import TrialRecording, read_messages, summarize
+from sftb_optimizer.recording.mcap_io import TrialRecording
+from sftb_optimizer.recording.mcap_read import read_messages, summarize
 from sftb_optimizer.recording.recorder import Recorder
 
 LOOP_TOPICS = {"/clock", "/sftb/load_cell", "/sftb/command", "/sftb/controller_state"}

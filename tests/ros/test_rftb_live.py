@@ -101,7 +101,7 @@ def test_disturbance_trial_through_ros_reproduces_the_offline_figures(procs, ros
     assert math.isfinite(result.channels[0].recovery_time_s)
 
     # Both channels' samples are in the recording; the plot is next to it.
-    from sftb_optimizer.recording.mcap_io import read_messages, read_metadata
+    from sftb_optimizer.recording.mcap_read import read_messages, read_metadata
 
     for channel in CHANNELS:
         states = read_messages(result.mcap_path, [f"/sftb/{channel}/controller_state"])

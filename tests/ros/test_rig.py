@@ -123,7 +123,7 @@ def check_rig_recording(result: dict, duration_s: float) -> None:
 
 
 def check_mcap_readable(path: str) -> dict[str, int]:
-    from sftb_optimizer.recording.mcap_io import summarize
+    from sftb_optimizer.recording.mcap_read import summarize
 
     summary = summarize(path)  # raises unless footer, summary and indexes are intact
     with AnyReader([Path(path)]) as reader:
@@ -177,7 +177,7 @@ def test_udp_rig_trial_recorded_on_the_wall_clock_and_a_lost_rig_aborts(procs, r
     wait_for(lambda: "rig_silent: no sample from the rig for 0.2 s" in bridge_log.text(), 10,
              "the bridge's watchdog")  # fmt: skip
     assert "actuator commanded to its safe value (0 raw)" in bridge_log.text()
-    from sftb_optimizer.recording.mcap_io import read_metadata
+    from sftb_optimizer.recording.mcap_read import read_metadata
 
     path = str(tmp_path / "rig-lost.mcap")
     counts = check_mcap_readable(path)

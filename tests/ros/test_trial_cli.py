@@ -34,7 +34,7 @@ def test_without_an_optimizer_both_say_what_is_missing_quickly(procs):
 
 
 def test_trial_runs_through_the_live_loop_and_is_recorded(procs, twin_loop, tmp_path):
-    from sftb_optimizer.recording.mcap_io import read_messages, read_metadata
+    from sftb_optimizer.recording.mcap_read import read_messages, read_metadata
 
     twin_loop(twin=("-p", "run_steps:=1"), optimizer_out=tmp_path)
     out = run(procs, "sftb-trial", *SHORT, "--kp", str(KP), "--ki", str(KI), "--seed", "3",

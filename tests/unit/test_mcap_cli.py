@@ -11,7 +11,8 @@ from recording_checks import check_recording
 from rosbags.highlevel import AnyReader
 
 from sftb_optimizer.cli.mcap_cli import main
-from sftb_optimizer.recording.mcap_io import TrialRecording, read_messages, read_metadata
+from sftb_optimizer.recording.mcap_io import TrialRecording
+from sftb_optimizer.recording.mcap_read import read_messages, read_metadata
 
 PERIOD_NS = 100_000  # the loop's period, 1e-4 s
 

@@ -22,18 +22,16 @@ from mcap.reader import make_reader
 from rosbags.highlevel import AnyReader
 from rosbags.rosbag2.metadata import parse_qos
 
-from sftb_optimizer.recording import mcap_io
-from sftb_optimizer.recording.mcap_io import (
+from sftb_optimizer.recording import mcap_format
+from sftb_optimizer.recording.mcap_format import (
     McapFormatError,
-    McapWriter,
     QosProfile,
-    TrialRecording,
     message_definition,
     qos_yaml,
-    read_messages,
-    read_metadata,
-    recover,
 )
+from sftb_optimizer.recording.mcap_io import McapWriter, TrialRecording
+from sftb_optimizer.recording.mcap_read import read_messages, read_metadata
+from sftb_optimizer.recording.mcap_recover import recover
 
 DELIM = "=" * 80
 
@@ -62,13 +60,13 @@ def test_missing_definition_is_a_clear_error():
 
 
 def test_leading_stamp_types_and_byte_orders():
-    assert mcap_io.has_leading_stamp(FLUID)
-    assert mcap_io.has_leading_stamp(CLOCK)
-    assert mcap_io.has_leading_stamp("sftb_msgs/msg/ControllerState")  # after constants
-    assert not mcap_io.has_leading_stamp("sftb_msgs/msg/ChirpProfile")
-    assert mcap_io.leading_stamp_ns(clock_cdr(3_000_000_123)) == 3_000_000_123
+    assert mcap_format.has_leading_stamp(FLUID)
+    assert mcap_format.has_leading_stamp(CLOCK)
+    assert mcap_format.has_leading_stamp("sftb_msgs/msg/ControllerState")  # after constants
+    assert not mcap_format.has_leading_stamp("sftb_msgs/msg/ChirpProfile")
+    assert mcap_format.leading_stamp_ns(clock_cdr(3_000_000_123)) == 3_000_000_123
     big = b"\x00\x00\x00\x00" + struct.pack(">iI", 2, 5)
-    assert mcap_io.leading_stamp_ns(big) == 2_000_000_005
+    assert mcap_format.leading_stamp_ns(big) == 2_000_000_005
 
 
 def test_qos_yaml_is_what_rosbag2_writes_and_rosbags_parses():
@@ -345,10 +343,10 @@ def test_the_rosbag2_metadata_record_is_the_one_rosbag2_writes(tmp_path):
     ours = tmp_path / "ours.mcap"
     with McapWriter(ours) as w:
         w.add_channel(
-            "/sftb/load_cell", FLUID, mcap_io.channel_metadata([QosProfile()], "RIHS01_a")
+            "/sftb/load_cell", FLUID, mcap_format.channel_metadata([QosProfile()], "RIHS01_a")
         )
         w.add_channel("/sftb/gains", "sftb_msgs/msg/PIGains",
-                      mcap_io.channel_metadata([latched], "RIHS01_b"))  # fmt: skip
+                      mcap_format.channel_metadata([latched], "RIHS01_b"))  # fmt: skip
         for k in range(5):
             w.write("/sftb/load_cell", FLUID, fluid_cdr(k * 100_000, k), k * 100_000 + 7)
     theirs_dir = tmp_path / "theirs"

@@ -49,13 +49,8 @@ from typing import Any
 
 import numpy as np
 
-from sftb_optimizer.recording.mcap_io import (
-    TRIAL_METADATA,
-    McapFormatError,
-    read_messages,
-    read_metadata,
-    summarize,
-)
+from sftb_optimizer.recording.mcap_format import TRIAL_METADATA, McapFormatError
+from sftb_optimizer.recording.mcap_read import read_messages, read_metadata, summarize
 from sftb_optimizer.trials.checks import MAX_GAP_PERIODS
 from sftb_sim.contracts import LOCKSTEP_MAX_IN_FLIGHT
 from sftb_sim.twin_core import period_ns_from_s, period_s_from_ns, time_from_stamp_ns

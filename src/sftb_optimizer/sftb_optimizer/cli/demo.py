@@ -354,7 +354,7 @@ def _report(out: Path, summary: dict[str, Any], table: list[str]) -> Path:
 
 def _plots(out: Path, summary: dict[str, Any]) -> None:
     """Comparison of the verified trials (from their MCAPs)."""
-    from sftb_optimizer.recording.mcap_io import read_messages
+    from sftb_optimizer.recording.mcap_read import read_messages
     from sftb_optimizer.views import plots
 
     trials = {}

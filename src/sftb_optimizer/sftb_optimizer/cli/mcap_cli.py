@@ -24,13 +24,9 @@ import time
 from pathlib import Path
 from typing import NoReturn
 
-from sftb_optimizer.recording.mcap_io import (
-    ROSBAG2_METADATA,
-    McapFormatError,
-    RecordingSummary,
-    recover,
-    summarize,
-)
+from sftb_optimizer.recording.mcap_format import ROSBAG2_METADATA, McapFormatError
+from sftb_optimizer.recording.mcap_read import RecordingSummary, summarize
+from sftb_optimizer.recording.mcap_recover import recover
 from sftb_sim.rosutil import add_renamed_option
 
 RECORDING_METADATA = "sftb_recording"
@@ -122,7 +118,7 @@ def format_summary(s: RecordingSummary) -> str:
     Parameters
     ----------
     s
-        What :func:`~sftb_optimizer.recording.mcap_io.summarize` read.
+        What :func:`~sftb_optimizer.recording.mcap_read.summarize` read.
 
     Returns
     -------

@@ -20,7 +20,8 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
-from sftb_optimizer.recording.mcap_io import _DELIMITER, McapFormatError, read_messages
+from sftb_optimizer.recording.mcap_format import DELIMITER, McapFormatError
+from sftb_optimizer.recording.mcap_read import read_messages
 
 __all__ = ["FORMATS", "export", "field_units", "flatten"]
 
@@ -50,7 +51,7 @@ def field_units(schema_name: str, schema_text: str) -> dict[str, str]:
     dict
         Flattened field name (``header.stamp.sec``) -> unit (``s``).
     """
-    sections = schema_text.split(_DELIMITER)
+    sections = schema_text.split(DELIMITER)
     defs: dict[str, list[tuple[str, str, str]]] = {}
     pkg, _, name = schema_name.partition("/msg/")
     for k, section in enumerate(sections):

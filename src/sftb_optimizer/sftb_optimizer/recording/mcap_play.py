@@ -17,7 +17,8 @@ from pathlib import Path
 
 import yaml
 
-from sftb_optimizer.recording.mcap_io import McapFormatError, _check_file
+from sftb_optimizer.recording.mcap_format import McapFormatError
+from sftb_optimizer.recording.mcap_read import check_file
 
 __all__ = ["ACK_TIMEOUT_S", "play"]
 
@@ -98,7 +99,7 @@ def play(
     if not rate > 0:
         raise McapFormatError(f"--rate {rate:g}: must be > 0")
     path = Path(path)
-    _check_file(path)
+    check_file(path)
     with open(path, "rb") as f:
         summary = make_reader(f).get_summary()
     if summary is None:

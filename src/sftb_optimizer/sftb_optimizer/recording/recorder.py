@@ -58,9 +58,8 @@ from collections import deque
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 
-from sftb_optimizer.recording.mcap_io import (
+from sftb_optimizer.recording.mcap_format import (
     McapFormatError,
-    McapWriter,
     QosProfile,
     channel_metadata,
     full_type_name,
@@ -68,6 +67,7 @@ from sftb_optimizer.recording.mcap_io import (
     leading_stamp_ns,
     message_definition,
 )
+from sftb_optimizer.recording.mcap_io import McapWriter
 from sftb_sim.contracts import LOCKSTEP_MAX_IN_FLIGHT
 
 __all__ = [

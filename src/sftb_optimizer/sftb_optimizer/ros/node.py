@@ -608,7 +608,7 @@ class OptimizerNode:
         """Fail ``result`` unless the recording as written so far (flushed, not closed) holds
         every sample the indices used (``topic``: the controller's state topic, relative to
         the namespace)."""
-        from sftb_optimizer.recording.mcap_io import read_messages
+        from sftb_optimizer.recording.mcap_read import read_messages
 
         topic = f"{self.namespace.rstrip('/')}/{topic}"
         # The trial's episode starts at the last state stamped 0 that is the trial's own
@@ -638,7 +638,7 @@ class OptimizerNode:
         """Fail ``result`` unless the recording as written so far holds every controller state
         of the rig trial (keyed by its wall-clock stamp: logged when received) with the error the
         indices used."""
-        from sftb_optimizer.recording.mcap_io import read_messages
+        from sftb_optimizer.recording.mcap_read import read_messages
 
         topic = f"{self.namespace.rstrip('/')}/controller_state"
         recorded: dict[int, float] = {}
@@ -1292,7 +1292,7 @@ def _write_run_messages(rec, history, out) -> None:
     from rclpy.serialization import serialize_message
 
     from sftb_msgs.msg import OptimizationStep
-    from sftb_optimizer.recording.mcap_io import channel_metadata
+    from sftb_optimizer.recording.mcap_format import channel_metadata
 
     rec.add_channel(RUN_HISTORY_TOPIC, "sftb_msgs/msg/OptimizationStep", channel_metadata())
     rec.add_channel(RUN_RESULT_TOPIC, "sftb_msgs/msg/OptimizationResult", channel_metadata())

@@ -388,7 +388,8 @@ def late_command_note(mcap_path: str, namespace: str) -> str:
     str
         E.g. ``"37 command(s) acted late on the rig in its recording"``, or "".
     """
-    from sftb_optimizer.recording.mcap_io import McapFormatError, summarize
+    from sftb_optimizer.recording.mcap_format import McapFormatError
+    from sftb_optimizer.recording.mcap_read import summarize
 
     topic = f"/{namespace.strip('/')}/late_command".replace("//", "/")
     try:
