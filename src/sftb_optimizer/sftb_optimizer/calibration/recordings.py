@@ -35,7 +35,6 @@ Recordings of another model are refused: the SFTB model fits only SFTB trials, s
 whose ``sftb_trial`` metadata names another ``model`` (the optimizer writes it for chain
 twins, e.g. ``rftb``) or that holds a ``sftb_msgs/msg/ChainParameters`` topic of another model
 (a chain twin's latched description) is an error naming the model.
-
 """
 
 from __future__ import annotations
@@ -67,10 +66,6 @@ _JITTER = 0.1  # accepted deviation of a sample spacing from the period [fractio
 
 class CalibrationError(ValueError):
     """A recording cannot be used, or a fit cannot be set up; the message says why."""
-
-
-# ----------------------------------------------------------------------------------------------
-# Recordings
 
 
 @dataclass(frozen=True)

@@ -46,6 +46,7 @@ PROFILE = "ros2"
 SCHEMA_ENCODING = "ros2msg"
 MESSAGE_ENCODING = "cdr"
 LIBRARY = "sftb_optimizer.recording.mcap_io"
+"""The header's ``library``: the module that writes the files."""
 TRIAL_METADATA = "sftb_trial"
 """Name of the metadata record with a trial's configuration and results."""
 RECOVERY_METADATA = "sftb_recovery"
@@ -59,7 +60,9 @@ DURATION_INFINITE_NS = 2**63 - 1
 """RMW's infinite duration [ns], written as ``sec: 9223372036, nsec: 854775807``."""
 
 MAGIC = b"\x89MCAP0\r\n"
+"""The bytes an MCAP file starts and ends with."""
 DELIMITER = "=" * 80
+"""The line between the definitions of a ``ros2msg`` schema (rosbag2's)."""
 _PRIMITIVE_TYPES = frozenset({
     "bool", "byte", "char", "float32", "float64", "int8", "uint8", "int16", "uint16", "int32",
     "uint32", "int64", "uint64", "string", "wstring",
