@@ -62,7 +62,7 @@ def test_live_gain_change_is_bumpless_and_bad_gains_are_rejected(
     procs, ros_node, twin_loop, tmp_path
 ):
     from rclpy.qos import QoSProfile, ReliabilityPolicy
-    from test_mcap_cli import read_until_subscribed
+    from test_mcap_record import read_until_subscribed
 
     from sftb_msgs.msg import ControllerState, Setpoint
     from sftb_optimizer.recording.mcap_read import read_messages
