@@ -65,7 +65,7 @@ import numpy as np
 import scipy.optimize
 from timing import best_time, machine_flop_rate
 
-import sftb_optimizer.design.codesign as codesign_module
+import sftb_optimizer.design.codesign.problem as codesign_problem
 from sftb_controller.chirp import thesis_chirp
 from sftb_controller.loops import LoopResponse
 from sftb_controller.margins import loop_margins, margin_grid
@@ -161,7 +161,7 @@ def main() -> None:
     warm_up = CodesignConfig(mode="controller", starts=1, report_samples=1)
     optimize_design(NOMINAL, *THESIS_GAINS, PROFILE, warm_up)  # numba compilation, caches
     inside = {"seconds": 0.0}
-    batch = codesign_module.simulate_batch
+    batch = codesign_problem.simulate_batch
 
     def timed_batch(*args, **kwargs):
         start = time.perf_counter()
@@ -170,14 +170,14 @@ def main() -> None:
         finally:
             inside["seconds"] += time.perf_counter() - start
 
-    codesign_module.simulate_batch = timed_batch
+    codesign_problem.simulate_batch = timed_batch
     profiler = cProfile.Profile(time.process_time) if "--profile" in sys.argv else None
     if profiler is not None:
         profiler.enable()
     result = optimize_design(NOMINAL, *THESIS_GAINS, PROFILE, config)
     if profiler is not None:
         profiler.disable()
-    codesign_module.simulate_batch = batch
+    codesign_problem.simulate_batch = batch
     controller = optimize_design(NOMINAL, *THESIS_GAINS, PROFILE,
                                  CodesignConfig(mode="controller"))  # fmt: skip
     m = result.final["margins"]
