@@ -340,7 +340,7 @@ def test_a_trial_whose_recording_fails_its_check_says_so_in_the_file(
     rclpy.init(args=["sftb-optimizer", "--ros-args", "-p", f"out_dir:={tmp_path}"])
     try:
         opt = OptimizerNode("optimizer", "/sftb")
-        make_recorder = opt._trial_recorder
+        make_recorder = opt.trials.trial_recorder
 
         def losing_one(rec):
             recorder = make_recorder(rec)
@@ -353,9 +353,9 @@ def test_a_trial_whose_recording_fails_its_check_says_so_in_the_file(
             recorder._write = write_but_one
             return recorder
 
-        monkeypatch.setattr(opt, "_trial_recorder", losing_one)
+        monkeypatch.setattr(opt.trials, "trial_recorder", losing_one)
         opt.client.wait_ready()
-        result, trial = opt.run_trial(profile, None, "lossy")
+        result, trial = opt.trials.run_trial(profile, None, "lossy")
     finally:
         rclpy.shutdown()
     assert trial is not None and result.status == "failed", result.message

@@ -397,3 +397,61 @@ def late_command_note(mcap_path: str, namespace: str) -> str:
         return ""
     late = counts.get(topic, 0)
     return f"{late} command(s) acted late on the rig in its recording" if late else ""
+
+
+def loop_topics(namespace: str, channels: list[str]) -> list[str]:
+    """The topics a trial's recording must have from its first sample: each channel's
+    (``""``: the SFTB's) load_cell, command and controller_state in ``namespace``, and /clock."""
+    ns = namespace.rstrip("/")
+    prefixes = [f"{ns}/{c}/" if c else f"{ns}/" for c in channels]
+    names = ("load_cell", "command", "controller_state")
+    return ["/clock", *(p + n for p in prefixes for n in names)]
+
+
+def trial_episode(received: list[tuple[int, float]], first_error: float) -> dict[int, float]:
+    """The lockstep trial's own controller states among a recording's, by stamp.
+
+    The trial's episode starts at the last state stamped 0 that is the trial's own (the
+    error ``first_error`` [Pa] of its first sample): before it the recording may hold
+    earlier episodes with the same stamps and a twin held at sample 0 answered again and
+    again, after it the watchdog's safe answer to sample 0 when the loop stalls there (both
+    seen in CI). In the episode, the first state per stamp, as the trial took it.
+
+    Parameters
+    ----------
+    received
+        ``(stamp [ns], error [Pa])`` of the recorded states, in the order published.
+    first_error
+        The trial's first error [Pa] (NaN matches NaN).
+
+    Returns
+    -------
+    dict
+        Stamp [ns] -> error [Pa].
+    """
+
+    def trials_own(e: float) -> bool:
+        return e == first_error or (math.isnan(e) and math.isnan(first_error))
+
+    starts = [i for i, (stamp, e) in enumerate(received) if stamp == 0 and trials_own(e)]
+    recorded: dict[int, float] = {}
+    for stamp, e in received[starts[-1] if starts else 0 :]:
+        recorded.setdefault(stamp, e)
+    return recorded
+
+
+def recording_mismatch(
+    stamps_ns: np.ndarray, errors: np.ndarray, recorded: dict[int, float], topic: str
+) -> str:
+    """Why a recording is not the trial's ("" when it is): the states of ``topic`` it lacks
+    or holds with another error than the trial's samples (``stamps_ns`` [ns], ``errors``
+    [Pa]); ``recorded`` maps a stamp [ns] to the recorded error [Pa]."""
+    missing = [int(s) for s in stamps_ns if int(s) not in recorded]
+    differ = [int(s) for s, e in zip(stamps_ns, errors, strict=True)
+              if int(s) in recorded and recorded[int(s)] != e]  # fmt: skip
+    if missing or differ:
+        return (
+            f"the recording lacks {len(missing)} and differs in {len(differ)} of "
+            f"{stamps_ns.size} controller states on {topic}"
+        )
+    return ""
