@@ -164,10 +164,10 @@ class TrialRunner:
         samples (None if the trial did not run). The file's metadata are ``meta`` and the
         verdict, written after the recording was checked as written (flushed), so that the
         file says what the user is told."""
-        live = None
-        path = Path(result.mcap_path)
         from sftb_optimizer.recording.mcap_io import TrialRecording
 
+        live = None
+        path = Path(result.mcap_path)
         with TrialRecording(path, {k: json.dumps(v) for k, v in meta.items()}) as rec:
             recorder = self.trial_recorder(rec)
             try:
