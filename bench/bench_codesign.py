@@ -66,9 +66,9 @@ import scipy.optimize
 from timing import best_time, machine_flop_rate
 
 import sftb_optimizer.design.codesign.problem as codesign_problem
+from sftb_controller.analysis.loops import LoopResponse
+from sftb_controller.analysis.margins import loop_margins, margin_grid
 from sftb_controller.chirp import thesis_chirp
-from sftb_controller.loops import LoopResponse
-from sftb_controller.margins import loop_margins, margin_grid
 from sftb_optimizer.design.codesign import (
     DESIGN_VARIABLES,
     CodesignConfig,

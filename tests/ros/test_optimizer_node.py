@@ -305,7 +305,11 @@ def test_optimize_pushes_verified_gains(procs, ros_node, tmp_path):
     assert res.live_iae == pytest.approx(res.final_iae, rel=1e-6)
     assert res.gain_margin_db >= 6 - 1e-6 and res.phase_margin_deg >= 45 - 1e-6
     assert "raised to the controller's" in res.message
-    from sftb_controller.margins import MIN_GAIN_MARGIN_DB, MIN_PHASE_MARGIN_DEG, loop_margins
+    from sftb_controller.analysis.margins import (
+        MIN_GAIN_MARGIN_DB,
+        MIN_PHASE_MARGIN_DEG,
+        loop_margins,
+    )
     from sftb_sim.plant import PlantParameters
 
     pushed = loop_margins(PlantParameters(), res.final_gains.kp, res.final_gains.ki,

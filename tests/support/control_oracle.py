@@ -1,4 +1,4 @@
-"""An independent margin oracle for the tests (not :mod:`sftb_controller.margins`).
+"""An independent margin oracle for the tests (not :mod:`sftb_controller.analysis.margins`).
 
 The deployed loop is built with python-control (``c2d`` of the plant and sensor with a
 zero-order hold), the sampled PI ``((Kp + Ki Ts) z - Kp)/(z - 1)`` and ``z^-d``, and evaluated

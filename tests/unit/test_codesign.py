@@ -9,9 +9,9 @@ import math
 import numpy as np
 import pytest
 
+from sftb_controller.analysis.loops import LoopResponse, closed_loop_poles
+from sftb_controller.analysis.margins import loop_margins, margin_grid
 from sftb_controller.chirp import thesis_chirp
-from sftb_controller.loops import LoopResponse, closed_loop_poles
-from sftb_controller.margins import loop_margins, margin_grid
 from sftb_optimizer.design.codesign import (
     TABLE4_BOUNDS,
     TABLE5_CEILINGS,

@@ -6,7 +6,7 @@ GitHub does), and every repository path quoted in backticks (``src/...``, ``test
 ``bench/...``, ``docs/...``, ``ros_ws/...``) must exist, unless it is a git-ignored
 build product such as ``ros_ws/.venv``. So must every package-relative file
 (``sftb_sim/plant.py``), message type (``sftb_msgs/PIGains``) and dotted name
-(``sftb_controller.margins.loop_margins``: the module, and the name in its source): a page
+(``sftb_controller.analysis.margins.loop_margins``: the module, and the name in its source): a page
 that names what a refactoring moved fails here. Pure: reads files only.
 """
 
@@ -159,7 +159,7 @@ def test_every_quoted_module_file_and_message_type_exists(page):
 
 
 def test_a_stale_name_is_caught():
-    assert dotted_name_problem("sftb_controller.margins.loop_margins") == ""
+    assert dotted_name_problem("sftb_controller.analysis.margins.loop_margins") == ""
     assert dotted_name_problem("sftb_sim.bridge.codec") == ""
     assert "no no_such_module in" in dotted_name_problem("sftb_optimizer.no_such_module.f")
     assert "no no_such_function" in dotted_name_problem("sftb_sim.plant.no_such_function")

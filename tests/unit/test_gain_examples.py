@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 from control_oracle import control_margins
 
-from sftb_controller.margins import MIN_GAIN_MARGIN_DB, MIN_PHASE_MARGIN_DEG
+from sftb_controller.analysis.margins import MIN_GAIN_MARGIN_DB, MIN_PHASE_MARGIN_DEG
 from sftb_controller.supervisor import GainEnvelope, check_gains
 from sftb_sim.chain import load_description
 from sftb_sim.plant import PlantParameters

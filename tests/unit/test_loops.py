@@ -1,4 +1,5 @@
-"""Tests of the linear PI loops (sftb_controller.loops): models, responses, poles, stability."""
+"""Tests of the linear PI loops (sftb_controller.analysis.loops): models, responses, poles,
+stability."""
 
 from __future__ import annotations
 
@@ -8,8 +9,8 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from sftb_controller import loops
-from sftb_controller.loops import (
+from sftb_controller.analysis import loops
+from sftb_controller.analysis.loops import (
     LoopResponse,
     closed_loop_continuous,
     closed_loop_deployed,

@@ -1,4 +1,4 @@
-"""Tests of the stability margins (sftb_controller.margins)."""
+"""Tests of the stability margins (sftb_controller.analysis.margins)."""
 
 from __future__ import annotations
 
@@ -9,8 +9,12 @@ import math
 import numpy as np
 import pytest
 
-from sftb_controller.loops import closed_loop_poles, loop_frequency_response, open_loop_modes
-from sftb_controller.margins import loop_margins, margin_grid
+from sftb_controller.analysis.loops import (
+    closed_loop_poles,
+    loop_frequency_response,
+    open_loop_modes,
+)
+from sftb_controller.analysis.margins import loop_margins, margin_grid
 from sftb_sim.plant import PlantParameters
 
 NOMINAL = PlantParameters()

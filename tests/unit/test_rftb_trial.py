@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 
-from sftb_controller.loops import closed_loop_poles
+from sftb_controller.analysis.loops import closed_loop_poles
 from sftb_optimizer.cli.up import RFTB_GAINS, RFTB_PERIOD_S
 from sftb_optimizer.design.disturbance import DisturbanceTrial
 from sftb_sim.chain import (

@@ -8,8 +8,8 @@ import math
 import numpy as np
 import pytest
 
+from sftb_controller.analysis.margins import loop_margins
 from sftb_controller.chirp import thesis_chirp
-from sftb_controller.margins import loop_margins
 from sftb_optimizer.design.codesign import CodesignConfig, optimize_design
 from sftb_optimizer.design.robustness import (
     GROUPS,

@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from sftb_controller import loops
+from sftb_controller.analysis import loops
 from sftb_optimizer.design.sensitivity import (
     band_omega,
     matlab_colon,

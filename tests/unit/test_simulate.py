@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
+from sftb_controller.analysis.loops import closed_loop_continuous, closed_loop_deployed
 from sftb_controller.chirp import THESIS_IAE_NOMINAL, ChirpProfile, thesis_chirp
-from sftb_controller.loops import closed_loop_continuous, closed_loop_deployed
 from sftb_controller.pi import PIConfig, PIController
 from sftb_optimizer.design.metrics import error_metrics
 from sftb_optimizer.design.simulate import (

@@ -239,7 +239,7 @@ def test_gain_checks_name_the_rule_and_quote_the_margins():
 
 def test_a_spectral_radius_of_0_9999_is_refused_for_want_of_margin():
     """Issue 12: stable on paper (radius < 1), no margin: refused, quoting GM and the floor."""
-    from sftb_controller.loops import closed_loop_poles
+    from sftb_controller.analysis.loops import closed_loop_poles
 
     plant = PlantParameters()
 
@@ -262,7 +262,7 @@ def test_a_spectral_radius_of_0_9999_is_refused_for_want_of_margin():
 
 def test_chain_channel_margins_match_python_control():
     """The RFTB's resistive load cell (no cancellation): the same check, on the chain model."""
-    from sftb_controller.margins import loop_margins
+    from sftb_controller.analysis.margins import loop_margins
     from sftb_sim.chain import load_description
 
     model = load_description("rftb").model()

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from sftb_controller.analysis.margins import loop_margins
 from sftb_controller.chirp import thesis_chirp
-from sftb_controller.margins import loop_margins
 from sftb_optimizer.design.simulate import simulate_trial
 from sftb_optimizer.trials.checks import (
     MAX_STARTS,

@@ -15,9 +15,9 @@ from control_oracle import control_margins
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
+from sftb_controller.analysis.loops import closed_loop_poles
+from sftb_controller.analysis.margins import MIN_GAIN_MARGIN_DB, MIN_PHASE_MARGIN_DEG
 from sftb_controller.chirp import ChirpError, ChirpProfile
-from sftb_controller.loops import closed_loop_poles
-from sftb_controller.margins import MIN_GAIN_MARGIN_DB, MIN_PHASE_MARGIN_DEG
 from sftb_controller.pi import PIConfig, PIConfigError, PIController
 from sftb_controller.supervisor import (
     FAULT_NON_FINITE_MEASUREMENT,

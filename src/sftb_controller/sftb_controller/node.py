@@ -23,7 +23,7 @@ import math
 import sys
 import time
 
-from sftb_controller.margins import MIN_GAIN_MARGIN_DB, MIN_PHASE_MARGIN_DEG
+from sftb_controller.analysis.margins import MIN_GAIN_MARGIN_DB, MIN_PHASE_MARGIN_DEG
 from sftb_controller.pi import ANTI_WINDUP_MODES, PIConfig, PIConfigError
 from sftb_controller.supervisor import (
     ENVELOPE_ONLY,

@@ -26,7 +26,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from sftb_controller.margins import MIN_GAIN_MARGIN_DB, MIN_PHASE_MARGIN_DEG, loop_margins
+from sftb_controller.analysis.margins import MIN_GAIN_MARGIN_DB, MIN_PHASE_MARGIN_DEG, loop_margins
 from sftb_controller.pi import PIConfig, PIController
 from sftb_sim.contracts import LOCKSTEP_MAX_IN_FLIGHT, SAFE_COMMAND_V
 from sftb_sim.plant import Plant
@@ -112,7 +112,8 @@ def check_gains(
         The loop's model when known (:class:`sftb_sim.plant.Plant`: the SFTB's parameters or a
         chain channel's model): the deployed closed loop (this period and delay)
         must then be stable with a gain margin >= ``min_gain_margin_db`` and a phase margin
-        >= ``min_phase_margin_deg`` (:func:`sftb_controller.margins.loop_margins`). ``None``
+        >= ``min_phase_margin_deg`` (:func:`sftb_controller.analysis.margins.loop_margins`).
+        ``None``
         checks the envelope only (a rig without a model).
     period_s, delay
         The controller's actual period [s] and command delay [samples].

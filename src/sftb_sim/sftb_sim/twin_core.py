@@ -37,6 +37,7 @@ import numpy as np
 from numba import njit
 from numpy.random import PCG64, Generator
 
+from sftb_sim.contracts import DEFAULT_DELAY, DEFAULT_PERIOD_S
 from sftb_sim.plant import Plant, PlantParameters, discretize_zoh
 
 __all__ = [
@@ -572,8 +573,8 @@ class DiscreteTwin(SampledTwin):
     def __init__(
         self,
         params: PlantParameters,
-        period_s: float = 1e-4,
-        delay: int = 1,
+        period_s: float = DEFAULT_PERIOD_S,
+        delay: int = DEFAULT_DELAY,
         noise_seed: int = 0,
     ) -> None:
         super().__init__(period_s, delay, noise_seed)

@@ -25,8 +25,9 @@ import time
 from pathlib import Path
 from typing import Any, NoReturn, TextIO
 
+from sftb_controller.analysis.margins import MIN_GAIN_MARGIN_DB, MIN_PHASE_MARGIN_DEG
 from sftb_controller.chirp import THESIS_AMPLITUDE_PA, ChirpError, ChirpProfile, thesis_chirp
-from sftb_controller.margins import MIN_GAIN_MARGIN_DB, MIN_PHASE_MARGIN_DEG
+from sftb_sim.contracts import DEFAULT_PERIOD_S
 from sftb_sim.plant import PARAMETER_NAMES, ParameterError, PlantParameters, load_params_file
 from sftb_sim.validation import finite_float
 
@@ -83,7 +84,7 @@ def _add_start_options(parser: argparse.ArgumentParser, set_prefix: str, params_
         help="loop model (default deployed: the sampled PI with hold and delay the nodes run)",
     )  # fmt: skip
     parser.add_argument(
-        "--period", type=float, default=1e-4, metavar="S",
+        "--period", type=float, default=DEFAULT_PERIOD_S, metavar="S",
         help="controller period [s] (default 1e-4)",
     )  # fmt: skip
     parser.add_argument(

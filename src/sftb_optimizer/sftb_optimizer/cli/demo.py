@@ -180,8 +180,8 @@ def offline_thesis_table() -> list[str]:
 
 def nominal_offline() -> str:
     """The thesis's gains on the deployed loop (Ts = 1e-4 s, one sample of delay), offline:
-    stability and margins (:func:`sftb_controller.margins.loop_margins`)."""
-    from sftb_controller.margins import loop_margins
+    stability and margins (:func:`sftb_controller.analysis.margins.loop_margins`)."""
+    from sftb_controller.analysis.margins import loop_margins
 
     m = loop_margins(PlantParameters(), *NOMINAL_GAINS, "deployed", 1e-4, 1)
     verdict = "stable" if m.stable else "unstable"

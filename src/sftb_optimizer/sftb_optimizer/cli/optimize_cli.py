@@ -21,7 +21,7 @@ import sys
 import time
 from typing import Any
 
-from sftb_controller.margins import MIN_GAIN_MARGIN_DB, MIN_PHASE_MARGIN_DEG
+from sftb_controller.analysis.margins import MIN_GAIN_MARGIN_DB, MIN_PHASE_MARGIN_DEG
 from sftb_optimizer.ros.optimizer_client import (
     Parser,
     ServerWatch,

@@ -61,6 +61,7 @@ from sftb_sim.chain import (
     fill_signal_msg,
     signals_from_msgs,
 )
+from sftb_sim.contracts import DEFAULT_DELAY, DEFAULT_PERIOD_S
 from sftb_sim.twin_core import last_sample_index, period_ns_from_s, period_s_from_ns
 
 __all__ = [
@@ -449,7 +450,7 @@ def simulate_channel(
     config: PIConfig,
     trial: DisturbanceTrial,
     *,
-    delay: int = 1,
+    delay: int = DEFAULT_DELAY,
     noise_seed: int | None = None,
     channel: str = "",
 ) -> ChannelTrial:
@@ -548,8 +549,8 @@ def simulate_disturbance_trial(
     ki: float | Mapping[str, float] | None = None,
     trial: DisturbanceTrial | None = None,
     *,
-    period_s: float = 1e-4,
-    delay: int = 1,
+    period_s: float = DEFAULT_PERIOD_S,
+    delay: int = DEFAULT_DELAY,
     u_min: float = -10.0,
     u_max: float = 10.0,
     anti_windup: str = "none",

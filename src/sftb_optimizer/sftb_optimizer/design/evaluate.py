@@ -9,11 +9,12 @@ from __future__ import annotations
 
 from typing import Any
 
+from sftb_controller.analysis.loops import closed_loop_poles
+from sftb_controller.analysis.margins import loop_margins
 from sftb_controller.chirp import ChirpProfile
-from sftb_controller.loops import closed_loop_poles
-from sftb_controller.margins import loop_margins
 from sftb_optimizer.design.sensitivity import BANDS, max_sensitivities
 from sftb_optimizer.design.simulate import simulate_trial
+from sftb_sim.contracts import DEFAULT_DELAY, DEFAULT_PERIOD_S
 from sftb_sim.plant import PlantParameters
 from sftb_sim.validation import finite_or_none
 
@@ -24,8 +25,8 @@ def evaluate_design(
     ki: float,
     profile: ChirpProfile,
     loop: str = "deployed",
-    period_s: float = 1e-4,
-    delay: int = 1,
+    period_s: float = DEFAULT_PERIOD_S,
+    delay: int = DEFAULT_DELAY,
 ) -> dict[str, Any]:
     """Evaluate a design and return a JSON-ready dict.
 

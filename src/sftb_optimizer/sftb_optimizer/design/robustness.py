@@ -20,9 +20,10 @@ from typing import Any
 
 import numpy as np
 
+from sftb_controller.analysis.margins import MIN_GAIN_MARGIN_DB, MIN_PHASE_MARGIN_DEG, loop_margins
 from sftb_controller.chirp import ChirpProfile
-from sftb_controller.margins import MIN_GAIN_MARGIN_DB, MIN_PHASE_MARGIN_DEG, loop_margins
 from sftb_optimizer.design.simulate import simulate_batch
+from sftb_sim.contracts import DEFAULT_DELAY, DEFAULT_PERIOD_S
 from sftb_sim.plant import PlantParameters
 from sftb_sim.validation import finite_or_none
 
@@ -270,8 +271,8 @@ def robustness_report(
     profile: ChirpProfile,
     *,
     loop: str = "deployed",
-    period_s: float = 1e-4,
-    delay: int = 1,
+    period_s: float = DEFAULT_PERIOD_S,
+    delay: int = DEFAULT_DELAY,
     uncertainty: UncertaintySet = THESIS_UNCERTAINTY,
     samples: int = 64,
     seed: int = 0,

@@ -33,8 +33,8 @@ from typing import Any
 
 import numpy as np
 
-from sftb_controller import loops
-from sftb_controller.loops import eigendecomposition
+from sftb_controller.analysis import loops
+from sftb_controller.analysis.loops import eigendecomposition
 from sftb_sim.plant import (
     PARAMETER_NAMES,
     SENSITIVITY_NAMES,
@@ -165,7 +165,8 @@ def _plant_model(p: PlantParameters) -> StateSpace:
 
 
 def _plant_modes(p: PlantParameters) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-    """:func:`~sftb_controller.loops.eigendecomposition` of the scaled plant, once per plant
+    """:func:`~sftb_controller.analysis.loops.eigendecomposition` of the scaled plant, once per
+    plant
     (and per value of its conditioning limit, which the tests vary)."""
     return _cached_modes(p, loops.EIGENVECTOR_COND_LIMIT)
 
@@ -188,7 +189,7 @@ def _resolvent_products(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Return ``C R(s)`` and ``(R(s) B)^T``, each of shape (len(s), n), ``R = (sI - A)^{-1}``.
 
-    ``eig``: :func:`~sftb_controller.loops.eigendecomposition` of ``A`` if already known;
+    ``eig``: :func:`~sftb_controller.analysis.loops.eigendecomposition` of ``A`` if already known;
     ``solve``: batched solves instead (cheaper than the decomposition for a few points).
     """
     eig = None if solve else eigendecomposition(A) if eig is None else eig

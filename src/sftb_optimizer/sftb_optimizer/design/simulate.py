@@ -65,6 +65,7 @@ from sftb_optimizer.design.loop_kernels import (
     intersample_core,
 )
 from sftb_optimizer.design.metrics import ErrorMetrics, trapezoid_metrics
+from sftb_sim.contracts import DEFAULT_PERIOD_S
 from sftb_sim.plant import PARAMETER_NAMES, PlantParameters, discretize_zoh, plant_with_sensor
 from sftb_sim.twin_core import (
     discrete_matrices,
@@ -376,7 +377,7 @@ def simulate_trial(
     profile: ChirpProfile | None = None,
     *,
     loop: str = "deployed",
-    period_s: float = 1e-4,
+    period_s: float = DEFAULT_PERIOD_S,
     delay: int | None = None,
     u_min: float = -10.0,
     u_max: float = 10.0,
@@ -583,7 +584,7 @@ def simulate_batch(
     profile: ChirpProfile | None = None,
     *,
     loop: str = "deployed",
-    period_s: float = 1e-4,
+    period_s: float = DEFAULT_PERIOD_S,
     delay: int | None = None,
     u_min: float = -10.0,
     u_max: float = 10.0,

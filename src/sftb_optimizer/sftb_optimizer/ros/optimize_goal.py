@@ -13,8 +13,8 @@ import math
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from sftb_controller.analysis.margins import MIN_GAIN_MARGIN_DB, MIN_PHASE_MARGIN_DEG
 from sftb_controller.chirp import ChirpError
-from sftb_controller.margins import MIN_GAIN_MARGIN_DB, MIN_PHASE_MARGIN_DEG
 from sftb_optimizer.ros.live import LiveLoopError
 from sftb_optimizer.ros.trial_runner import gains_msg, profile_from_msg
 from sftb_optimizer.trials.checks import (
@@ -137,7 +137,7 @@ class OptimizeGoal:
     def _controller_floors(self) -> tuple[float, float]:
         """The controller's margin floors [dB], [deg]: its read-only parameters
         ``min_gain_margin_db``, ``min_phase_margin_deg``, or the shared defaults of
-        :mod:`sftb_controller.margins` when it does not declare them."""
+        :mod:`sftb_controller.analysis.margins` when it does not declare them."""
         names = ["min_gain_margin_db", "min_phase_margin_deg"]
         try:
             values = self.client.get_parameters(self.client.controller_node, names)

@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from sftb_controller.margins import loop_margins
+from sftb_controller.analysis.margins import loop_margins
 
 #: Relative difference allowed between a live lockstep trial and the prediction [1]. The
 #: lockstep loop runs the offline arithmetic, so anything above rounding is a fault.

@@ -17,7 +17,7 @@ The continuous blocks are in the project's scaled states (:func:`sftb_sim.plant.
 plant_with_sensor`: inputs and outputs in SI, each state scaled to its natural size), which
 keeps the 1e12-Pa/m stiffnesses well conditioned; never convert them to transfer-function
 polynomials. Note the closed loop's pole at exactly z = 1: the sensor's zero at s = 0 cancels
-the PI's integrator (:mod:`sftb_controller.loops`), so that mode is uncontrollable or
+the PI's integrator (:mod:`sftb_controller.analysis.loops`), so that mode is uncontrollable or
 unobservable and stability is judged on the other poles.
 
 ``.mat`` (``scipy.io.savemat``, MATLAB 5 format): for each block ``<name>_A``, ``_B``,
@@ -39,7 +39,8 @@ from typing import Any
 
 import numpy as np
 
-from sftb_controller.margins import loop_margins
+from sftb_controller.analysis.margins import loop_margins
+from sftb_sim.contracts import DEFAULT_DELAY, DEFAULT_PERIOD_S
 from sftb_sim.plant import (
     PlantParameters,
     discretize_zoh,
@@ -92,7 +93,11 @@ def _delay(delay: int) -> tuple[np.ndarray, ...]:
 
 
 def deployed_loop_systems(
-    params: PlantParameters, kp: float, ki: float, period_s: float = 1e-4, delay: int = 1
+    params: PlantParameters,
+    kp: float,
+    ki: float,
+    period_s: float = DEFAULT_PERIOD_S,
+    delay: int = DEFAULT_DELAY,
 ) -> dict[str, Any]:
     """The deployed loop's blocks as python-control state-space objects (module docstring).
 
@@ -203,8 +208,8 @@ def export_loop(
     params: PlantParameters,
     kp: float,
     ki: float,
-    period_s: float = 1e-4,
-    delay: int = 1,
+    period_s: float = DEFAULT_PERIOD_S,
+    delay: int = DEFAULT_DELAY,
 ) -> Path:
     """Write the deployed loop to a MATLAB ``.mat`` file (see the module docstring).
 

@@ -13,10 +13,11 @@ every optimization run of ``sftb-optimizer`` and the demo, each design beside th
   the overshoot (above it, in % of it), the definitions of MATLAB's and python-control's
   ``stepinfo``.
 
-The frequency response is :class:`sftb_controller.loops.LoopResponse` on the margin grid
-(:func:`sftb_controller.margins.margin_grid`) and the margins, crossovers, Ms and stability
-are :func:`sftb_controller.margins.loop_margins`: nothing here is a second analysis. The
-step response is the closed loop of :mod:`sftb_controller.loops` stepped exactly (a constant
+The frequency response is :class:`sftb_controller.analysis.loops.LoopResponse` on the margin grid
+(:func:`sftb_controller.analysis.margins.margin_grid`) and the margins, crossovers, Ms and stability
+are :func:`sftb_controller.analysis.margins.loop_margins`: nothing here is a second analysis. The
+step response is the closed loop of :mod:`sftb_controller.analysis.loops` stepped exactly (a
+constant
 input over each stride), its final value ``T(0) = L(0)/(1 + L(0))`` (the sensor's zero
 cancels the integrator, so ``T(0) < 1``: the capacitive load cell does not see DC).
 """
@@ -33,13 +34,14 @@ from typing import Any
 import numpy as np
 from matplotlib.figure import Figure
 
-from sftb_controller.loops import (
+from sftb_controller.analysis.loops import (
     LoopResponse,
     closed_loop_continuous,
     closed_loop_deployed,
 )
-from sftb_controller.margins import Margins, loop_margins, margin_grid
+from sftb_controller.analysis.margins import Margins, loop_margins, margin_grid
 from sftb_optimizer.views.plots import PlotError, _save
+from sftb_sim.contracts import DEFAULT_DELAY, DEFAULT_PERIOD_S
 from sftb_sim.plant import PlantParameters, discretize_zoh
 from sftb_sim.validation import finite_or_none
 
@@ -238,7 +240,10 @@ def _step_response(
 
 
 def loop_view(
-    design: LoopDesign, loop: str = "deployed", period_s: float = 1e-4, delay: int = 1
+    design: LoopDesign,
+    loop: str = "deployed",
+    period_s: float = DEFAULT_PERIOD_S,
+    delay: int = DEFAULT_DELAY,
 ) -> LoopView:
     """Frequency response, margins and step response of one design.
 
@@ -606,8 +611,8 @@ def write_loop_views(
     out_dir: str | os.PathLike[str],
     designs: Sequence[LoopDesign],
     loop: str = "deployed",
-    period_s: float = 1e-4,
-    delay: int = 1,
+    period_s: float = DEFAULT_PERIOD_S,
+    delay: int = DEFAULT_DELAY,
     prefix: str = "",
 ) -> tuple[dict[str, Path], list[LoopView]]:
     """Draw every loop view of the designs, side by side, into ``out_dir``.

@@ -60,6 +60,7 @@ from sftb_sim.contracts import (
     ACTUATOR_LIMITS_V,
     COMMAND_TOPIC,
     DEFAULT_NAMESPACE,
+    DEFAULT_PERIOD_S,
     LATE_COMMAND_TOPIC,
     LOAD_CELL_TOPIC,
     SAFE_COMMAND_V,
@@ -94,7 +95,7 @@ READ_TIMEOUT_S = 0.05
 #: Every ROS parameter of the bridge, each fixed at start (as ``--help`` prints them).
 _TABLE: tuple[tuple[str, Any, str], ...] = (
     ("adapter", "can", f"rig transport: {' | '.join(ADAPTERS)}"),
-    ("period", 1e-4, "nominal sample period of the rig = controller period [s]"),
+    ("period", DEFAULT_PERIOD_S, "nominal sample period of the rig = controller period [s]"),
     ("watchdog_periods", 20, "no valid sample for this many periods -> safe command [periods]"),
     ("command_watchdog_periods", 20, "no command for this many periods -> safe command [periods]"),
     (

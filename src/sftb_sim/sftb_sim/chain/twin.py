@@ -10,6 +10,7 @@ import numpy as np
 
 from sftb_sim.chain.model import ChainModel
 from sftb_sim.chain.signals import DisturbanceSignal, PeriodicDisturbance, StepDisturbance
+from sftb_sim.contracts import DEFAULT_DELAY, DEFAULT_PERIOD_S
 from sftb_sim.plant import StateSpace, discretize_zoh
 from sftb_sim.twin_core import SampledTwin
 
@@ -57,8 +58,8 @@ class ChainTwin(SampledTwin):
     def __init__(
         self,
         model: ChainModel,
-        period_s: float = 1e-4,
-        delay: int = 1,
+        period_s: float = DEFAULT_PERIOD_S,
+        delay: int = DEFAULT_DELAY,
         noise_seed: int = 0,
         signals: Mapping[str, DisturbanceSignal] | None = None,
     ) -> None:

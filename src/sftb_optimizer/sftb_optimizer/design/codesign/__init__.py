@@ -36,11 +36,11 @@ Numerics.
   phase-margin slack [rad] at a gain crossing and at most the gain-margin slack ``g - |L|``
   at a phase crossing; a curve that avoids the horn cannot encircle -1, so the (open-loop
   stable) loop is closed-loop stable. The constraint is the minimum clearance over the grid
-  of :func:`sftb_controller.margins.margin_grid`, refined by bounded Brent around every
+  of :func:`sftb_controller.analysis.margins.margin_grid`, refined by bounded Brent around every
   near-lowest grid minimum (SciPy's algorithm, compiled on the response's modal form); its
   gradient is central differences of the refined minimum (it often sits at a kink, a
   crossing, so Danskin's rule does not apply). The real floor
-  is then verified with :func:`sftb_controller.margins.loop_margins`; if the grid was
+  is then verified with :func:`sftb_controller.analysis.margins.loop_margins`; if the grid was
   optimistic the local search is repeated with more safety.
 - Sensitivity maxima come from :func:`sftb_optimizer.design.sensitivity.max_sensitivities` (the
   figures ``evaluate`` and the verification report) and their gradients by Danskin's rule

@@ -9,10 +9,11 @@ from typing import Any
 
 import numpy as np
 
-from sftb_controller.loops import LOOPS
-from sftb_controller.margins import MIN_GAIN_MARGIN_DB, MIN_PHASE_MARGIN_DEG
+from sftb_controller.analysis.loops import LOOPS
+from sftb_controller.analysis.margins import MIN_GAIN_MARGIN_DB, MIN_PHASE_MARGIN_DEG
 from sftb_optimizer.design.robustness import THESIS_UNCERTAINTY, TOLERANCES, UncertaintySet
 from sftb_optimizer.design.sensitivity import BANDS
+from sftb_sim.contracts import DEFAULT_DELAY, DEFAULT_PERIOD_S
 from sftb_sim.plant import PlantParameters
 
 #: Co-design problems.
@@ -171,8 +172,8 @@ class CodesignConfig:
     ceilings: str = "relative"
     band: str = "hz"
     loop: str = "deployed"
-    period_s: float = 1e-4
-    delay: int = 1
+    period_s: float = DEFAULT_PERIOD_S
+    delay: int = DEFAULT_DELAY
     min_gm_db: float = MIN_GAIN_MARGIN_DB
     min_pm_deg: float = MIN_PHASE_MARGIN_DEG
     bounds: Mapping[str, tuple[float, float]] = field(default_factory=dict)

@@ -12,9 +12,9 @@ import numpy as np
 import scipy.optimize
 from numba import njit
 
+from sftb_controller.analysis.loops import LoopResponse
+from sftb_controller.analysis.margins import MIN_GAIN_MARGIN_DB, MIN_PHASE_MARGIN_DEG, margin_grid
 from sftb_controller.chirp import ChirpProfile
-from sftb_controller.loops import LoopResponse
-from sftb_controller.margins import MIN_GAIN_MARGIN_DB, MIN_PHASE_MARGIN_DEG, margin_grid
 from sftb_optimizer.design.codesign.config import (
     CEILING_SAFETY,
     CEILING_SCHEMES,
@@ -27,6 +27,7 @@ from sftb_optimizer.design.codesign.config import (
 from sftb_optimizer.design.robustness import apply_factors
 from sftb_optimizer.design.sensitivity import max_sensitivities, sensitivities_at
 from sftb_optimizer.design.simulate import simulate_batch
+from sftb_sim.contracts import DEFAULT_DELAY, DEFAULT_PERIOD_S
 from sftb_sim.plant import PLAUSIBLE_RANGES, SENSITIVITY_NAMES, PlantParameters
 
 DIVERGED = 1e3  # normalised index of a diverged trial
@@ -118,7 +119,7 @@ def margin_clearance(
 
 
 def _margin_grid(params: PlantParameters, loop: str, period_s: float) -> np.ndarray:
-    """:func:`sftb_controller.margins.margin_grid`, quiet about modes too fast to alias.
+    """:func:`sftb_controller.analysis.margins.margin_grid`, quiet about modes too fast to alias.
 
     A mode with ``|exp(s Ts)|`` below the smallest float (heavily overdamped designs met in
     the search) makes ``open_loop_modes`` take ``log(0)``; its points are dropped anyway.
@@ -574,8 +575,8 @@ def stabilise_gains(
     ki: float,
     *,
     loop: str = "deployed",
-    period_s: float = 1e-4,
-    delay: int = 1,
+    period_s: float = DEFAULT_PERIOD_S,
+    delay: int = DEFAULT_DELAY,
     min_gm_db: float = MIN_GAIN_MARGIN_DB,
     min_pm_deg: float = MIN_PHASE_MARGIN_DEG,
     members: Sequence[Mapping[str, float]] = ({},),

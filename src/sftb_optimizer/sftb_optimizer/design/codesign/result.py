@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from sftb_controller.margins import loop_margins
+from sftb_controller.analysis.margins import loop_margins
 from sftb_optimizer.design.codesign.config import CodesignConfig
 from sftb_optimizer.design.codesign.problem import Problem
 from sftb_optimizer.design.evaluate import evaluate_design
@@ -252,7 +252,8 @@ def verify_constraints(
 
     Bounds against Table 4 (with overrides), ceilings from
     :func:`~sftb_optimizer.design.sensitivity.max_sensitivities`, margins and stability from
-    :func:`~sftb_controller.margins.loop_margins` (and over the robust members if the search
+    :func:`~sftb_controller.analysis.margins.loop_margins` (and over the robust members if the
+    search
     held them). Returns the checks, the binding constraints and the worst ceiling ratio.
     """
     checks: list[dict[str, Any]] = []

@@ -1,6 +1,7 @@
 """Stability margins of the continuous and the deployed PI loop, from the frequency response.
 
-The open loop L comes from :class:`sftb_controller.loops.LoopResponse` (state-space form, no
+The open loop L comes from :class:`sftb_controller.analysis.loops.LoopResponse` (state-space form,
+no
 transfer-function polynomials). It is sampled on a dense grid, and every crossing found there is
 refined with Brent's method:
 
@@ -25,7 +26,8 @@ crossings and ``phase_deg`` the smallest PM over all gain crossings, i.e. the wo
 crossing is also listed. Without any crossing the margin is ``math.inf`` (``None`` in
 ``to_json``). No margin carries the stability verdict (a PM is never negative): stability
 comes from the closed-loop poles
-(:func:`sftb_controller.loops.closed_loop_poles`), never from the margins; the pole the sensor's
+(:func:`sftb_controller.analysis.loops.closed_loop_poles`), never from the margins; the pole the
+sensor's
 zero cancels (exactly 0 or 1) is reported as ``cancelled_modes`` and not counted.
 The peak sensitivity ``Ms = max_w |1/(1 + L)|`` is refined around the grid maximum; it is only
 meaningful for a stable loop. ``Ms <= 2`` guarantees ``GM >= 6 dB`` and ``PM >= 29 deg``.
@@ -42,12 +44,13 @@ from typing import Any
 import numpy as np
 import scipy.optimize
 
-from sftb_controller.loops import (
+from sftb_controller.analysis.loops import (
     LoopResponse,
     closed_loop_poles,
     lowest_frequency_rad_s,
     open_loop_modes,
 )
+from sftb_sim.contracts import DEFAULT_DELAY, DEFAULT_PERIOD_S
 from sftb_sim.plant import Plant
 
 MIN_GAIN_MARGIN_DB = 6.0
@@ -139,7 +142,7 @@ class Margins:
 def margin_grid(
     p: Plant,
     loop: str,
-    period_s: float = 1e-4,
+    period_s: float = DEFAULT_PERIOD_S,
     points: int = MARGIN_GRID_POINTS,
 ) -> np.ndarray:
     """Angular-frequency grid [rad/s] on which the margins are searched.
@@ -186,8 +189,8 @@ def loop_margins(
     kp: float,
     ki: float,
     loop: str = "deployed",
-    period_s: float = 1e-4,
-    delay: int = 1,
+    period_s: float = DEFAULT_PERIOD_S,
+    delay: int = DEFAULT_DELAY,
 ) -> Margins:
     """Gain and phase margins, peak sensitivity and closed-loop stability of a PI loop.
 

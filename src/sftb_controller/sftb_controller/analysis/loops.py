@@ -38,6 +38,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 
+from sftb_sim.contracts import DEFAULT_DELAY, DEFAULT_PERIOD_S
 from sftb_sim.plant import Plant, StateSpace, discretize_zoh
 
 LOOPS = ("continuous", "deployed")
@@ -56,7 +57,7 @@ _LOOP_INPUTS = ("r: reference [Pa]", "n: measurement noise [Pa]")
 _LOOP_OUTPUTS = ("e: error on the sensed pressure [Pa]", "u: command [V]")
 
 
-def check_gains(kp: float, ki: float) -> tuple[float, float]:
+def validated_gains(kp: float, ki: float) -> tuple[float, float]:
     """Validate PI gains.
 
     Parameters
@@ -125,7 +126,7 @@ def has_integrator(ki: float) -> bool:
 
 def _effective_gains(kp: float, ki: float) -> tuple[float, float]:
     """Validated gains, with ``ki`` set to 0 when it gives no integral action."""
-    kp, ki = check_gains(kp, ki)
+    kp, ki = validated_gains(kp, ki)
     return kp, (ki if has_integrator(ki) else 0.0)
 
 
@@ -150,7 +151,7 @@ def closed_loop_continuous(p: Plant, kp: float, ki: float) -> StateSpace:
         action) the integrator of e, scaled by ``INTEGRATOR_SCALE_PA_S``. Inputs r, n [Pa];
         outputs e [Pa], u [V]. One eigenvalue is exactly 0 when there is an integrator.
     """
-    kp, ki = check_gains(kp, ki)
+    kp, ki = validated_gains(kp, ki)
     ps = p.plant_with_sensor()
     n = ps.n_states
     # e = [1, -1] [r, n] - Cps z
@@ -186,7 +187,7 @@ def closed_loop_continuous(p: Plant, kp: float, ki: float) -> StateSpace:
 
 
 def closed_loop_deployed(
-    p: Plant, kp: float, ki: float, period_s: float = 1e-4, delay: int = 1
+    p: Plant, kp: float, ki: float, period_s: float = DEFAULT_PERIOD_S, delay: int = DEFAULT_DELAY
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Discrete closed loop as deployed, inputs [r_k, n_k], outputs [e_k, u_k].
 
@@ -210,7 +211,7 @@ def closed_loop_deployed(
         integral action), then ``u_{k-1}, ..., u_{k-d}`` [V]. One eigenvalue is exactly 1 when
         there is an integrator.
     """
-    kp, ki = check_gains(kp, ki)
+    kp, ki = validated_gains(kp, ki)
     period_s, delay = check_timing(period_s, delay)
     return _deployed_loop(p.plant_with_sensor(), kp, ki, period_s, delay)
 
@@ -402,8 +403,8 @@ class LoopResponse:
         kp: float,
         ki: float,
         loop: str,
-        period_s: float = 1e-4,
-        delay: int = 1,
+        period_s: float = DEFAULT_PERIOD_S,
+        delay: int = DEFAULT_DELAY,
     ) -> None:
         kp, ki = _effective_gains(kp, ki)
         _check_loop_of(p, loop)
@@ -484,8 +485,8 @@ def loop_frequency_response(
     ki: float,
     omega_rad_s: np.ndarray,
     loop: str,
-    period_s: float = 1e-4,
-    delay: int = 1,
+    period_s: float = DEFAULT_PERIOD_S,
+    delay: int = DEFAULT_DELAY,
 ) -> np.ndarray:
     """Open-loop frequency response L of the continuous or the deployed loop.
 
@@ -538,7 +539,9 @@ def sensed_plant_response_zoh(p: Plant, omega_rad_s: np.ndarray, period_s: float
     return _resolvent_rows(Ad, Bd, ps.C, z)[:, 0].reshape(omega.shape)
 
 
-def open_loop_modes(p: Plant, loop: str, period_s: float = 1e-4) -> tuple[np.ndarray, np.ndarray]:
+def open_loop_modes(
+    p: Plant, loop: str, period_s: float = DEFAULT_PERIOD_S
+) -> tuple[np.ndarray, np.ndarray]:
     """Frequencies and half-bandwidths of the plant-and-sensor modes as the loop sees them.
 
     Parameters
@@ -609,8 +612,8 @@ def closed_loop_poles(
     kp: float,
     ki: float,
     loop: str,
-    period_s: float = 1e-4,
-    delay: int = 1,
+    period_s: float = DEFAULT_PERIOD_S,
+    delay: int = DEFAULT_DELAY,
 ) -> ClosedLoopPoles:
     """Closed-loop poles without the cancelled integrator mode, and the stability verdict.
 
