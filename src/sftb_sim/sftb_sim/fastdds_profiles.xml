@@ -17,7 +17,7 @@
   Writers: reliable writers send a heartbeat every 20 ms instead of Fast DDS's 3 s. A reader
   that missed samples (a reader stalled for a moment behind a 10-kHz loop overflows its
   receive buffer) asks for them again only when a heartbeat comes: with the default, a
-  recorder waited 6 s for the rest (measured; tests/test_mcap_cli.py checks it).
+  recorder waited 6 s for the rest (measured; tests/ros/test_mcap_record.py checks it).
   rmw_fastrtps applies the ROS QoS (history, depth, reliability, durability) over this.
 -->
 <profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">

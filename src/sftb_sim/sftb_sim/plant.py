@@ -691,12 +691,6 @@ def series(first: StateSpace, second: StateSpace) -> StateSpace:
     )
 
 
-def plant_with_sensor(p: PlantParameters) -> StateSpace:
-    """``p.plant_with_sensor()`` (:meth:`PlantParameters.plant_with_sensor`) as a function:
-    kept while :mod:`sftb_optimizer.design.simulate` maps it over plants."""
-    return p.plant_with_sensor()
-
-
 def discretize_zoh(ss: StateSpace, period_s: float) -> tuple[np.ndarray, np.ndarray]:
     """Exact zero-order-hold discretisation.
 

@@ -14,14 +14,14 @@ import scipy.linalg
 
 from sftb_controller.pi import PIConfig
 from sftb_optimizer.design.loop_kernels import SATURATION_SUBSTEPS
-from sftb_sim.plant import PlantParameters, plant_with_sensor
+from sftb_sim.plant import PlantParameters
 
 __all__ = ["linear_closed_loop", "plant_arrays", "saturation_arrays", "step_arrays"]
 
 
 def plant_arrays(params: Sequence[PlantParameters]) -> tuple[np.ndarray, ...]:
     """Stacked scaled A (n, 7, 7), B (n, 7), C (n, 7) of the plants with their load cell."""
-    models = [plant_with_sensor(p) for p in params]
+    models = [p.plant_with_sensor() for p in params]
     return (
         np.stack([m.A for m in models]),
         np.stack([m.B[:, 0] for m in models]),

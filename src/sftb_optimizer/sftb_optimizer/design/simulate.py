@@ -66,7 +66,7 @@ from sftb_optimizer.design.loop_kernels import (
 )
 from sftb_optimizer.design.metrics import ErrorMetrics, trapezoid_metrics
 from sftb_sim.contracts import DEFAULT_PERIOD_S
-from sftb_sim.plant import PARAMETER_NAMES, PlantParameters, discretize_zoh, plant_with_sensor
+from sftb_sim.plant import PARAMETER_NAMES, PlantParameters, discretize_zoh
 from sftb_sim.twin_core import (
     discrete_matrices,
     last_sample_index,
@@ -521,7 +521,7 @@ def intersample_metrics(trial: TrialSimulation, points_per_sample: int = 10) -> 
     period_ns = period_ns_from_s(trial.loop["period_s"])
     delay = trial.loop["delay"]
     applied = np.concatenate([np.zeros(delay), trial.u_v])[:samples]
-    model = plant_with_sensor(trial.params)
+    model = trial.params.plant_with_sensor()
     subs = [discretize_zoh(model, period_s_from_ns(period_ns) * s / m) for s in range(1, m)]
     sub_ad_t = np.ascontiguousarray(np.stack([ad.T for ad, _ in subs]))
     sub_bd = np.ascontiguousarray(np.stack([bd[:, 0] for _, bd in subs]))

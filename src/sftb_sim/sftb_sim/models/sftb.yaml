@@ -4,7 +4,7 @@
 # Displacements are positive downwards; gravity is dropped (an offset, thesis p. 27).
 # The parameter names are the fields of sftb_sim.plant.PlantParameters, so a chain model
 # built from this file takes any PlantParameters values (ChainModel.replace) and gives the
-# matrices of plant.physical_state_space / plant_with_sensor to rounding (tests/test_chain.py).
+# matrices of plant.physical_state_space / plant_with_sensor to rounding (tests/unit/test_chain.py).
 # The order of the springs and dampers is the order of the terms in Eq. 10, so that the sums
 # on the diagonal of A are formed in the same order as in plant.py.
 
