@@ -80,10 +80,11 @@ def test_gains_are_checked_at_start_and_on_every_new_model_of_the_twin(procs, ro
     """Start-up gains unstable next to a twin: exit 1. A twin restarted with another model on
     which the gains in force are unstable: the safe command within the watchdog time and
     FAULT_GAINS_UNSAFE until gains that pass are set."""
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import FluidPressure
 
     from sftb_msgs.msg import ControllerState, PlantParameters
-    from sftb_sim.rosutil import sample_qos
+    from sftb_sim.contracts import SAMPLE_DEPTH
 
     twin = procs.start("sftb-twin")
     spin_until(ros_node, lambda: ros_node.count_publishers("/sftb/plant_parameters") >= 1,
@@ -97,9 +98,13 @@ def test_gains_are_checked_at_start_and_on_every_new_model_of_the_twin(procs, ro
 
     states: list = []
     models: list = []
+    # The test watches best-effort: the times it compares are when the messages arrive, and
+    # a reliable reader that lost packets under load gets them only after the writers'
+    # repairs (seconds late, in order), so it would see the loop as it was, not as it is.
+    watching = QoSProfile(depth=SAMPLE_DEPTH, reliability=ReliabilityPolicy.BEST_EFFORT)
     ros_node.create_subscription(
         ControllerState, "/sftb/controller_state",
-        lambda m: states.append((time.monotonic(), m)), sample_qos(),
+        lambda m: states.append((time.monotonic(), m)), watching,
     )  # fmt: skip
     ros_node.create_subscription(
         PlantParameters, "/sftb/plant_parameters",
@@ -107,7 +112,7 @@ def test_gains_are_checked_at_start_and_on_every_new_model_of_the_twin(procs, ro
     )  # fmt: skip
     samples: list[float] = []
     ros_node.create_subscription(
-        FluidPressure, "/sftb/load_cell", lambda m: samples.append(time.monotonic()), sample_qos()
+        FluidPressure, "/sftb/load_cell", lambda m: samples.append(time.monotonic()), watching
     )
     procs.start("sftb-controller", "--ros-args", "-p", f"kp:={KP}", "-p", f"ki:={KI}")
     spin_until(ros_node, lambda: any(m.fault_code == 0 and m.kp == KP for _, m in states[-50:]),
