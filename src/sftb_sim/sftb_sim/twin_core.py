@@ -48,6 +48,7 @@ __all__ = [
     "SampledTwin",
     "advance_kernel",
     "discrete_matrices",
+    "header_stamp_ns",
     "last_sample_index",
     "measure_kernel",
     "noise_std_pa",
@@ -174,6 +175,11 @@ def period_s_from_ns(period_ns: int) -> float:
     3e-4, so a controller configured with the period in seconds uses the same ``Ki*Ts``.
     """
     return int(period_ns) / 1e9
+
+
+def header_stamp_ns(msg: Any) -> int:
+    """The stamp of a stamped message's header [ns since the epoch] (``header.stamp``)."""
+    return msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
 
 
 def time_from_stamp_ns(stamp_ns: int | np.ndarray) -> float | np.ndarray:

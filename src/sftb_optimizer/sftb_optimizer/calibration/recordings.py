@@ -52,7 +52,12 @@ from sftb_optimizer.recording.mcap_format import TRIAL_METADATA, McapFormatError
 from sftb_optimizer.recording.mcap_read import read_messages, read_metadata, summarize
 from sftb_optimizer.trials.checks import MAX_GAP_PERIODS
 from sftb_sim.contracts import LOCKSTEP_MAX_IN_FLIGHT
-from sftb_sim.twin_core import period_ns_from_s, period_s_from_ns, time_from_stamp_ns
+from sftb_sim.twin_core import (
+    header_stamp_ns,
+    period_ns_from_s,
+    period_s_from_ns,
+    time_from_stamp_ns,
+)
 
 __all__ = ["SFTB_MODEL", "CalibrationError", "RecordedTrial", "read_trial"]
 
@@ -118,11 +123,6 @@ class RecordedTrial:
         return 0 if self.grid_index is None else int(np.count_nonzero(np.diff(self.grid_index) > 1))
 
 
-def _stamp_ns(message: Any) -> int:
-    stamp = message.header.stamp
-    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
-
-
 def _last_episode(records: list) -> dict[int, Any]:
     """The messages of one topic's last episode by stamp (the first of a repeated stamp).
 
@@ -137,7 +137,7 @@ def _last_episode(records: list) -> dict[int, Any]:
     out: dict[int, Any] = {}
     recent: deque[int] = deque(maxlen=LOCKSTEP_MAX_IN_FLIGHT)
     for r in sorted(records, key=lambda r: r.publish_time_ns):  # stable: file order on ties
-        stamp = _stamp_ns(r.message)
+        stamp = header_stamp_ns(r.message)
         if recent and stamp <= recent[-1]:
             if stamp in recent and (out[stamp] == r.message or stamp == recent[-1] != recent[0]):
                 continue
@@ -323,9 +323,9 @@ def _late_slots(
     slot = {int(s): int(g) for s, g in zip(stamps, grid_index, strict=True)}
     out = {}
     for r in records:
-        k = slot.get(_stamp_ns(r.message))
+        k = slot.get(header_stamp_ns(r.message))
         acts_ns = int(r.message.time_ref.sec) * 1_000_000_000 + int(r.message.time_ref.nanosec)
-        late = round((acts_ns - _stamp_ns(r.message)) / period_ns) - 1
+        late = round((acts_ns - header_stamp_ns(r.message)) / period_ns) - 1
         if k is not None and late > 0:
             out[k] = max(late, out.get(k, 0))
     return out

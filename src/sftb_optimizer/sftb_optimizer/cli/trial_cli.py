@@ -199,7 +199,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"{'--ki' if args.ki is None else '--kp'}: give both gains or neither")
     node_name = node_path(args.optimizer)
     from sftb_msgs.srv import RunTrial
-    from sftb_optimizer.ros.live import LiveLoopError
+    from sftb_optimizer.trials.live_trial import LiveLoopError
 
     request = RunTrial.Request(trial_id=args.trial_id, use_gains=args.kp is not None)
     profile.fill_msg(request.profile)

@@ -11,7 +11,8 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from sftb_optimizer.ros.live import LiveLoopError, LoopClient
+from sftb_optimizer.ros.live import LoopClient
+from sftb_optimizer.trials.live_trial import LiveLoopError
 from sftb_sim.rosutil import publisher_nodes, publisher_problem
 
 #: How long a trial waits for the graph to name every publisher of the loop's topics

@@ -15,7 +15,6 @@ from typing import TYPE_CHECKING, Any
 
 from sftb_controller.analysis.margins import MIN_GAIN_MARGIN_DB, MIN_PHASE_MARGIN_DEG
 from sftb_controller.chirp import ChirpError
-from sftb_optimizer.ros.live import LiveLoopError
 from sftb_optimizer.ros.trial_runner import gains_msg, profile_from_msg
 from sftb_optimizer.trials.checks import (
     check_duration,
@@ -24,6 +23,7 @@ from sftb_optimizer.trials.checks import (
     late_command_note,
     start_violations,
 )
+from sftb_optimizer.trials.live_trial import LiveLoopError
 from sftb_optimizer.trials.push import (
     live_comparison,
     push_reasons,

@@ -271,7 +271,8 @@ def wait_for_optimizer(
     bool
         True when it is there; otherwise the message is on stderr.
     """
-    from sftb_optimizer.ros.live import LiveLoopError, wait_known_by
+    from sftb_optimizer.ros.live import wait_known_by
+    from sftb_optimizer.trials.live_trial import LiveLoopError
 
     limit_s = min(DISCOVERY_S, timeout_s)
     started = time.monotonic()
@@ -335,7 +336,7 @@ def server_parameters(node: Any, node_name: str, names: list[str], timeout_s: fl
 
     Raises
     ------
-    sftb_optimizer.ros.live.LiveLoopError
+    sftb_optimizer.trials.live_trial.LiveLoopError
         When no answer arrives within ``timeout_s`` [s].
     """
     from rcl_interfaces.srv import GetParameters
@@ -356,7 +357,7 @@ def spin_until_raising(node: Any) -> Callable[[Callable[[], bool], float, str], 
     """``spin_until(done, timeout_s, what)`` on ``node`` that raises ``LiveLoopError``."""
     from rclpy.executors import SingleThreadedExecutor
 
-    from sftb_optimizer.ros.live import LiveLoopError
+    from sftb_optimizer.trials.live_trial import LiveLoopError
 
     def spin_until(done: Callable[[], bool], timeout_s: float, what: str) -> None:
         executor = SingleThreadedExecutor(context=node.context)

@@ -19,7 +19,7 @@ from typing import Any
 
 from sftb_controller.chirp import ChirpError, ChirpProfile, thesis_chirp
 from sftb_optimizer.design.metrics import error_metrics
-from sftb_optimizer.ros.live import LiveLoopError, LiveTrial, LoopClient
+from sftb_optimizer.ros.live import LoopClient
 from sftb_optimizer.ros.loop_graph import LoopGraph
 from sftb_optimizer.trials.checks import (
     RATE_MIN_RUN_S,
@@ -35,6 +35,7 @@ from sftb_optimizer.trials.checks import (
     trial_timeout_s,
     trial_verdict,
 )
+from sftb_optimizer.trials.live_trial import LiveLoopError, LiveTrial
 from sftb_sim.plant import PlantParameters
 from sftb_sim.rosutil import latched_qos, message_to_dict
 
