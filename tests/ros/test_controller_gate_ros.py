@@ -25,7 +25,6 @@ KP, KI = 7e-8, 7e-7  # GM 18.7 dB, PM 53 deg on Table 1 at 1e-4 s, one sample of
 THESIS = (1.4e-6, 3.3e-5)  # unstable there
 LOW_PM = (2e-7, 2e-6)  # stable, PM 18 deg: below the 45-deg floor
 TS, TS_NS = 1e-4, 100_000
-LOCKSTEP_WATCHDOG_S = 0.5  # the controller's lockstep watchdog floor (20 periods are less)
 
 
 def gains(ros_env, node: str, kp: float, ki: float) -> subprocess.CompletedProcess:
@@ -78,8 +77,9 @@ def test_rig_controller_with_a_model_file_checks_every_pair(procs, ros_env, tmp_
 
 def test_gains_are_checked_at_start_and_on_every_new_model_of_the_twin(procs, ros_node, ros_env):
     """Start-up gains unstable next to a twin: exit 1. A twin restarted with another model on
-    which the gains in force are unstable: the safe command within the watchdog time and
-    FAULT_GAINS_UNSAFE until gains that pass are set."""
+    which the gains in force are unstable: the safe command from its first samples on (at
+    most the twin's in-flight window answered on the old model) and FAULT_GAINS_UNSAFE until
+    gains that pass are set."""
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import FluidPressure
 
@@ -119,33 +119,39 @@ def test_gains_are_checked_at_start_and_on_every_new_model_of_the_twin(procs, ro
                60, "the loop running on the good gains")  # fmt: skip
     twin.send_signal(signal.SIGINT)
     twin.wait(timeout=30)
+
+    def quiet() -> bool:  # nothing has arrived for 0.3 s
+        arrivals = samples[-1:] + [t for t, _ in states[-1:]]
+        return time.monotonic() - max(arrivals, default=0.0) > 0.3
+
+    # This node spins only inside spin_until: what the dead twin's loop sent meanwhile is
+    # still queued here, and would arrive (and be timed) after the kill. Take it in first.
+    spin_until(ros_node, quiet, 30, "the old loop's last messages")
     t_killed = time.monotonic()
     other = Plant(sensor_gain=20.0)
     gm, _ = control_margins(other, KP, KI, TS)
     assert gm < 0.0  # the oracle: the gains in force are unstable on the new model
     procs.start("sftb-twin", "--ros-args", "-p", "sensor_gain:=20.0")
     spin_until(ros_node, lambda: any(g == 20.0 for _, g in models), 60, "the new twin's model")
-    t_model = next(t for t, g in models if g == 20.0)
 
     def unsafe():
         return [(t, m) for t, m in states if m.fault_code == ControllerState.FAULT_GAINS_UNSAFE]
 
     spin_until(ros_node, lambda: len(unsafe()) > 20, 60, "the safe answers")
     t_first, first = unsafe()[0]
-    # The new twin sends its first sample a while after its model (it waits for its
-    # readers): the first answer the controller gives after the model is the safe one, and
-    # it comes within the watchdog time of the later of the model and that sample.
-    t_sample = next(t for t in samples if t >= t_killed)  # the new twin's first sample
-    assert t_first - max(t_model, t_sample) <= LOCKSTEP_WATCHDOG_S, (t_first, t_model, t_sample)
-    # DDS orders nothing across topics: the restarted twin's first samples may reach the
-    # controller before its latched model does (or before the graph names its publisher);
-    # those few are answered on the old model, at most the twin's in-flight window.
-    normal = [m.header.stamp.nanosec for t, m in states if max(t_model, t_sample) < t < t_first]
+    # DDS orders nothing across topics, and every reader meets the new twin's writers in its
+    # own time: the restarted twin's first samples may reach the controller before its
+    # latched model does (or before the graph names its publisher); those few are answered
+    # on the old model, at most the twin's in-flight window. Judged by count, not by arrival
+    # times here, which include this node's own discovery of the new twin (seconds on a
+    # slow day): every answer since the kill before the first safe one (but the watchdog's).
+    timeout = ControllerState.FAULT_MEASUREMENT_TIMEOUT
+    normal = [m.header.stamp.nanosec for t, m in states
+              if t_killed < t < t_first and m.fault_code != timeout]  # fmt: skip
     assert len(normal) <= LOCKSTEP_MAX_IN_FLIGHT, normal
     assert first.command_v == 0.0 and "gains in force unsafe on the new model" in first.fault_text
     assert "closed loop unstable" in first.fault_text, first.fault_text
     later = [m for t, m in states if t > t_first]  # every answer after the first safe one
-    timeout = ControllerState.FAULT_MEASUREMENT_TIMEOUT  # the watchdog's safe answer, if any
     odd = [(m.header.stamp.nanosec, m.fault_code, m.command_v) for m in later
            if m.command_v != 0.0 or m.fault_code not in (first.fault_code, timeout)]  # fmt: skip
     assert later and not odd, odd[:5]
