@@ -35,7 +35,18 @@ from sftb_controller.supervisor import (
     check_command_limits,
     check_gains,
 )
-from sftb_sim.contracts import ACTUATOR_LIMITS_V, DEFAULT_DELAY, DEFAULT_PERIOD_S, SAFE_COMMAND_V
+from sftb_sim.contracts import (
+    ACTUATOR_LIMITS_V,
+    CHAIN_PARAMETERS_TOPIC,
+    COMMAND_TOPIC,
+    CONTROLLER_STATE_TOPIC,
+    DEFAULT_DELAY,
+    DEFAULT_PERIOD_S,
+    LOAD_CELL_TOPIC,
+    PLANT_PARAMETERS_TOPIC,
+    REFERENCE_TOPIC,
+    SAFE_COMMAND_V,
+)
 from sftb_sim.rosutil import (
     UNKNOWN_NODE,
     NodeParameter,
@@ -69,7 +80,7 @@ GRAPH_CHECK_PERIOD_S = 0.5
 MODEL_PENDING_S = 5.0
 PENDING_RETRY_S = 0.02
 #: The name given to an endpoint whose node the graph does not know yet.
-_LOOP_TOPICS = ("load_cell", "command", "plant_parameters", "chain_parameters")
+_LOOP_TOPICS = (LOAD_CELL_TOPIC, COMMAND_TOPIC, PLANT_PARAMETERS_TOPIC, CHAIN_PARAMETERS_TOPIC)
 #: Gains that are safe on the default model, for examples (GM 21.7 dB, PM 83 deg, 1e-4 s).
 EXAMPLE_GAINS = (5e-8, 5e-7)
 #: A client names itself by setting this string parameter in the same atomic call as the
@@ -189,14 +200,14 @@ class ControllerNode:
         out = sample_writer_qos(self.mode == "realtime")
         latched = latched_qos()
         self._out_msgs = (ActuatorCommand(), ControllerState())
-        self.pub_command = node.create_publisher(ActuatorCommand, "command", out)
-        self.pub_state = node.create_publisher(ControllerState, "controller_state", out)
-        node.create_subscription(FluidPressure, "load_cell", self._on_load_cell, reliable)
-        node.create_subscription(Setpoint, "reference", self._on_setpoint, reliable)
+        self.pub_command = node.create_publisher(ActuatorCommand, COMMAND_TOPIC, out)
+        self.pub_state = node.create_publisher(ControllerState, CONTROLLER_STATE_TOPIC, out)
+        node.create_subscription(FluidPressure, LOAD_CELL_TOPIC, self._on_load_cell, reliable)
+        node.create_subscription(Setpoint, REFERENCE_TOPIC, self._on_setpoint, reliable)
         node.create_service(SetProfile, "~/set_profile", self._on_set_profile)
         self._model_types = (
-            (PlantParameters, "plant_parameters", self._on_plant),
-            (ChainParameters, "chain_parameters", self._on_chain),
+            (PlantParameters, PLANT_PARAMETERS_TOPIC, self._on_plant),
+            (ChainParameters, CHAIN_PARAMETERS_TOPIC, self._on_chain),
         )
         self._latched = latched
         self._reread: set[int] = set()  # model topics to read again once foreign ones left
@@ -527,22 +538,22 @@ class ControllerNode:
         if any(UNKNOWN_NODE in names(t) for t in _LOOP_TOPICS):
             return  # an endpoint the graph cannot name yet: judged on the next check
         resolve = self.node.resolve_topic_name
-        topics = ("load_cell", "plant_parameters", "chain_parameters", "command")
+        topics = (LOAD_CELL_TOPIC, PLANT_PARAMETERS_TOPIC, CHAIN_PARAMETERS_TOPIC, COMMAND_TOPIC)
         publishers = {resolve(t): names(t) for t in topics}
         # The twin is the candidate the graph lists (a chain channel's may be in the parent
         # namespace); listed twice, it is its killed predecessor, which DDS keeps listing
         # for ~20 s (a twin refuses to start beside a live namesake), not a second loop.
-        twin = next((n for n in publishers[resolve("load_cell")] if n in self._twin_choices),
+        twin = next((n for n in publishers[resolve(LOAD_CELL_TOPIC)] if n in self._twin_choices),
                     None)  # fmt: skip
         model_twin = next(
             (n for t in topics[1:3] for n in publishers[resolve(t)] if n in self._twin_choices),
             self.twin_node,
         )
         expected = {
-            resolve("load_cell"): twin,  # None on a rig: the bridge, any one node
-            resolve("plant_parameters"): model_twin,
-            resolve("chain_parameters"): model_twin,
-            resolve("command"): own,
+            resolve(LOAD_CELL_TOPIC): twin,  # None on a rig: the bridge, any one node
+            resolve(PLANT_PARAMETERS_TOPIC): model_twin,
+            resolve(CHAIN_PARAMETERS_TOPIC): model_twin,
+            resolve(COMMAND_TOPIC): own,
         }
         text = publisher_problem(publishers, expected)
         if text == self._foreign_text:

@@ -70,9 +70,11 @@ from sftb_sim.chain import (
 )
 from sftb_sim.contracts import (
     ACTUATOR_LIMITS_V,
+    CHAIN_PARAMETERS_TOPIC,
     DEFAULT_DELAY,
     DEFAULT_PERIOD_S,
     LOCKSTEP_MAX_IN_FLIGHT,
+    PLANT_PARAMETERS_TOPIC,
     SAFE_COMMAND_V,
 )
 from sftb_sim.plant import (
@@ -316,7 +318,7 @@ class TwinNode:
         params = PlantParameters().replace(**declare_parameters(self.node, PLANT_PARAMETERS))
         twin = DiscreteTwin(params, period_s, delay, seed)
         self._plant_msg_type = PlantMsg
-        return self._channel("", twin, PlantMsg, "plant_parameters")
+        return self._channel("", twin, PlantMsg, PLANT_PARAMETERS_TOPIC)
 
     def _chain_channels(self, model: str, period_s: float, delay: int, seed: int) -> list[_Channel]:
         from rcl_interfaces.msg import ParameterDescriptor
@@ -345,7 +347,7 @@ class TwinNode:
                 delay,
                 channel_noise_seed(seed, index),
             )
-            channels.append(self._channel(name, twin, ChainParameters, "chain_parameters"))
+            channels.append(self._channel(name, twin, ChainParameters, CHAIN_PARAMETERS_TOPIC))
         return channels
 
     # --- model --------------------------------------------------------------------------------

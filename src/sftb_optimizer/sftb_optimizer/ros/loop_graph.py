@@ -13,6 +13,7 @@ from typing import Any
 
 from sftb_optimizer.ros.live import LoopClient
 from sftb_optimizer.trials.live_trial import LiveLoopError
+from sftb_sim.contracts import COMMAND_TOPIC, LOAD_CELL_TOPIC, PLANT_PARAMETERS_TOPIC
 from sftb_sim.rosutil import publisher_nodes, publisher_problem
 
 #: How long a trial waits for the graph to name every publisher of the loop's topics
@@ -96,9 +97,9 @@ class LoopGraph:
         topic, named ("" when the loop is one loop)."""
         twin = self.client.twin_node if self.source == "twin" else None
         expected = {
-            self.topic("load_cell"): twin,
-            self.topic("command"): self.client.controller_node,
-            self.topic("plant_parameters"): twin,
+            self.topic(LOAD_CELL_TOPIC): twin,
+            self.topic(COMMAND_TOPIC): self.client.controller_node,
+            self.topic(PLANT_PARAMETERS_TOPIC): twin,
         }
         publishers = {t: self.publishers(t.rsplit("/", 1)[1]) for t in expected}
         return publisher_problem(publishers, expected, strict=strict)

@@ -42,7 +42,7 @@ from sftb_optimizer.ros.optimize_goal import OptimizeGoal
 from sftb_optimizer.ros.trial_runner import TrialRunner
 from sftb_optimizer.trials.checks import RATE_PARAMETER
 from sftb_optimizer.trials.push import RIG_TOLERANCE, TWIN_TOLERANCE
-from sftb_sim.contracts import DEFAULT_DELAY, DEFAULT_PERIOD_S
+from sftb_sim.contracts import DEFAULT_DELAY, DEFAULT_PERIOD_S, GAINS_TOPIC
 from sftb_sim.plant import ParameterError, PlantParameters
 from sftb_sim.rosutil import (
     NodeParameter,
@@ -156,7 +156,7 @@ class OptimizerNode:
 
         node = self.node
         latched = latched_qos()
-        self.pub_gains = node.create_publisher(PIGains, "gains", latched)
+        self.pub_gains = node.create_publisher(PIGains, GAINS_TOPIC, latched)
         self.pub_design = node.create_publisher(
             PlantParametersMsg, "recommended_parameters", latched
         )

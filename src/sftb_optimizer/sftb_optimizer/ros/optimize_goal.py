@@ -31,6 +31,7 @@ from sftb_optimizer.trials.push import (
     verification_refusal,
     verification_tolerance,
 )
+from sftb_sim.contracts import PLANT_PARAMETERS_TOPIC
 from sftb_sim.plant import PlantParameters
 
 if TYPE_CHECKING:
@@ -157,7 +158,7 @@ class OptimizeGoal:
                 "no model of the rig: start sftb-optimizer with -p model_file:=FILE"
             )
         self.client.spin_until(lambda: opt.plant is not None, 10.0, "the twin's plant model")
-        if opt.source == "twin" and not opt.graph.publishers("plant_parameters"):
+        if opt.source == "twin" and not opt.graph.publishers(PLANT_PARAMETERS_TOPIC):
             raise LiveLoopError(
                 "the twin's model is stale: no node publishes "
                 f"{opt.graph.topic('plant_parameters')} any more (the twin that latched it is "

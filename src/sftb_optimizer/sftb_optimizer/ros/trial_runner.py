@@ -36,6 +36,7 @@ from sftb_optimizer.trials.checks import (
     trial_verdict,
 )
 from sftb_optimizer.trials.live_trial import LiveLoopError, LiveTrial
+from sftb_sim.contracts import CONTROLLER_STATE_TOPIC, PLANT_PARAMETERS_TOPIC
 from sftb_sim.plant import PlantParameters
 from sftb_sim.rosutil import latched_qos, message_to_dict
 
@@ -238,7 +239,7 @@ class TrialRunner:
         return ""
 
     def check_recording(
-        self, result, trial: LiveTrial, path: Path, topic: str = "controller_state"
+        self, result, trial: LiveTrial, path: Path, topic: str = CONTROLLER_STATE_TOPIC
     ) -> None:
         """Fail ``result`` unless the recording as written so far (flushed, not closed) holds
         every sample of the lockstep trial (``topic``: the controller's state topic, relative
@@ -259,7 +260,7 @@ class TrialRunner:
         indices used."""
         from sftb_optimizer.recording.mcap_read import read_messages
 
-        topic = self.graph.topic("controller_state")
+        topic = self.graph.topic(CONTROLLER_STATE_TOPIC)
         recorded: dict[int, float] = {}
         for m in read_messages(path, [topic], written=True):
             stamp = m.message.header.stamp
@@ -512,7 +513,7 @@ class _ChirpSteps(_Steps):
             runner.node, values["kp"], values["ki"], "controller", "gains of the trial"
         )
         plant = runner.plant()
-        if plant is not None and (self.rig or runner.graph.publishers("plant_parameters")):
+        if plant is not None and (self.rig or runner.graph.publishers(PLANT_PARAMETERS_TOPIC)):
             # the rig's model file, or the twin's model while that twin lives
             plant.fill_msg(self.result.parameters)
         loop = loop_topics(runner.namespace, [""])
