@@ -13,6 +13,7 @@ import math
 import os
 import signal
 import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -186,7 +187,16 @@ def test_udp_rig_trial_recorded_on_the_wall_clock_and_a_lost_rig_aborts(procs, r
     assert meta["status"] == "aborted" and "no measurement" in meta["message"]
 
 
-def test_can_rig_trial_on_the_virtual_bus(procs, ros_node, ros_env, tmp_path, monkeypatch):
+@pytest.fixture
+def fast_thread_switch():
+    """The test process switches Python threads every 0.2 ms (5 ms by default)."""
+    before = sys.getswitchinterval()
+    sys.setswitchinterval(2e-4)
+    yield
+    sys.setswitchinterval(before)
+
+
+def test_can_rig_trial_on_the_virtual_bus(procs, ros_node, ros_env, tmp_path, fast_thread_switch):
     """The same rig class on python-can's virtual bus, with the bridge in this process (a
     virtual bus links buses of one process only), both at the README's ``--rt-priority 50``.
 
@@ -194,7 +204,10 @@ def test_can_rig_trial_on_the_virtual_bus(procs, ros_node, ros_env, tmp_path, mo
     machine (p99 lateness 39 ms: the test process preempted by others), 6.4 % with only the
     rig's thread real-time (it then waits for the GIL held by a preempted ordinary thread),
     0.2 % with the rig, the bridge's reader and its executor real-time (max 5 ms late: the
-    GIL's switch interval; measured 2026-12-18)."""
+    GIL's switch interval; measured 2026-12-18). The rig's thread then still waited for the
+    GIL behind the bridge's threads: 5.4 % of its instants skipped on an idle machine on
+    2026-12-24. A real rig is another machine, so the process switches threads every 0.2 ms
+    while the rig shares it (:func:`fast_thread_switch`)."""
     if not realtime_allowed():
         pytest.skip("the rig's and the bridge's threads need SCHED_FIFO, not permitted here")
     import can
@@ -250,6 +263,7 @@ def test_can_rig_trial_on_the_virtual_bus(procs, ros_node, ros_env, tmp_path, mo
         start_controller_and_optimizer(procs, ros_node, tmp_path)
         out = run(procs, "sftb-trial", *chirp_args(1.0), "--trial-id", "can-ok", "--json")
         clock = f"the rig: {rig.samples} samples sent, {rig.skipped} instants skipped (late)"
+        print(clock)
         assert out.returncode == 0, out.stdout + out.stderr + clock
         result = json.loads(out.stdout)
         assert result["status"] == "ok", (result["message"], clock)
