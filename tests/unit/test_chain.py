@@ -27,7 +27,8 @@ from sftb_sim.chain import (
     read_document,
 )
 from sftb_sim.plant import PARAMETER_NAMES, SENSITIVITY_NAMES, PlantParameters, discretize_zoh
-from sftb_sim.twin_core import DiscreteTwin, discrete_matrices, last_sample_index
+from sftb_sim.sample_time import last_sample_index
+from sftb_sim.twin_core import DiscreteTwin, discrete_matrices
 
 SFTB = load_description("sftb")
 RFTB = load_description("rftb")

@@ -15,7 +15,7 @@ from sftb_controller.chirp import (
     ChirpProfile,
     thesis_chirp,
 )
-from sftb_sim.twin_core import period_ns_from_s, time_from_stamp_ns
+from sftb_sim.sample_time import period_ns_from_s, time_from_stamp_ns
 
 T = np.linspace(0.0, 1.0, 2001)
 

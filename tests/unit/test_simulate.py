@@ -23,7 +23,8 @@ from sftb_optimizer.design.simulate import (
     simulate_trial,
 )
 from sftb_sim.plant import PARAMETER_NAMES, PlantParameters
-from sftb_sim.twin_core import DiscreteTwin, last_sample_index, unit_noise
+from sftb_sim.sample_time import last_sample_index
+from sftb_sim.twin_core import DiscreteTwin, unit_noise
 
 NOMINAL = PlantParameters()
 KP0, KI0 = 1.4e-6, 3.3e-5

@@ -12,15 +12,13 @@ from sftb_sim.plant import (
     PlantParameters,
     physical_state_space,
 )
+from sftb_sim.sample_time import last_sample_index, period_ns_from_s, time_from_stamp_ns
 from sftb_sim.twin_core import (
     CommandQueue,
     DiscreteTwin,
     NoiseStream,
     discrete_matrices,
-    last_sample_index,
     noise_std_pa,
-    period_ns_from_s,
-    time_from_stamp_ns,
     unit_noise,
 )
 

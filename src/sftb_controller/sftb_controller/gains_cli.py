@@ -14,8 +14,7 @@ import os
 import socket
 import sys
 
-from sftb_controller.node import SOURCE_PARAMETER
-from sftb_sim.contracts import CONTROLLER_NODE, DEFAULT_NAMESPACE, qualified_name
+from sftb_sim.contracts import CONTROLLER_NODE, DEFAULT_NAMESPACE, SOURCE_PARAMETER, qualified_name
 from sftb_sim.rosutil import add_renamed_option, apply_network_defaults
 
 DEFAULT_NODE = qualified_name(DEFAULT_NAMESPACE, CONTROLLER_NODE)

@@ -42,10 +42,12 @@ from sftb_sim.contracts import (
     CONTROLLER_STATE_TOPIC,
     DEFAULT_DELAY,
     DEFAULT_PERIOD_S,
+    EXAMPLE_GAINS,
     LOAD_CELL_TOPIC,
     PLANT_PARAMETERS_TOPIC,
     REFERENCE_TOPIC,
     SAFE_COMMAND_V,
+    SOURCE_PARAMETER,
 )
 from sftb_sim.rosutil import (
     UNKNOWN_NODE,
@@ -81,12 +83,6 @@ MODEL_PENDING_S = 5.0
 PENDING_RETRY_S = 0.02
 #: The name given to an endpoint whose node the graph does not know yet.
 _LOOP_TOPICS = (LOAD_CELL_TOPIC, COMMAND_TOPIC, PLANT_PARAMETERS_TOPIC, CHAIN_PARAMETERS_TOPIC)
-#: Gains that are safe on the default model, for examples (GM 21.7 dB, PM 83 deg, 1e-4 s).
-EXAMPLE_GAINS = (5e-8, 5e-7)
-#: A client names itself by setting this string parameter in the same atomic call as the
-#: change; the log line of the verdict quotes it (DDS has no authentication: it is the
-#: client's declaration, not a proof).
-SOURCE_PARAMETER = "change_source"
 MODES = ("lockstep", "realtime")
 #: Lockstep time is simulated: the watchdog then waits at least this long in wall time [s].
 LOCKSTEP_WATCHDOG_FLOOR_S = 0.5

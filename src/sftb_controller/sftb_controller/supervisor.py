@@ -30,7 +30,7 @@ from sftb_controller.analysis.margins import MIN_GAIN_MARGIN_DB, MIN_PHASE_MARGI
 from sftb_controller.pi import PIConfig, PIController
 from sftb_sim.contracts import LOCKSTEP_MAX_IN_FLIGHT, SAFE_COMMAND_V
 from sftb_sim.plant import Plant
-from sftb_sim.twin_core import period_ns_from_s
+from sftb_sim.sample_time import period_ns_from_s
 
 # The codes of sftb_msgs/ControllerState (FAULT_ACTUATOR = 4 is the bridge's).
 FAULT_NONE = 0

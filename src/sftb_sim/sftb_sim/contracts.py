@@ -67,6 +67,14 @@ RUN_DISTURBANCE_TRIAL_SERVICE = "run_disturbance_trial"
 OPTIMIZE_ACTION = "optimize"
 """The optimizer's co-design action (sftb_msgs/Optimize)."""
 
+SOURCE_PARAMETER = "change_source"
+"""The controller's string parameter a client sets in the same atomic call as a gain change
+to name itself; the verdict's log line quotes it (DDS has no authentication: it is the
+client's declaration, not a proof)."""
+EXAMPLE_GAINS = (5e-8, 5e-7)
+"""Gains (kp [V/Pa], ki [V/(Pa*s)]) that are safe on the default model, for examples
+(GM 21.7 dB, PM 83 deg at 1e-4 s)."""
+
 
 def qualified_name(namespace: str, node: str) -> str:
     """The fully qualified name of ``node`` in ``namespace`` (``/sftb`` + ``twin``)."""

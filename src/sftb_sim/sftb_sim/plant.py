@@ -33,7 +33,6 @@ from pathlib import Path
 from typing import Any, Protocol, Self
 
 import numpy as np
-import scipy.linalg
 import yaml
 
 PARAMETER_NAMES = ("m1", "m2", "m3", "k0", "k12", "ks", "kc", "kt", "b1", "b2", "bt", "cs")
@@ -718,5 +717,7 @@ def discretize_zoh(ss: StateSpace, period_s: float) -> tuple[np.ndarray, np.ndar
     augmented = np.zeros((n + m, n + m))
     augmented[:n, :n] = ss.A * period_s
     augmented[:n, n:] = ss.B * period_s
+    import scipy.linalg  # here: ~0.5 s to import, and the clients only read parameters
+
     exponential = scipy.linalg.expm(augmented)
     return exponential[:n, :n], exponential[:n, n:]

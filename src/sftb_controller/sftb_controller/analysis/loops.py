@@ -36,7 +36,6 @@ import numbers
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
 
 from sftb_sim.contracts import DEFAULT_DELAY, DEFAULT_PERIOD_S
 from sftb_sim.plant import Plant, StateSpace, discretize_zoh
@@ -358,6 +357,8 @@ def transition_matrix(A: np.ndarray, period_s: float) -> np.ndarray:
     """
     eig = eigendecomposition(A)
     if eig is None:
+        import scipy.linalg  # here: clients import this module without computing
+
         return scipy.linalg.expm(A * period_s)
     values, V, W = eig
     return ((V * np.exp(values * period_s)) @ W).real
@@ -443,6 +444,8 @@ class LoopResponse:
             self._matrix = real.A
             self._rows = real.C_F @ (kp * real.A + ki * np.eye(real.A.shape[0]))
         else:
+            import scipy.linalg  # (see above)
+
             self._matrix = scipy.linalg.expm(real.A * self.period_s)
             self._rows = real.C_F @ (
                 (kp + ki * self.period_s) * self._matrix - kp * np.eye(real.A.shape[0])

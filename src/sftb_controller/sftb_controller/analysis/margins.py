@@ -42,7 +42,6 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
-import scipy.optimize
 
 from sftb_controller.analysis.loops import (
     LoopResponse,
@@ -181,6 +180,8 @@ def margin_grid(
 
 def _refine(function: Callable[[float], float], a: float, b: float) -> float:
     """Root of ``function`` in the bracket [a, b] (Brent), to ~1e-12 relative."""
+    import scipy.optimize  # here, not at the top: clients import this module for its floors
+
     return scipy.optimize.brentq(function, a, b, xtol=1e-12 * b, rtol=1e-14, maxiter=200)
 
 
@@ -244,6 +245,8 @@ def loop_margins(
     sensitivity = np.abs(1.0 / (1.0 + L))
     peak = int(np.argmax(sensitivity))
     lo, hi = grid[max(peak - 1, 0)], grid[min(peak + 1, len(grid) - 1)]
+    import scipy.optimize  # (see _refine)
+
     best = scipy.optimize.minimize_scalar(
         lambda w: -abs(1.0 / (1.0 + complex(response(w)))),
         bounds=(lo, hi),

@@ -52,7 +52,7 @@ from sftb_optimizer.recording.mcap_format import TRIAL_METADATA, McapFormatError
 from sftb_optimizer.recording.mcap_read import read_messages, read_metadata, summarize
 from sftb_optimizer.trials.checks import MAX_GAP_PERIODS
 from sftb_sim.contracts import LOCKSTEP_MAX_IN_FLIGHT
-from sftb_sim.twin_core import (
+from sftb_sim.sample_time import (
     header_stamp_ns,
     period_ns_from_s,
     period_s_from_ns,

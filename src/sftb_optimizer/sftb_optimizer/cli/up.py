@@ -15,11 +15,11 @@ import sys
 import time
 from pathlib import Path
 
-from sftb_controller.node import EXAMPLE_GAINS
 from sftb_optimizer.ros.optimizer_client import client_node
 from sftb_sim.contracts import (
     CONTROLLER_NODE,
     DEFAULT_NAMESPACE,
+    EXAMPLE_GAINS,
     LOAD_CELL_TOPIC,
     OPTIMIZE_ACTION,
     OPTIMIZER_NODE,

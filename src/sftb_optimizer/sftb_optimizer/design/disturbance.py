@@ -62,7 +62,7 @@ from sftb_sim.chain import (
     signals_from_msgs,
 )
 from sftb_sim.contracts import DEFAULT_DELAY, DEFAULT_PERIOD_S
-from sftb_sim.twin_core import last_sample_index, period_ns_from_s, period_s_from_ns
+from sftb_sim.sample_time import last_sample_index, period_ns_from_s, period_s_from_ns
 
 __all__ = [
     "DIVERGENCE_FACTOR",

@@ -67,15 +67,13 @@ from sftb_optimizer.design.loop_kernels import (
 from sftb_optimizer.design.metrics import ErrorMetrics, trapezoid_metrics
 from sftb_sim.contracts import DEFAULT_PERIOD_S
 from sftb_sim.plant import PARAMETER_NAMES, PlantParameters, discretize_zoh
-from sftb_sim.twin_core import (
-    discrete_matrices,
+from sftb_sim.sample_time import (
     last_sample_index,
-    noise_std_pa,
     period_ns_from_s,
     period_s_from_ns,
     time_from_stamp_ns,
-    unit_noise,
 )
+from sftb_sim.twin_core import discrete_matrices, noise_std_pa, unit_noise
 
 __all__ = [
     "LOOP_MODELS",

@@ -27,19 +27,23 @@ import contextlib
 import secrets
 import time
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from sftb_controller.chirp import ChirpProfile
-from sftb_optimizer.design.disturbance import DisturbanceTrial
 from sftb_optimizer.trials.live_trial import (
     LiveLoopError,
     LiveTrial,
     RigProgress,
     rig_trial_from_states,
 )
+from sftb_sim.contracts import SOURCE_PARAMETER
 from sftb_sim.rosutil import PUBLISHER_DISCOVERY_S
-from sftb_sim.twin_core import last_sample_index, period_ns_from_s, time_from_stamp_ns
+from sftb_sim.sample_time import last_sample_index, period_ns_from_s, time_from_stamp_ns
+
+if TYPE_CHECKING:  # the design code (numba) loads only when a disturbance trial runs
+    from sftb_optimizer.design.disturbance import DisturbanceTrial
 
 #: Queue depth of the controller_state subscription [messages] (a 2-s trial at 1e-4 s).
 STATE_QUEUE_DEPTH = 20_000
@@ -393,7 +397,6 @@ class LoopClient:
         ``source`` goes in the same call as the controller's ``change_source``, which its log
         line of the verdict quotes.
         """
-        from sftb_controller.node import SOURCE_PARAMETER
 
         values = {"kp": float(kp), "ki": float(ki), SOURCE_PARAMETER: source}
         return self.set_parameters(self.controller_node, values, timeout_s)

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from sftb_controller.chirp import ChirpProfile
-from sftb_sim.twin_core import last_sample_index, period_ns_from_s
+from sftb_sim.sample_time import last_sample_index, period_ns_from_s
 
 #: Longest trial a request may ask for [s]: a trial's samples are held in memory and in
 #: one MCAP file (60 s at 1e-4 s: 600 001 states, ~0.5 GB of recording).

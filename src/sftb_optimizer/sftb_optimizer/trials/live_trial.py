@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from sftb_controller.chirp import ChirpProfile
-from sftb_sim.twin_core import header_stamp_ns, time_from_stamp_ns
+from sftb_sim.sample_time import header_stamp_ns, time_from_stamp_ns
 
 
 class LiveLoopError(RuntimeError):
