@@ -38,8 +38,9 @@ from sftb_optimizer.trials.checks import MAX_STARTS, MAX_TRIAL_DURATION_S
 from sftb_sim.contracts import OPTIMIZE_ACTION
 
 PROG = "sftb-optimize"
-#: Wait for the optimizer to answer a cancel request (or accept a goal) [s].
-ANSWER_S = 10.0
+#: Wait for the optimizer to accept a goal or answer a cancel [s]: seconds on a loaded
+#: machine; a server that is gone meanwhile is noticed sooner (ServerWatch).
+ANSWER_S = 30.0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -308,9 +309,20 @@ def _run(node: Any, client: Any, goal: Any, args: argparse.Namespace, node_name:
     previous = signal.signal(signal.SIGINT, lambda *_: interrupts.append(1))
     try:
         sent = client.send_goal_async(goal, feedback_callback=feedback)
-        if not _spin_until(executor, sent.done, ANSWER_S):
-            print(f"{PROG}: {node_name} did not answer the goal", file=sys.stderr)
-            return 2
+        watch = ServerWatch(node, node_name)
+        answer_by = time.monotonic() + ANSWER_S
+        while not sent.done():
+            if why := watch.gone():
+                print(f"{PROG}: no answer to the goal: {why}", file=sys.stderr)
+                return 2
+            if time.monotonic() >= answer_by or interrupts:
+                print(
+                    f"{PROG}: {node_name} did not answer the goal within {ANSWER_S:g} s, though "
+                    "it answers other requests: the goal or its answer was lost; run again",
+                    file=sys.stderr,
+                )
+                return 2
+            executor.spin_once(timeout_sec=0.1)
         handle = sent.result()
         if not handle.accepted:
             print(
@@ -322,7 +334,6 @@ def _run(node: Any, client: Any, goal: Any, args: argparse.Namespace, node_name:
         print(f"{PROG}: goal accepted by {node_name}; Ctrl-C cancels it", file=sys.stderr)
         result = handle.get_result_async()
         cancel_sent = False
-        watch = ServerWatch(node, node_name)
         while not result.done():
             if why := watch.gone():
                 print(f"{PROG}: no result: {why}", file=sys.stderr)
