@@ -70,8 +70,10 @@ SCHEDULING_S = 0.05
 THESIS = thesis_chirp(noise_seed=SEED)
 #: The thesis chirp's first 0.3 s (1 -> 50 Hz over 0.3 s): a shorter lockstep trial.
 SHORT = dataclasses.replace(THESIS, duration_s=0.3)
-#: The chirp stretched over 5 s: a trial a test kills long before its end.
-LONG = dataclasses.replace(THESIS, duration_s=5.0)
+#: The chirp stretched over 2 s: a trial a test kills at 0.3 s, so 1.7 s of it (seconds of
+#: wall time in lockstep) remain for the kill to land in; a restarted controller's trial
+#: runs to its end (20 001 samples).
+LONG = dataclasses.replace(THESIS, duration_s=2.0)
 #: Stable gains at the real-time period 2e-3 s.
 RT_KP, RT_KI = 1e-8, 1e-7  # GM 14.2 dB, PM 102 deg at 2e-3 s: pass the floors on the twin
 
@@ -221,7 +223,7 @@ class LoopWatch:
         wait_known_by(self.node, lambda *a: spin_until(self.node, *a), "/sftb/optimizer", 30.0)
 
     def start_trial(self, trial_id: str, until_s: float):
-        """Request a trial of the 5-s chirp (:data:`LONG`); return its future once the loop
+        """Request a trial of the 2-s chirp (:data:`LONG`); return its future once the loop
         has run ``until_s`` of it. The fault the caller injects then comes mid-trial however
         far this process lags the loop (a 1-s trial can end in 0.3 s of wall time)."""
         spin_until(self.node, self.run_trial.service_is_ready, 30, "the run_trial service")
