@@ -43,11 +43,19 @@ def reference(t: np.ndarray, duration_s: float) -> np.ndarray:
     return CHIRP["offset"] + CHIRP["amplitude"] * np.sin(phase)
 
 
+def realtime() -> list[str]:
+    """``--rt-priority 50`` where SCHED_FIFO is permitted, as the README's loop processes."""
+    return ["--rt-priority", "50"] if realtime_allowed() else []
+
+
 def start_controller_and_optimizer(procs, ros_node, out_dir: Path):
+    """The controller (real time where permitted, as the README runs it: the loop keeps its
+    period only as well as its least punctual process) and the optimizer on the rig."""
     from sftb_msgs.srv import RunTrial
 
     controller = procs.start(
-        "sftb-controller", "--ros-args", "-p", "mode:=realtime", "-p", f"period:={PERIOD_S}",
+        "sftb-controller", *realtime(), "--ros-args", "-p", "mode:=realtime",
+        "-p", f"period:={PERIOD_S}",
         "-p", f"kp:={KP}", "-p", f"ki:={KI}", "-p", f"watchdog_periods:={WATCHDOG_PERIODS}",
     )  # fmt: skip
     procs.start(
@@ -136,7 +144,7 @@ def test_udp_rig_trial_recorded_on_the_wall_clock_and_a_lost_rig_aborts(procs, r
     bridge_port = free_udp_port()
     # Real time as in the README where permitted: on this loaded machine an ordinary fake
     # rig skipped 5.6 % of its 2-ms instants once (a trial lacking > 5 % fails).
-    rt = ["--rt-priority", "50"] if realtime_allowed() else []
+    rt = realtime()
     rig = procs.start(
         "sftb-fake-rig", *rt, "--port", "0", "--bridge-port", str(bridge_port), "--period",
         str(PERIOD_S), "--io-delay", "0.0002", "--pressure-gain", str(GAIN_PA),
@@ -237,7 +245,8 @@ def test_can_rig_trial_on_the_virtual_bus(procs, ros_node, ros_env, tmp_path, fa
     rig = FakeRig(RigPhysics(FAKE_RIG_DEFAULTS, PERIOD_S, seed=1), CanTransport(rig_bus, layout))
     # The threads started here (DDS's, the bridge's reader, its executor, the rig's sample
     # clock) inherit SCHED_FIFO 50, as the README's processes; the processes started after
-    # (controller, optimizer, sftb-trial) run as in test_udp_rig_trial_...
+    # (controller, optimizer, sftb-trial) run as in test_udp_rig_trial_... (the controller
+    # real time, the others not)
     policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
     os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
     try:

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import math
+import socket
+import struct
+import time
 
 import numpy as np
 import pytest
@@ -10,7 +13,14 @@ import pytest
 from sftb_controller.chirp import ChirpProfile
 from sftb_controller.pi import PIConfig
 from sftb_controller.supervisor import LoopSupervisor
-from sftb_sim.fake_rig import FAKE_RIG_DEFAULTS, RigPhysics, parameters_from
+from sftb_sim.fake_rig import (
+    FAKE_RIG_DEFAULTS,
+    CanLayout,
+    CanTransport,
+    RigPhysics,
+    UdpTransport,
+    parameters_from,
+)
 from sftb_sim.plant import PARAMETER_NAMES, ParameterError, PlantParameters
 from sftb_sim.twin_core import DiscreteTwin
 
@@ -73,3 +83,31 @@ def test_a_real_time_profile_starts_at_the_next_sample_and_ends_after_its_durati
         assert sup.on_sample(stamp, 0.0).reference_pa == pytest.approx(expected, abs=1e-6)
     assert sup.on_sample(wall0 + 12_000_000, 0.0).reference_pa == 123.0  # t > duration
     assert sup.profile is None
+
+
+def test_a_command_read_late_keeps_the_time_it_reached_the_rig():
+    """A DAQ latches a command when it arrives; the fake rig's thread may read it later."""
+    import can
+
+    udp = UdpTransport("127.0.0.1", 0, 9, command_gain=2.0)
+    channel = f"fake-rig-test-{time.monotonic_ns()}"
+    rig_bus, bridge_bus = (can.Bus(interface="virtual", channel=channel) for _ in range(2))
+    can_rig = CanTransport(rig_bus)
+    try:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as bridge:
+            before = time.monotonic()
+            bridge.sendto(struct.pack("<4sIId", b"SFC1", 0, 0, 3.0), ("127.0.0.1", udp.port))
+            layout = CanLayout()
+            bridge_bus.send(can.Message(arbitration_id=layout.command_id, is_extended_id=False,
+                                        data=(7).to_bytes(4, "big", signed=True)))  # fmt: skip
+            sent = time.monotonic()
+            time.sleep(0.2)  # the rig's thread is late
+            ((udp_at, udp_v),) = udp.recv(0.5)
+            ((can_at, can_v),) = can_rig.recv(0.5)
+        assert udp_v == 1.5 and can_v == 7 * layout.command_v_per_count
+        for arrived in (udp_at, can_at):
+            assert before - 0.002 <= arrived <= sent + 0.002  # not the read, 0.2 s later
+    finally:
+        udp.close()
+        rig_bus.shutdown()
+        bridge_bus.shutdown()

@@ -7,9 +7,11 @@ the capacitive load cell (thesis Eq. 8-13, written out again here, discretised e
 delay.  It behaves like a DAQ box with a hardware sample clock: every ``period`` it sends the
 sensed pressure, and the actuator holds the latest command that arrived at least
 ``io_delay`` before the sample instant (commands answering sample ``k`` thus act from sample
-``k + 1`` on: the deployed loop's one sample of delay).  A late process does not burst: the
-plant advances over the missed periods and their samples are skipped (the sequence number
-jumps, the bridge counts them as lost).  The actuator saturates at
+``k + 1`` on: the deployed loop's one sample of delay). Arrival is when the datagram or frame
+reached the rig (the kernel's receive stamp, the bus's timestamp), as a DAQ latches it, not
+when the rig's thread got to read it: a late thread does not make a command late.  A late
+process does not burst: the plant advances over the missed periods and their samples are
+skipped (the sequence number jumps, the bridge counts them as lost).  The actuator saturates at
 :data:`sftb_sim.contracts.ACTUATOR_LIMITS_V`.
 
 Transports: the bridge's UDP datagrams (:mod:`sftb_sim.bridge.daq`, packed here with
@@ -24,6 +26,7 @@ stdout (process): one JSON line ``{"ready": {"port": P, "bridge_port": B, "param
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import select
@@ -59,6 +62,29 @@ __all__ = [
 FAKE_RIG_DEFAULTS = PlantParameters(sensor_gain=1.1, b1=115.0, k12=15760.8, noise_variance=4.0)
 
 _SAMPLE = struct.Struct("<4sId")  # b"SFS1", uint32 sequence, float64 raw
+#: Linux's SO_TIMESTAMPNS (asm-generic/socket.h; the socket module does not name it): the
+#: kernel stamps each datagram's arrival (CLOCK_REALTIME, a struct timespec).
+_SO_TIMESTAMPNS = 35
+_TIMESPEC = struct.Struct("@qq")  # tv_sec, tv_nsec
+
+
+def _monotonic_of(wall_s: float) -> float:
+    """A wall-clock time [s, ``time.time``] on the ``time.monotonic`` clock, never later
+    than now."""
+    now_s = time.monotonic()
+    return min(now_s, now_s - (time.time() - wall_s))
+
+
+def _arrival_s(ancillary: list[tuple[int, int, bytes]]) -> float:
+    """A datagram's kernel receive stamp on the ``time.monotonic`` clock [s] (now without
+    one)."""
+    for level, kind, data in ancillary:
+        if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(data) >= _TIMESPEC.size:
+            sec, nsec = _TIMESPEC.unpack_from(data)
+            return _monotonic_of(sec + nsec * 1e-9)
+    return time.monotonic()
+
+
 _COMMAND = struct.Struct("<4sIId")  # b"SFC1", uint32 sequence, uint32 flags, float64 raw
 
 
@@ -157,23 +183,28 @@ class UdpTransport:
         command_offset: float = 0.0,
     ) -> None:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        with contextlib.suppress(OSError):  # else the time it is read stands for its arrival
+            self.sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
         self.sock.bind((host, port))
         self.port = self.sock.getsockname()[1]
         self.bridge = (host, int(bridge_port))
         self.gain, self.offset = pressure_gain, pressure_offset
         self.command_gain, self.command_offset = command_gain, command_offset
 
-    def recv(self, timeout_s: float) -> list[float]:
-        """Commands [V] that arrive within ``timeout_s`` [s] (then the queued ones)."""
-        out: list[float] = []
+    def recv(self, timeout_s: float) -> list[tuple[float, float]]:
+        """Commands that arrive within ``timeout_s`` [s] (then the queued ones): (arrival
+        [s, ``time.monotonic``], command [V]); the arrival is the kernel's receive stamp of
+        the datagram, so a late reader still applies a command from when it arrived."""
+        out: list[tuple[float, float]] = []
         wait = max(timeout_s, 0.0)
         while select.select([self.sock], [], [], wait)[0]:
-            data = self.sock.recv(2048)
+            data, ancillary, _, _ = self.sock.recvmsg(2048, socket.CMSG_SPACE(_TIMESPEC.size))
             wait = 0.0
             if len(data) == _COMMAND.size and data[:4] == b"SFC1":
                 raw = _COMMAND.unpack(data)[3]
                 if math.isfinite(raw):
-                    out.append((raw - self.command_offset) / self.command_gain)
+                    arrived = _arrival_s(ancillary)
+                    out.append((arrived, (raw - self.command_offset) / self.command_gain))
         return out
 
     def send(self, sequence: int, sensed_pa: float) -> None:
@@ -244,14 +275,15 @@ class CanTransport:
         self.bus = bus
         self.layout = layout or CanLayout()
 
-    def recv(self, timeout_s: float) -> list[float]:
-        """Commands [V] that arrive within ``timeout_s`` [s] (then the queued ones)."""
-        out: list[float] = []
+    def recv(self, timeout_s: float) -> list[tuple[float, float]]:
+        """Commands that arrive within ``timeout_s`` [s] (then the queued ones): (arrival
+        [s, ``time.monotonic``], command [V]); the arrival is the frame's bus timestamp."""
+        out: list[tuple[float, float]] = []
         msg = self.bus.recv(timeout=max(timeout_s, 0.0))
         while msg is not None:
             if msg.arbitration_id == self.layout.command_id and len(msg.data) == 4:
                 count = int.from_bytes(bytes(msg.data), "big", signed=True)
-                out.append(count * self.layout.command_v_per_count)
+                out.append((_monotonic_of(msg.timestamp), count * self.layout.command_v_per_count))
             msg = self.bus.recv(timeout=0.0)
         return out
 
@@ -283,7 +315,7 @@ class FakeRig:
     physics : RigPhysics
         The plant.
     transport : UdpTransport or CanTransport
-        Anything with ``recv(timeout_s) -> list of commands [V]`` and
+        Anything with ``recv(timeout_s) -> list of (arrival [s, monotonic], command [V])`` and
         ``send(sequence, sensed_pa)``.
     io_delay_s : float
         A command acts at the first sample instant at least this long after its arrival [s].
@@ -331,8 +363,8 @@ class FakeRig:
         next_s = time.monotonic()
         sequence = 0
         while not self._stop.is_set():
-            for command in self.transport.recv(next_s - time.monotonic()):
-                self._pending.append((time.monotonic(), command))
+            for arrived_s, command in self.transport.recv(next_s - time.monotonic()):
+                self._pending.append((arrived_s, command))
                 self.commands += 1
             now = time.monotonic()
             if now < next_s:
