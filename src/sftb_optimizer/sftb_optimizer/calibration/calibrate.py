@@ -26,7 +26,10 @@ the residual RMS [Pa] before and after, the noise estimate ``s^2 = RSS/(N - p)``
 with an approximate 95 % confidence interval ``exp(log p +- 1.96 sigma)``, ``sigma^2`` the
 diagonal of ``s^2 (J^T J)^{-1}`` (``J`` the Jacobian in log-parameters at the solution), and
 the parameter correlations; strongly correlated pairs (``|rho| > 0.99``) are pointed out (the
-data then constrain a combination of the two better than each alone). The report warns, rather
+data then constrain a combination of the two better than each alone, and a model error the
+noise-based intervals do not include moves both along it: on a fake-rig trial whose residual
+was 1.03 x the noise, ``sensor_gain`` and ``k12`` (rho -1.0000) were 2.7 % and 3.3 % off,
+3.4 standard errors). The report warns, rather
 than print an interval as if it meant something, when the data do not determine a parameter
 (``sigma > 1``: the interval spans a factor of more than 50; a singular Jacobian: unbounded),
 when one sits on its bound, and when the fit stopped before converging (``--max-evaluations``).
@@ -319,7 +322,9 @@ class CalibrationResult:
         for a, b, rho in self.correlated_pairs:
             lines.append(
                 f"note: {a} and {b} are strongly correlated (rho = {rho:+.4f}): the data constrain "
-                "a combination of them better than each alone"
+                "a combination of them better than each alone; their separate intervals assume a "
+                "perfect model, and any error of it (a command that acted at another time than "
+                "recorded) moves both along that combination, beyond their intervals"
             )
         problems = self.problems
         lines.append(
