@@ -249,6 +249,52 @@ def test_a_trial_is_recorded_once_per_sample_on_its_own_clock(ros_node, tmp_path
     assert stats["/clock"].received == n
 
 
+def test_a_chain_twins_clock_is_recorded_once_per_stamp(ros_node, tmp_path):
+    """A chain twin publishes each channel's load_cell and one /clock per sample; each
+    channel's trial episode starts on its own topic. A /clock sent again after the second
+    channel's start (the twin resends unanswered samples with their clock) is not recorded
+    again (an RFTB trial's file once held one /clock twice)."""
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from rosgraph_msgs.msg import Clock
+    from sensor_msgs.msg import FluidPressure
+
+    reliable = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+    channels = {c: ros_node.create_publisher(FluidPressure, f"/t16c/{c}/load_cell", reliable)
+                for c in ("left", "right")}  # fmt: skip
+    clock = ros_node.create_publisher(Clock, "/clock", reliable)
+    path = tmp_path / "chain.mcap"
+    writer = TrialRecording(path, {"trial_id": "chain"})
+    recorder = Recorder(ros_node, writer, namespace="/t16c", trial=True)
+    topics = ["/clock", "/t16c/left/load_cell", "/t16c/right/load_cell"]
+    spin_until(ros_node, lambda: recorder.matched(topics), what="the recorder's subscriptions")
+    spin_until(ros_node, lambda: all(p.get_subscription_count() for p in channels.values()),
+               what="a match")  # fmt: skip
+    recorder.begin()
+    n = 40
+
+    def stamped(msg, k: int):
+        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(k * PERIOD_NS, 10**9)
+        return msg
+
+    for k in range(n):
+        tick = Clock()
+        tick.clock.sec, tick.clock.nanosec = divmod(k * PERIOD_NS, 10**9)
+        clock.publish(tick)
+        channels["left"].publish(stamped(FluidPressure(fluid_pressure=float(k)), k))
+    for k in range(n):  # the right channel's samples reach the recorder later
+        channels["right"].publish(stamped(FluidPressure(fluid_pressure=-float(k)), k))
+    right = "/t16c/right/load_cell"
+    spin_until(ros_node, lambda: recorder.counts.get(right, 0) >= n, what="the right channel")
+    clock.publish(Clock())  # sample 0's clock again, after both channels' starts
+    spin_until(ros_node, lambda: recorder.stats["/clock"].received >= n + 1, what="the resend")
+    spin_for(ros_node, 0.3)
+    recorder.close()
+    writer.close()
+    clocks = [m.log_time_ns for m in read_messages(path) if m.topic == "/clock"]
+    assert clocks == [k * PERIOD_NS for k in range(n)]
+    assert recorder.stats["/clock"].repeated == 1
+
+
 def test_a_twin_resending_its_first_samples_before_the_trial_is_not_recorded(ros_node, tmp_path):
     """A free-running twin waiting at its first samples for a controller that joined late
     resends them until the trial's reset; with the trial's noise seed its sample 0 has the

@@ -30,8 +30,9 @@ stamp with the same bytes (a retransmission, a held twin's repeated sample), is 
 (:attr:`TopicStats.repeated`), not written; a different message at the last stamp (the
 controller's safe answer to a silent twin) is. ``/clock`` is recorded only at the stamps of
 recorded ``load_cell`` samples (the loop's clock source, the lockstep twin, publishes it
-with each), each stamp once: a foreign ``/clock`` publisher's messages are not recorded
-(rclpy does not say which writer sent a message, so the content decides).
+with each; of a chain twin's channels, the first subscribed), each stamp once: a foreign
+``/clock`` publisher's messages are not recorded (rclpy does not say which writer sent a
+message, so the content decides).
 
 Throughput, measured on the lab PC (2 cores; bench/bench_recorder.py). With a wait-set
 executor (``SingleThreadedExecutor``, ``MultiThreadedExecutor``) rclpy takes one message per
@@ -196,8 +197,10 @@ class Recorder:
     message_info
         Take each message's info (send and receive time); wait-set executors only.
     clock_follows
-        Record ``/clock`` only at the stamps of the samples of topics with this last name
-        part (None: ``/clock`` like a sample topic).
+        Record ``/clock`` only at the stamps of the samples of the first topic subscribed
+        with this last name part (None: ``/clock`` like a sample topic). One topic: a chain
+        twin's channels share its clock, and each channel's reset would start the clock's
+        episode again (a retransmitted ``/clock`` then recorded twice).
     sample_topics
         Last name parts of the sample topics (:data:`SAMPLE_TOPICS`).
 
@@ -255,6 +258,7 @@ class Recorder:
         self._stamp_base = time_base == "stamp"
         self.message_info = bool(message_info)
         self._clock_follows = clock_follows
+        self._clock_source: str | None = None  # the sample topic /clock follows
         self._sample_names = frozenset(sample_topics)
         self._write = writer.write
         self._armed = bool(trial)  # a trial's recording: wait for begin()
@@ -364,7 +368,10 @@ class Recorder:
         if topic == "/clock" and self._clock_follows is not None:
             take = self._clock_taker(stats)
         elif stamped and (topic == "/clock" or topic.rsplit("/", 1)[-1] in self._sample_names):
-            take = self._sample_taker(stats, topic.endswith(f"/{self._clock_follows}"))
+            follows = self._clock_source is None and topic.endswith(f"/{self._clock_follows}")
+            if follows:
+                self._clock_source = topic
+            take = self._sample_taker(stats, follows)
         else:
             take = self._unstamped_taker(stats, latched)
         holder: list = []
