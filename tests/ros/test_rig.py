@@ -48,13 +48,14 @@ def realtime() -> list[str]:
     return ["--rt-priority", "50"] if realtime_allowed() else []
 
 
-def start_controller_and_optimizer(procs, ros_node, out_dir: Path):
-    """The controller (real time where permitted, as the README runs it: the loop keeps its
-    period only as well as its least punctual process) and the optimizer on the rig."""
+def start_controller_and_optimizer(procs, ros_node, out_dir: Path, rt: bool = True):
+    """The controller (real time where permitted with ``rt``, as the README runs it: the loop
+    keeps its period only as well as its least punctual process) and the optimizer on the
+    rig."""
     from sftb_msgs.srv import RunTrial
 
     controller = procs.start(
-        "sftb-controller", *realtime(), "--ros-args", "-p", "mode:=realtime",
+        "sftb-controller", *(realtime() if rt else []), "--ros-args", "-p", "mode:=realtime",
         "-p", f"period:={PERIOD_S}",
         "-p", f"kp:={KP}", "-p", f"ki:={KI}", "-p", f"watchdog_periods:={WATCHDOG_PERIODS}",
     )  # fmt: skip
@@ -245,8 +246,7 @@ def test_can_rig_trial_on_the_virtual_bus(procs, ros_node, ros_env, tmp_path, fa
     rig = FakeRig(RigPhysics(FAKE_RIG_DEFAULTS, PERIOD_S, seed=1), CanTransport(rig_bus, layout))
     # The threads started here (DDS's, the bridge's reader, its executor, the rig's sample
     # clock) inherit SCHED_FIFO 50, as the README's processes; the processes started after
-    # (controller, optimizer, sftb-trial) run as in test_udp_rig_trial_... (the controller
-    # real time, the others not)
+    # (controller, optimizer, sftb-trial) run as ordinary processes (see below)
     policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
     os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
     try:
@@ -269,7 +269,11 @@ def test_can_rig_trial_on_the_virtual_bus(procs, ros_node, ros_env, tmp_path, fa
     finally:
         os.sched_setscheduler(0, policy, param)
     try:
-        start_controller_and_optimizer(procs, ros_node, tmp_path)
+        # An ordinary controller: this process's real-time threads (the bridge's and the
+        # rig's) already take about one core, and with a real-time controller beside them the
+        # optimizer got so little CPU on a loaded 2-core machine that it answered nothing for
+        # 8 s (its first plot's matplotlib import took more than 20 s).
+        start_controller_and_optimizer(procs, ros_node, tmp_path, rt=False)
         out = run(procs, "sftb-trial", *chirp_args(1.0), "--trial-id", "can-ok", "--json")
         clock = f"the rig: {rig.samples} samples sent, {rig.skipped} instants skipped (late)"
         print(clock)
