@@ -286,7 +286,8 @@ def test_a_chain_twins_clock_is_recorded_once_per_stamp(ros_node, tmp_path):
     right = "/t16c/right/load_cell"
     spin_until(ros_node, lambda: recorder.counts.get(right, 0) >= n, what="the right channel")
     clock.publish(Clock())  # sample 0's clock again, after both channels' starts
-    spin_until(ros_node, lambda: recorder.stats["/clock"].received >= n + 1, what="the resend")
+    tick = recorder.stats["/clock"]  # written (received) or not (repeated): taken
+    spin_until(ros_node, lambda: tick.received + tick.repeated >= n + 1, what="the resend")
     spin_for(ros_node, 0.3)
     recorder.close()
     writer.close()
