@@ -25,6 +25,8 @@ from rosbags.highlevel import AnyReader
 from test_bridge_node import Lines, free_udp_port, wait_for
 from test_readme_rig import realtime_allowed
 
+from sftb_optimizer.recording.recorder import DEFAULT_DEPTH
+
 PERIOD_S = 0.002  # a rate the loaded 2-core CI machine holds in real time
 WATCHDOG_PERIODS = 100  # 0.2 s: no false trips under load
 KP, KI = 3e-8, 3e-7  # stable with margin at 2e-3 s (the README's bridge example)
@@ -97,8 +99,10 @@ def check_rig_recording(result: dict, duration_s: float) -> None:
         ):
             msg = reader.deserialize(raw, conn.msgtype)
             # One time base, the wall clock: logged when the recorder received it, after the
-            # bridge stamped the sample (same machine clock).
-            assert 0 <= log_ns - stamp_ns(msg) < 5e9
+            # bridge stamped the sample (same machine clock), and before the recorder's queue
+            # of DEFAULT_DEPTH samples would have overflowed (a reader starved of CPU lags by
+            # seconds: 5.0 s once on a loaded 2-core machine; every sample is checked below).
+            assert 0 <= log_ns - stamp_ns(msg) < DEFAULT_DEPTH * PERIOD_S * 1e9
             (states if conn.topic.endswith("state") else samples).append(msg)
     now_ns = time.time_ns()
     assert all(now_ns - 600e9 < stamp_ns(m) <= now_ns for m in states)  # wall, not trial, time
