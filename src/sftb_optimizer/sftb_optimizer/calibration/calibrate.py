@@ -46,8 +46,8 @@ model the residual is the noise itself (ratio 1); a model that does not explain 
 leaves more, and its intervals, which assume the model, stop holding the truth long before
 the residual is a multiple of the noise. Measured offline (two 1-s rig chirps to 10 and
 20 Hz at 2e-3 s, ``sensor_gain``, ``b1``, ``k12`` fitted, three noise seeds each): with
-0-10 of ~1000 commands acting a period later than recorded, ratios 0.93-1.21 and every
-``sensor_gain`` interval holding the truth; with 20-30, ratios 1.26-1.49 and three of six
+0-20 of the ~1000 commands acting a period later than recorded, ratios 0.93-1.21 and every
+``sensor_gain`` interval holding the truth; with 40-60, ratios 1.26-1.49 and three of six
 intervals excluding it (``sensor_gain`` 1.189 [1.154, 1.225] for 1.1 at 1.36).
 
 """
