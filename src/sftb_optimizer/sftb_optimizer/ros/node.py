@@ -136,10 +136,9 @@ class OptimizerNode:
         self.busy = threading.Lock()
         self.plant: PlantParameters | None = self._load_model(self.model_file)
         self.graph = LoopGraph(self.loop_node, self.client, self.namespace, self.source)
-        # What scoring a trial needs (numba's kernels, matplotlib), loaded before serving:
-        # at a trial's end a loaded machine took over 20 s to import matplotlib, and the
-        # waiting client took the silent optimizer for gone.
-        import sftb_optimizer.design.metrics
+        # The trial plot's matplotlib, loaded before serving (numba's metrics come with
+        # trial_runner): at a trial's end a loaded machine took over 20 s to import it, and
+        # the waiting client took the silent optimizer for gone.
         import sftb_optimizer.views.plots  # noqa: F401
 
         self._serve()

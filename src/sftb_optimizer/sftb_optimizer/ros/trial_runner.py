@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from sftb_controller.chirp import ChirpError, ChirpProfile, thesis_chirp
+from sftb_optimizer.design.metrics import error_metrics
 from sftb_optimizer.ros.live import LoopClient
 from sftb_optimizer.ros.loop_graph import LoopGraph
 from sftb_optimizer.trials.checks import (
@@ -556,8 +557,6 @@ class _ChirpSteps(_Steps):
         """Indices, saturation and divergence of the trial, its verdict (ok only for a loop
         that neither diverged nor saturated persistently) and its plot."""
         result = self.result
-        from sftb_optimizer.design.metrics import error_metrics  # numba: loaded at first use
-
         m = error_metrics(live.t, live.e)
         result.iae, result.ise, result.itae, result.itse = m.iae, m.ise, m.itae, m.itse
         result.max_abs_error_pa, result.samples = m.max_abs_error_pa, m.samples
@@ -729,8 +728,6 @@ def _channel_result(channel: str, samples: LiveTrial, trial, gains: dict):
         trial.band_fraction,
         trial.rotation_rad_s,
     )
-    from sftb_optimizer.design.metrics import error_metrics  # (see above)
-
     errors = error_metrics(samples.t, samples.e)
     msg = ChannelDisturbanceResult(
         channel=channel,
