@@ -47,6 +47,7 @@ from sftb_sim.contracts import (
     PLANT_PARAMETERS_TOPIC,
     REFERENCE_TOPIC,
     SAFE_COMMAND_V,
+    SET_PROFILE_SERVICE,
     SOURCE_PARAMETER,
 )
 from sftb_sim.rosutil import (
@@ -200,7 +201,7 @@ class ControllerNode:
         self.pub_state = node.create_publisher(ControllerState, CONTROLLER_STATE_TOPIC, out)
         node.create_subscription(FluidPressure, LOAD_CELL_TOPIC, self._on_load_cell, reliable)
         node.create_subscription(Setpoint, REFERENCE_TOPIC, self._on_setpoint, reliable)
-        node.create_service(SetProfile, "~/set_profile", self._on_set_profile)
+        node.create_service(SetProfile, f"~/{SET_PROFILE_SERVICE}", self._on_set_profile)
         self._model_types = (
             (PlantParameters, PLANT_PARAMETERS_TOPIC, self._on_plant),
             (ChainParameters, CHAIN_PARAMETERS_TOPIC, self._on_chain),

@@ -71,10 +71,13 @@ from sftb_sim.chain import (
 from sftb_sim.contracts import (
     ACTUATOR_LIMITS_V,
     CHAIN_PARAMETERS_TOPIC,
+    COMMAND_TOPIC,
     DEFAULT_DELAY,
     DEFAULT_PERIOD_S,
+    LOAD_CELL_TOPIC,
     LOCKSTEP_MAX_IN_FLIGHT,
     PLANT_PARAMETERS_TOPIC,
+    RESET_SERVICE,
     SAFE_COMMAND_V,
 )
 from sftb_sim.plant import (
@@ -261,7 +264,7 @@ class TwinNode:
         self._probed: set[str] = set()
         self._last_reset: tuple[int, tuple[bool, str]] = (0, (False, ""))  # id, answer
         self._refuse_second_loop()
-        node.create_service(ResetTwin, "~/reset", self._on_reset)
+        node.create_service(ResetTwin, f"~/{RESET_SERVICE}", self._on_reset)
         node.create_timer(PUBLISHER_CHECK_S, self._check_command_publishers)
         reject_unknown_parameters(node)
         node.add_on_set_parameters_callback(self._on_set_parameters)
@@ -295,12 +298,12 @@ class TwinNode:
             name,
             twin,
             sample,
-            node.create_publisher(FluidPressure, f"{prefix}load_cell", qos["writer"]),
+            node.create_publisher(FluidPressure, f"{prefix}{LOAD_CELL_TOPIC}", qos["writer"]),
             node.create_publisher(params_type, f"{prefix}{params_topic}", qos["latched"]),
         )
         channel.command_sub = node.create_subscription(
             ActuatorCommand,
-            f"{prefix}command",
+            f"{prefix}{COMMAND_TOPIC}",
             lambda msg: self._on_command(channel, msg),
             qos["sample"],
         )

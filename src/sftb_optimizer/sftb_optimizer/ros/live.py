@@ -38,7 +38,12 @@ from sftb_optimizer.trials.live_trial import (
     RigProgress,
     rig_trial_from_states,
 )
-from sftb_sim.contracts import SOURCE_PARAMETER
+from sftb_sim.contracts import (
+    CONTROLLER_STATE_TOPIC,
+    RESET_SERVICE,
+    SET_PROFILE_SERVICE,
+    SOURCE_PARAMETER,
+)
 from sftb_sim.rosutil import PUBLISHER_DISCOVERY_S
 from sftb_sim.sample_time import last_sample_index, period_ns_from_s, time_from_stamp_ns
 
@@ -316,10 +321,12 @@ class LoopClient:
         self._controller_name = controller
         self.twin_node = f"{ns}/{twin}"
         self.controller_node = f"{ns}/{controller}"
-        self._reset = node.create_client(ResetTwin, f"{self.twin_node}/reset")
-        self._profile = node.create_client(SetProfile, f"{self.controller_node}/set_profile")
+        self._reset = node.create_client(ResetTwin, f"{self.twin_node}/{RESET_SERVICE}")
+        self._profile = node.create_client(
+            SetProfile, f"{self.controller_node}/{SET_PROFILE_SERVICE}"
+        )
         self._param_clients: dict[tuple[str, type], object] = {}
-        self._collector = _StateCollector(node, f"{ns}/controller_state")
+        self._collector = _StateCollector(node, f"{ns}/{CONTROLLER_STATE_TOPIC}")
         self.state_sub = self._collector.sub
         self._channels: dict[str, tuple[object, _StateCollector]] = {}
         self.guard: Callable[[], str] | None = None
@@ -412,7 +419,7 @@ class LoopClient:
         if channel not in self._channels:
             self._channels[channel] = (
                 self.node.create_client(
-                    SetProfile, f"{self.channel_controller(channel)}/set_profile"
+                    SetProfile, f"{self.channel_controller(channel)}/{SET_PROFILE_SERVICE}"
                 ),
                 _StateCollector(self.node, f"{self._ns}/{channel}/controller_state"),
             )
@@ -480,7 +487,7 @@ class LoopClient:
 
         qos = QoSProfile(depth=STATE_QUEUE_DEPTH, reliability=ReliabilityPolicy.RELIABLE)
         return self.node.create_subscription(
-            ControllerState, f"{self._ns}/controller_state", callback, qos
+            ControllerState, f"{self._ns}/{CONTROLLER_STATE_TOPIC}", callback, qos
         )
 
     def run_rig_trial(

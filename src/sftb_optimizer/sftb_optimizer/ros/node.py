@@ -42,7 +42,15 @@ from sftb_optimizer.ros.optimize_goal import OptimizeGoal
 from sftb_optimizer.ros.trial_runner import TrialRunner
 from sftb_optimizer.trials.checks import RATE_PARAMETER
 from sftb_optimizer.trials.push import RIG_TOLERANCE, TWIN_TOLERANCE
-from sftb_sim.contracts import DEFAULT_DELAY, DEFAULT_PERIOD_S, GAINS_TOPIC
+from sftb_sim.contracts import (
+    DEFAULT_DELAY,
+    DEFAULT_PERIOD_S,
+    GAINS_TOPIC,
+    OPTIMIZE_ACTION,
+    PLANT_PARAMETERS_TOPIC,
+    RUN_DISTURBANCE_TRIAL_SERVICE,
+    RUN_TRIAL_SERVICE,
+)
 from sftb_sim.plant import ParameterError, PlantParameters
 from sftb_sim.rosutil import (
     NodeParameter,
@@ -170,20 +178,22 @@ class OptimizerNode:
             plant=lambda: self.plant, busy=self.busy,
         )  # fmt: skip
         self.loop_node.create_subscription(
-            PlantParametersMsg, "plant_parameters", self._on_plant, latched
+            PlantParametersMsg, PLANT_PARAMETERS_TOPIC, self._on_plant, latched
         )
         group = ReentrantCallbackGroup()
-        node.create_service(RunTrial, "~/run_trial", self.trials.on_run_trial, callback_group=group)
+        node.create_service(
+            RunTrial, f"~/{RUN_TRIAL_SERVICE}", self.trials.on_run_trial, callback_group=group
+        )
         node.create_service(
             RunDisturbanceTrial,
-            "~/run_disturbance_trial",
+            f"~/{RUN_DISTURBANCE_TRIAL_SERVICE}",
             self.trials.on_run_disturbance_trial,
             callback_group=group,
         )
         self._action = ActionServer(
             node,
             Optimize,
-            "~/optimize",
+            f"~/{OPTIMIZE_ACTION}",
             execute_callback=self._execute,
             goal_callback=self._on_goal,
             cancel_callback=lambda handle: CancelResponse.ACCEPT,

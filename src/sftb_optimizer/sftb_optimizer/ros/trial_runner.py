@@ -36,7 +36,11 @@ from sftb_optimizer.trials.checks import (
     trial_verdict,
 )
 from sftb_optimizer.trials.live_trial import LiveLoopError, LiveTrial
-from sftb_sim.contracts import CONTROLLER_STATE_TOPIC, PLANT_PARAMETERS_TOPIC
+from sftb_sim.contracts import (
+    CHAIN_PARAMETERS_TOPIC,
+    CONTROLLER_STATE_TOPIC,
+    PLANT_PARAMETERS_TOPIC,
+)
 from sftb_sim.plant import PlantParameters
 from sftb_sim.rosutil import latched_qos, message_to_dict
 
@@ -393,7 +397,7 @@ class TrialRunner:
                 self._chain_msgs[channel] = None
                 self.graph.node.create_subscription(
                     ChainParameters,
-                    f"{channel}/chain_parameters",
+                    f"{channel}/{CHAIN_PARAMETERS_TOPIC}",
                     lambda msg, c=channel: self._chain_msgs.__setitem__(c, msg),
                     latched,
                 )
