@@ -27,9 +27,12 @@ from test_readme_rig import realtime_allowed
 
 from sftb_optimizer.recording.recorder import DEFAULT_DEPTH
 
-PERIOD_S = 0.002  # a rate the loaded 2-core CI machine holds in real time
-WATCHDOG_PERIODS = 100  # 0.2 s: no false trips under load
-KP, KI = 3e-8, 3e-7  # stable with margin at 2e-3 s (the README's bridge example)
+# A rate a slow 2-core machine holds in real time with the recorder beside it. At 2 ms the
+# rig, the bridge and the controller under SCHED_FIFO took both cores on a slow day
+# (2026-12-24: 16 % of the commands late) and the optimizer got none for 8 s.
+PERIOD_S = 0.005
+WATCHDOG_PERIODS = 40  # 0.2 s: no false trips under load
+KP, KI = 3e-8, 3e-7  # stable at 2e-3 and 5e-3 s (the README's bridge example)
 CHIRP = {"f0": 1.0, "f1": 5.0, "amplitude": 1000.0, "offset": 5000.0}
 GAIN_PA, OFFSET_PA = 1.0e4, -50.0  # the UDP calibration: Pa = raw * 1e4 - 50
 

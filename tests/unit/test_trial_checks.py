@@ -193,6 +193,8 @@ def test_the_optimizers_own_trial_bound_follows_the_trial_length():
 
     long_s = trial_timeout_s(60.0, 1e-4)
     assert long_s >= 600_001 / 770.0  # the slowest rate seen still finishes
+    # A 1-s trial at the 250 samples/s of a slow day with an observer (2026-12-24) too.
+    assert trial_timeout_s(1.0, 1e-4) >= 10_001 / 250.0 + 30.0
     assert trial_timeout_s(1.0, 1e-4) < long_s / 20  # and a short trial is not waited on
     assert trial_timeout_s(60.0, 1e-3) < long_s / 5  # 60 001 samples
     assert trial_timeout_s(60.0, 1e-4, "rig") < 120.0  # a rig trial runs on the wall clock

@@ -47,9 +47,11 @@ RATE_PARAMETER = "lockstep_steps_per_s"
 #: ~10 ms) would make a shorter one understate the rate.
 RATE_MIN_RUN_S = 2.0
 #: The rate below which the optimizer gives up on a lockstep trial that no client bounded
-#: [samples/s]: a quarter of the expected rate (a loop that stopped is noticed sooner, by
-#: its stall watch, a loop that crawls by this).
-LOCKSTEP_SLOWEST_STEPS_PER_S = LOCKSTEP_EXPECTED_STEPS_PER_S / 4.0
+#: [samples/s]: a twentieth of the expected rate. A lockstep trial's figures do not depend
+#: on its speed, so only a loop that has stopped (its stall watch) or crawls below any
+#: day's speed is cut; a quarter (500) cut 1-s verification trials on a slow day
+#: (250-440 samples/s with a recorder and an observer, 2026-12-24).
+LOCKSTEP_SLOWEST_STEPS_PER_S = LOCKSTEP_EXPECTED_STEPS_PER_S / 20.0
 #: What a trial costs besides its samples [s]: partners found, gains set, the recording
 #: closed and checked (a rig trial also waits for the bridge's discovery watch).
 TRIAL_OVERHEAD_S = 30.0
