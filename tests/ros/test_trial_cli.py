@@ -71,7 +71,7 @@ def test_trial_runs_through_the_live_loop_and_is_recorded(procs, twin_loop, tmp_
 def test_optimize_progress_result_rejection_and_cancel(procs, ros_node, twin_loop, tmp_path):
     twin_loop(twin=("-p", "run_steps:=1"), optimizer_out=tmp_path)
     # A small controller-only goal, pushed: one progress line per feedback, then the result.
-    out = run(procs, "sftb-optimize", "--mode", "controller", "--starts", "1", "--push",
+    out = run(procs, "sftb-optimize", "--mode", "controller", "--starts", "1", *SHORT, "--push",
               timeout=300)  # fmt: skip
     assert out.returncode == 0, out.stdout + out.stderr
     # Not a terminal: a line per phase, then the closing totals.
