@@ -344,6 +344,26 @@ def test_a_twins_own_sample_0_before_the_trials_does_not_use_up_the_handshake():
     assert sup.on_sample(0, 9.0) is None  # no handshake left
 
 
+def test_a_twins_first_samples_after_the_handshake_do_not_use_it_up():
+    """A controller that has answered nothing yet gets the trial's handshake, then the
+    freshly started twin's own samples 0 and 1 (two in flight at one sample of delay), then
+    the trial's reset's sample 0: that one starts the trial, from rest (a fresh-clone CI run
+    dropped it at every resend for 70 s: samples 0 and 1 had spent the handshake). The
+    handshake is spent once the trial has moved past the samples in flight."""
+    sup = supervisor()
+    sup.setpoint_pa = 1000.0
+    sup.arm()
+    assert sup.on_sample(0, 0.62).fault_code == FAULT_NONE  # the twin's own episode
+    assert sup.on_sample(100_000, 0.7).fault_code == FAULT_NONE
+    trial = sup.on_sample(0, 5.0)  # the trial's sample 0
+    fresh = supervisor()
+    fresh.setpoint_pa = 1000.0
+    assert trial == fresh.on_sample(0, 5.0)  # from rest
+    for k in range(1, LOCKSTEP_MAX_IN_FLIGHT + 2):
+        assert sup.on_sample(k * 100_000, 5.0).fault_code == FAULT_NONE
+    assert sup.on_sample(0, 9.0) is None  # no handshake left
+
+
 def test_sample_0_sent_again_after_a_safe_hold_starts_the_loop():
     """A controller that comes up holds safe until its model's publisher is named; the twin,
     which ignored that answer (the controller's own writer not yet named either), sends

@@ -256,6 +256,8 @@ class LoopSupervisor:
         self._max_gap_ns = max_gap_s * 1e9
         self._armed = False  # the trial's handshake: the next stamp-0 sample starts an episode
         self._arm_used = False  # a stamp-0 sample has started an episode under the handshake
+        self._arm_grace_ns = 0  # a used handshake holds while the episode is this young [ns]
+        self._in_flight_ns = LOCKSTEP_MAX_IN_FLIGHT * period_ns_from_s(config.period_s)
         self._resync = False  # the partner was silent: the next sample may start anywhere
         self.unsafe_reason: str | None = None  # gains found unsafe: answer safe until set
         self.foreign_reason: str | None = None  # a foreign publisher on a loop topic
@@ -280,15 +282,21 @@ class LoopSupervisor:
     def arm(self) -> None:
         """Let the next sample stamped 0 start an episode (the trial's handshake). It holds
         until that episode moves past stamp 0: a twin that has just come up can send its own
-        sample 0 just before the trial's, which then starts the episode again."""
+        sample 0 just before the trial's, which then starts the episode again. When that
+        sample 0 is the first this controller ever answers, it holds until the episode moves
+        past the samples a twin has in flight at once (:data:`LOCKSTEP_MAX_IN_FLIGHT`): such a
+        twin's samples 0 and 1 (two in flight at one sample of delay) both came after the
+        handshake, and the trial's sample 0 was then dropped at every resend for 70 s."""
         self._armed, self._arm_used = True, False
 
-    def _use_arm(self, stamp_ns: int) -> None:
+    def _use_arm(self, stamp_ns: int, first_contact: bool) -> None:
         """The handshake after an answered sample: used by a stamp-0 one, spent once the
-        episode it started moves on (an earlier episode's late samples leave it as it is)."""
+        episode it started moves on (past the in-flight samples when that stamp 0 was the
+        first sample answered; an earlier episode's late samples leave it as it is)."""
         if stamp_ns == 0:
             self._arm_used = self._armed
-        elif self._arm_used:
+            self._arm_grace_ns = self._in_flight_ns if first_contact else 0
+        elif self._arm_used and stamp_ns > self._arm_grace_ns:
             self._armed = self._arm_used = False
 
     def resync(self) -> None:
@@ -434,7 +442,7 @@ class LoopSupervisor:
             return None
         if held:  # retransmissions included: the answers given before are not safe now
             self._newest_ns = stamp_ns if restart else max(stamp_ns, newest or 0)
-            self._use_arm(stamp_ns)
+            self._use_arm(stamp_ns, newest is None)
             self._resync = False
             if self.foreign_reason is not None:
                 return self.fault(
@@ -460,7 +468,7 @@ class LoopSupervisor:
                 f"measurement stamp {what} ({stamp_ns} ns after {newest} ns)", pressure_pa,
             )  # fmt: skip
         self._newest_ns = stamp_ns
-        self._use_arm(stamp_ns)
+        self._use_arm(stamp_ns, newest is None)
         self._resync = False
         code, text = (FAULT_STAMP_ORDER, gap) if gap else (FAULT_NONE, "")
         if self._pending_rejection:
