@@ -40,7 +40,7 @@ def realtime_allowed() -> bool:
 
 
 #: The rule for "not absurdly wide": each fitted parameter's 95 % interval within +-10 % of
-#: its value (three 1-s chirps at 2e-3 s gave +-1 % to +-3.4 % on 2026-12-18); an interval that
+#: its value (three 1-s chirps at 2e-3 s gave +-1 % to +-3.4 % on 2026-12-18; the path runs at 5e-3 s since); an interval that
 #: holds the truth only by being vague fails.
 MAX_CI_HALF_WIDTH = 0.10
 #: Late commands in the fitted trials that show a loaded machine [count]: 9 beside four busy
@@ -66,7 +66,9 @@ def run_trial(procs, command: str, cwd: Path, started: list) -> float:
     while True:  # sftb-trial waits 10 s for the optimizer: on a loaded machine it may start slower
         out = subprocess.run(shlex.split(command), capture_output=True, text=True,
                              timeout=180, env=procs.env, cwd=str(cwd))  # fmt: skip
-        if out.returncode != 2 or time.monotonic() > deadline:
+        # Only a trial that never reached the optimizer is run again (its id is still free).
+        unreached = "no sftb-optimizer at" in out.stderr or "does not answer" in out.stderr
+        if not unreached or time.monotonic() > deadline:
             break
         assert all(p.poll() is None for p in started), out.stderr
     assert out.returncode == 0, out.stdout + out.stderr

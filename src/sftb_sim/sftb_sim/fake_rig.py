@@ -432,7 +432,7 @@ def build_parser() -> argparse.ArgumentParser:
         ("--host", str, "127.0.0.1", "loopback address of both ends"),
         ("--port", int, 15801, "where commands arrive (0: any free port)"),
         ("--bridge-port", int, 15800, "where samples go (the bridge's bind port)"),
-        ("--period", float, 0.002, "sample period [s]"),
+        ("--period", float, 0.005, "sample period [s]"),
         ("--io-delay", float, 0.0, "command I/O delay [s]"),
     ):
         parser.add_argument(name, type=kind, default=default, help=f"{text} (default {default})")

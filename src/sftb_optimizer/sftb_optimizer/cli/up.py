@@ -37,8 +37,11 @@ PROFILES = ("twin", "rftb", "rig")
 RFTB_PERIOD_S = 1e-3
 RFTB_GAINS = (5e-6, 4.8e-4)
 RFTB_CHANNELS = ("left", "right")
-#: The rig loop's period [s] (what the lab PC holds in real time) and safe starting gains.
-RIG_PERIOD_S = 2e-3
+#: The rig loop's period [s] (what a slow two-core lab PC holds in real time with the
+#: optimizer recording beside it: at 2e-3 the rig, bridge and controller under SCHED_FIFO
+#: took both cores on a slow day and the optimizer answered nothing for 8 s) and safe
+#: starting gains. The fake rig's default period is the same.
+RIG_PERIOD_S = 5e-3
 RIG_GAINS = (1e-8, 1e-7)
 #: Longest wait for the nodes to meet [s].
 READY_S = 60.0
