@@ -40,8 +40,8 @@ def realtime_allowed() -> bool:
 
 
 #: The rule for "not absurdly wide": each fitted parameter's 95 % interval within +-10 % of
-#: its value (three 1-s chirps at 2e-3 s gave +-1 % to +-3.4 % on 2026-12-18; the path runs at 5e-3 s since); an interval that
-#: holds the truth only by being vague fails.
+#: its value (three 1-s chirps at 2e-3 s gave +-1 % to +-3.4 % on 2026-12-18; the path runs
+#: at 5e-3 s since); an interval that holds the truth only by being vague fails.
 MAX_CI_HALF_WIDTH = 0.10
 #: Late commands in the fitted trials that show a loaded machine [count]: 9 beside four busy
 #: processes, 41 in the CI run whose fit missed the truth (2026-12-24).
