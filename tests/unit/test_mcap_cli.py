@@ -131,4 +131,5 @@ def test_the_installed_entry_point_reports_bad_input(tmp_path):
 
 #: How long a stopped recorder may take to get back the samples it missed [s]. With Fast DDS's
 #: default heartbeat (3 s) the rest came 6 s after the last publish, measured three times;
-#: with the project's profile (every 20 ms) 0.55-0.59 s, most of it the recorder's own work.
+#: with a 20-ms heartbeat 0.55-0.59 s, most of it the recorder's own work (the profile's is
+#: 100 ms since 2026-12-24).

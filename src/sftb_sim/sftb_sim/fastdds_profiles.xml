@@ -14,10 +14,14 @@
   default unicast locator to a UDPv4 address does: no shared-memory locator is announced,
   so no peer sends to one (README, Network and security).
 
-  Writers: reliable writers send a heartbeat every 20 ms instead of Fast DDS's 3 s. A reader
+  Writers: reliable writers send a heartbeat every 100 ms instead of Fast DDS's 3 s. A reader
   that missed samples (a reader stalled for a moment behind a 10-kHz loop overflows its
   receive buffer) asks for them again only when a heartbeat comes: with the default, a
-  recorder waited 6 s for the rest (measured; tests/ros/test_mcap_record.py checks it).
+  recorder waited 6 s for the rest (measured; tests/ros/test_mcap_record.py checks it). Each
+  heartbeat lets a reader ask for up to 256 missed samples per writer, so the period also
+  bounds how fast the writers repair a reader that was stopped: at 20 ms, an observer
+  resumed after 27 s of SIGSTOP had the lockstep loop's writers resend so fast that the loop
+  stood still for 0.5 s on a slow day (2026-12-24); at 100 ms it did not.
   rmw_fastrtps applies the ROS QoS (history, depth, reliability, durability) over this.
 -->
 <profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
@@ -36,7 +40,7 @@
     <times>
       <heartbeatPeriod>
         <sec>0</sec>
-        <nanosec>20000000</nanosec>
+        <nanosec>100000000</nanosec>
       </heartbeatPeriod>
     </times>
   </data_writer>

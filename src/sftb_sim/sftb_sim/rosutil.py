@@ -28,7 +28,7 @@ from sftb_sim.contracts import (
 )
 
 #: The project's Fast DDS profiles: user data over UDPv4 on 127.0.0.1 (never shared
-#: memory), reliable writers heartbeat every 20 ms (see the file).
+#: memory), reliable writers heartbeat every 100 ms (see the file).
 FASTDDS_PROFILES = Path(__file__).with_name("fastdds_profiles.xml")
 
 #: Where Fast DDS keeps its shared-memory segments (Linux).

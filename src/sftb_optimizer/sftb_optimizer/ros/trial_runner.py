@@ -46,7 +46,7 @@ from sftb_sim.rosutil import latched_qos, message_to_dict
 
 #: How long a trial's recording may take to reach the trial's last sample on every loop
 #: topic [s]. A reader that missed samples (its shared-memory port overflowed) is sent them
-#: again at the writer's next heartbeat (``sftb_sim/fastdds_profiles.xml``: every 20 ms; the
+#: again at the writer's next heartbeat (``sftb_sim/fastdds_profiles.xml``: every 100 ms; the
 #: Fast DDS default of 3 s held such a recording's tail back for 6 s, measured).
 RECORDING_CATCH_UP_S = 5.0
 
