@@ -33,7 +33,7 @@ def test_lockstep_trial_reproduces_the_offline_figure(procs, ros_node, twin_loop
     )  # fmt: skip
     assert offline.returncode == 0, offline.stderr
     figures = json.loads(offline.stdout)
-    assert trial.faults == 0 and len(trial.t) == 10001
+    assert trial.faults == 0 and len(trial.t) == 10001, trial.first_fault
     for name in ("iae", "ise", "itae", "itse"):
         assert getattr(live, name) == pytest.approx(figures[name], rel=1e-6), name
     # A second trial with the same seed starts identically: the same samples exactly.

@@ -280,6 +280,14 @@ class _StateCollector:
             u=np.array([m.command_v for m in msgs]),
             saturated=np.array([bool(m.saturated) for m in msgs]),
             faults=sum(1 for m in msgs if m.fault_code),
+            first_fault=next(
+                (
+                    f"{k * period_ns} ns: code {m.fault_code}: {m.fault_text}"
+                    for k, m in enumerate(msgs)
+                    if m.fault_code
+                ),
+                "",
+            ),
         )
         # Per-sample and vectorised evaluation are bit-identical: compare exactly.
         answered = np.array([m.fault_code == 0 for m in msgs])

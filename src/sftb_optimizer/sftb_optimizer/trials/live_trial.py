@@ -35,6 +35,8 @@ class LiveTrial:
     """Per sample, whether the controller clipped the command (bool)."""
     faults: int
     """Samples answered with a fault (safe command)."""
+    first_fault: str = ""
+    """The first of them: its stamp [ns], fault code and text ("" when none)."""
 
 
 def _origins(states: list, profile: ChirpProfile) -> list[int]:
