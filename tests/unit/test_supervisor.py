@@ -364,6 +364,25 @@ def test_a_twins_first_samples_after_the_handshake_do_not_use_it_up():
     assert sup.on_sample(0, 9.0) is None  # no handshake left
 
 
+def test_a_trial_reseeded_like_the_twins_start_is_not_taken_for_a_retransmission():
+    """The twin starts with seed 7 and the trial reseeds 7: the trial's first samples equal
+    those of the twin's own first episode. Their episode (frame id) differs, so the trial's
+    sample 0 starts the trial from rest; a fresh-clone run took samples 0-2 for resends
+    and then failed on sample 3 ("measurement stamp repeated with another value")."""
+    sup = supervisor()
+    sup.setpoint_pa = 1000.0
+    sup.arm()
+    for k, y in enumerate((0.5, 0.6, 0.7, 0.8)):
+        assert sup.on_sample(k * 100_000, y, "load_cell#0").fault_code == FAULT_NONE
+    fresh = supervisor()
+    fresh.setpoint_pa = 1000.0
+    answers = []
+    for k, y in enumerate((0.5, 0.6, 0.7, 0.9)):  # the same samples, then another value
+        answers.append(sup.on_sample(k * 100_000, y, "load_cell#1"))
+        assert answers[-1] == fresh.on_sample(k * 100_000, y, "load_cell#1"), k
+    assert sup.on_sample(200_000, 0.7, "load_cell#1") == answers[2]  # a resend within it
+
+
 def test_sample_0_sent_again_after_a_safe_hold_starts_the_loop():
     """A controller that comes up holds safe until its model's publisher is named; the twin,
     which ignored that answer (the controller's own writer not yet named either), sends

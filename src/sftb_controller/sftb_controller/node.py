@@ -565,7 +565,7 @@ class ControllerNode:
 
     def _on_load_cell(self, msg) -> None:
         stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
-        out = self.sup.on_sample(stamp_ns, msg.fluid_pressure)
+        out = self.sup.on_sample(stamp_ns, msg.fluid_pressure, msg.header.frame_id)
         if out is None:
             return  # dropped (far from the expected stamp): the next answer reports it
         self.last_sample_wall = time.monotonic()

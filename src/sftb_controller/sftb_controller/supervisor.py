@@ -257,6 +257,7 @@ class LoopSupervisor:
         self._armed = False  # the trial's handshake: the next stamp-0 sample starts an episode
         self._arm_used = False  # a stamp-0 sample has started an episode under the handshake
         self._arm_grace_ns = 0  # a used handshake holds while the episode is this young [ns]
+        self._episode = ""  # the episode (frame id) of the newest sample answered
         self._in_flight_ns = LOCKSTEP_MAX_IN_FLIGHT * period_ns_from_s(config.period_s)
         self._resync = False  # the partner was silent: the next sample may start anywhere
         self.unsafe_reason: str | None = None  # gains found unsafe: answer safe until set
@@ -402,7 +403,7 @@ class LoopSupervisor:
             self.pi.integral_v, u, u, False, True, code, text, cfg.kp, cfg.ki,
         )  # fmt: skip
 
-    def on_sample(self, stamp_ns: int, pressure_pa: float) -> Outcome | None:
+    def on_sample(self, stamp_ns: int, pressure_pa: float, episode: str = "") -> Outcome | None:
         """Answer one measurement sample.
 
         Parameters
@@ -411,6 +412,10 @@ class LoopSupervisor:
             The sample's stamp [ns] (lockstep: k * period).
         pressure_pa
             The sensed pressure [Pa].
+        episode
+            The sample's episode (the twin's frame id, ``load_cell#<n>``): a sample is a
+            retransmission only within the episode of the one answered (a trial reseeded
+            with the twin's start-up seed repeats that episode's first samples exactly).
 
         Returns
         -------
@@ -420,7 +425,8 @@ class LoopSupervisor:
         """
         answered = self._recent.get(stamp_ns)
         held = self.unsafe_reason is not None or self.foreign_reason is not None
-        if answered is not None and answered.measurement_pa == pressure_pa and not held:
+        same = episode == self._episode
+        if answered is not None and answered.measurement_pa == pressure_pa and same and not held:
             return answered  # lockstep retransmission: answer again, don't step twice
         newest = self._newest_ns
         restart = newest is not None and (stamp_ns == 0 or stamp_ns - newest > self._max_gap_ns)
@@ -440,6 +446,7 @@ class LoopSupervisor:
                 f"{self.rejected_samples} dropped since start"
             )
             return None
+        self._episode = episode
         if held:  # retransmissions included: the answers given before are not safe now
             self._newest_ns = stamp_ns if restart else max(stamp_ns, newest or 0)
             self._use_arm(stamp_ns, newest is None)
