@@ -271,6 +271,9 @@ class _StateCollector:
         """
         msgs = [self.states[k * period_ns] for k in range(n + 1)]
         stamps = np.arange(n + 1, dtype=np.int64) * period_ns
+        answered = np.array([m.fault_code == 0 for m in msgs])
+        faulted = np.flatnonzero(~answered)
+        first = msgs[faulted[0]] if faulted.size else None
         live = LiveTrial(
             stamps_ns=stamps,
             t=time_from_stamp_ns(stamps),
@@ -279,18 +282,12 @@ class _StateCollector:
             e=np.array([m.error_pa for m in msgs]),
             u=np.array([m.command_v for m in msgs]),
             saturated=np.array([bool(m.saturated) for m in msgs]),
-            faults=sum(1 for m in msgs if m.fault_code),
-            first_fault=next(
-                (
-                    f"{k * period_ns} ns: code {m.fault_code}: {m.fault_text}"
-                    for k, m in enumerate(msgs)
-                    if m.fault_code
-                ),
-                "",
-            ),
+            faults=int(faulted.size),
+            first_fault=""
+            if first is None
+            else f"{stamps[faulted[0]]} ns: code {first.fault_code}: {first.fault_text}",
         )
         # Per-sample and vectorised evaluation are bit-identical: compare exactly.
-        answered = np.array([m.fault_code == 0 for m in msgs])
         wrong = np.flatnonzero(answered & (live.r != profile.evaluate(live.t)))
         if wrong.size:
             raise LiveLoopError(
