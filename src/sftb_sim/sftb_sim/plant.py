@@ -24,6 +24,7 @@ similarity transformation: inputs, outputs and transfer functions are unchanged.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import numbers
 import re
@@ -85,7 +86,9 @@ class ParameterError(ValueError):
 
 def _check_number(name: str, value: Any) -> float:
     """Return ``value`` as a float if it satisfies the rule of field ``name``."""
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+    if type(value) is not float and (
+        isinstance(value, bool) or not isinstance(value, numbers.Real)
+    ):
         raise ParameterError(
             f"{name}: must be a real number [{PARAMETER_UNITS[name]}] "
             f"(got {type(value).__name__} {value!r})"
@@ -257,20 +260,10 @@ class PlantParameters:
         Returns
         -------
         StateSpace
-            Six scaled states (see :func:`plant_scale`), one input, one output.
+            Six scaled states (see :func:`plant_scale`), one input, one output. Built once per
+            set of parameter values (see :func:`plant_models`): read-only arrays, shared.
         """
-        A, B, C, D = physical_state_space(self)
-        T = plant_scale(self)
-        return StateSpace(
-            A=A * T[np.newaxis, :] / T[:, np.newaxis],
-            B=B / T[:, np.newaxis],
-            C=C * T[np.newaxis, :],
-            D=D,
-            state_scale=T,
-            state_names=_PLANT_STATES,
-            input_names=_INPUT,
-            output_names=_PRESSURE,
-        )
+        return plant_models(self)[0]
 
     def sensor_state_space(self) -> StateSpace:
         """Capacitive load cell H(s) = K s/(s + p) (thesis Eq. 13), pressure [Pa] to sensed [Pa].
@@ -281,19 +274,9 @@ class PlantParameters:
         Returns
         -------
         StateSpace
-            One state, one input, one output (no noise).
+            One state, one input, one output (no noise); read-only arrays, shared.
         """
-        scale = REFERENCE_PRESSURE_PA / self.sensor_pole
-        return StateSpace(
-            A=np.array([[-self.sensor_pole]]),
-            B=np.array([[1.0 / scale]]),
-            C=np.array([[-self.sensor_gain * self.sensor_pole * scale]]),
-            D=np.array([[self.sensor_gain]]),
-            state_scale=np.array([scale]),
-            state_names=("sensor state [Pa*s]",),
-            input_names=_PRESSURE,
-            output_names=("sensed pressure [Pa]",),
-        )
+        return plant_models(self)[1]
 
     def plant_with_sensor(self) -> StateSpace:
         """Mechanism followed by the load cell: command u [V] to sensed pressure [Pa], 7 states.
@@ -302,8 +285,58 @@ class PlantParameters:
         -------
         StateSpace
             Scaled states: the six of :meth:`plant_state_space`, then the sensor's. No noise.
+            Read-only arrays, shared.
         """
-        return series(self.plant_state_space(), self.sensor_state_space())
+        return plant_models(self)[2]
+
+
+@functools.lru_cache(maxsize=1024)
+def plant_models(p: PlantParameters) -> tuple[StateSpace, StateSpace, StateSpace]:
+    """The mechanism, the load cell and both in series, built once per set of parameter values.
+
+    A search meets each plant in its simulation, its margins and its sensitivities, and
+    building the models cost as much as a trial; parameters are immutable and compared by
+    value, so every caller of the same values gets the same models. The arrays are read-only
+    (a caller that needs to change one copies it).
+
+    Parameters
+    ----------
+    p
+        Plant parameters.
+
+    Returns
+    -------
+    tuple[StateSpace, StateSpace, StateSpace]
+        ``(plant_state_space, sensor_state_space, plant_with_sensor)`` of ``p``.
+    """
+    A, B, C, D = physical_state_space(p)
+    T = _scale(p, A, C)
+    plant = StateSpace(
+        A=A * T[np.newaxis, :] / T[:, np.newaxis],
+        B=B / T[:, np.newaxis],
+        C=C * T[np.newaxis, :],
+        D=D,
+        state_scale=T,
+        state_names=_PLANT_STATES,
+        input_names=_INPUT,
+        output_names=_PRESSURE,
+    )
+    scale = REFERENCE_PRESSURE_PA / p.sensor_pole
+    sensor = StateSpace(
+        A=np.array([[-p.sensor_pole]]),
+        B=np.array([[1.0 / scale]]),
+        C=np.array([[-p.sensor_gain * p.sensor_pole * scale]]),
+        D=np.array([[p.sensor_gain]]),
+        state_scale=np.array([scale]),
+        state_names=("sensor state [Pa*s]",),
+        input_names=_PRESSURE,
+        output_names=("sensed pressure [Pa]",),
+    )
+    models = (plant, sensor, series(plant, sensor))
+    for ss in models:
+        for array in (ss.A, ss.B, ss.C, ss.D, ss.state_scale):
+            array.flags.writeable = False
+    return models
 
 
 _TABLE1 = {f.name: f.default for f in dataclasses.fields(PlantParameters) if f.name != "model"}
@@ -647,16 +680,22 @@ def plant_scale(p: PlantParameters) -> np.ndarray:
         Shape (6,): [m, m, m, m/s, m/s, m/s] per unit scaled state.
     """
     A, _, C, _ = physical_state_space(p)
-    x_static = _static_displacements(p)
+    return _scale(p, A, C)
+
+
+def _scale(p: PlantParameters, A: np.ndarray, C: np.ndarray) -> np.ndarray:
+    """:func:`plant_scale` from the physical ``A`` and ``C`` of ``p``."""
+    x_static = _static_displacements(p, A)
     x_static *= REFERENCE_PRESSURE_PA / (C[0, 2] * x_static[2])
     displacement = np.abs(x_static)
     omega = np.sqrt(-np.diag(A[3:, :3]))
     return np.concatenate([displacement, displacement * omega])
 
 
-def _static_displacements(p: PlantParameters) -> np.ndarray:
-    """Static displacements x1, x2, x3 [m] for a held command u = 1 V (velocities vanish)."""
-    A = physical_state_space(p)[0]
+def _static_displacements(p: PlantParameters, A: np.ndarray | None = None) -> np.ndarray:
+    """Static displacements x1, x2, x3 [m] for a held command u = 1 V (velocities vanish);
+    ``A``: the physical matrix of ``p`` if already built."""
+    A = physical_state_space(p)[0] if A is None else A
     stiffness = -A[3:, :3] * np.array([[p.m1], [p.m2], [p.m3]])  # K x = k0 u
     return np.linalg.solve(stiffness, np.array([p.k0, 0.0, 0.0]))
 
@@ -674,10 +713,14 @@ def series(first: StateSpace, second: StateSpace) -> StateSpace:
     StateSpace
         States of ``first`` then of ``second``; input of ``first``, output of ``second``.
     """
-    n1, n2 = first.n_states, second.n_states
-    A = np.block([[first.A, np.zeros((n1, n2))], [second.B @ first.C, second.A]])
-    B = np.vstack([first.B, second.B @ first.D])
-    C = np.hstack([second.D @ first.C, second.C])
+    n1 = first.n_states
+    n = n1 + second.n_states
+    A = np.zeros((n, n))  # assembled in place: np.block costs more than the whole model
+    A[:n1, :n1] = first.A
+    A[n1:, :n1] = second.B @ first.C
+    A[n1:, n1:] = second.A
+    B = np.concatenate([first.B, second.B @ first.D])
+    C = np.concatenate([second.D @ first.C, second.C], axis=1)
     return StateSpace(
         A=A,
         B=B,

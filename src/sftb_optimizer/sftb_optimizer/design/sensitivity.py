@@ -150,30 +150,15 @@ def _check_names(names: Sequence[str]) -> tuple[str, ...]:
     return names
 
 
-@functools.lru_cache(maxsize=64)
-def _plant_model(p: PlantParameters) -> StateSpace:
-    """:func:`~sftb_sim.plant.plant_state_space` once per plant (read-only arrays, shared).
-
-    :func:`max_sensitivities` needs the model for its grid and for its functions, and the
-    co-design asks for the same plant's figures repeatedly: building the model is a large
-    part of a small call. The same function on the same plant: the figures do not change.
-    """
-    ss = p.plant_state_space()
-    for array in (ss.A, ss.B, ss.C, ss.state_scale):
-        array.flags.writeable = False
-    return ss
-
-
 def _plant_modes(p: PlantParameters) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     """:func:`~sftb_controller.analysis.loops.eigendecomposition` of the scaled plant, once per
-    plant
-    (and per value of its conditioning limit, which the tests vary)."""
+    plant (and per value of its conditioning limit, which the tests vary)."""
     return _cached_modes(p, loops.EIGENVECTOR_COND_LIMIT)
 
 
 @functools.lru_cache(maxsize=64)
 def _cached_modes(p: PlantParameters, _limit: float) -> tuple[np.ndarray, ...] | None:
-    eig = eigendecomposition(_plant_model(p).A)
+    eig = eigendecomposition(p.plant_state_space().A)
     for array in eig or ():
         array.flags.writeable = False
     return eig
@@ -238,7 +223,7 @@ def sensitivity_functions(
     """
     names = _check_names(names)
     omega = np.asarray(omega_rad_s, dtype=float).ravel()
-    ss = _plant_model(p)
+    ss = p.plant_state_space()
     left, right = _resolvent_products(ss.A, ss.B, ss.C, 1j * omega, _plant_modes(p))
     G = right @ ss.C[0]
     out = np.empty((len(names), omega.size), dtype=complex)
@@ -256,8 +241,8 @@ def sensitivities_at(
     """``S_{names[k]}(j omega[k])``: each parameter's sensitivity at its own frequency.
 
     The figures of :func:`sensitivity_functions` at one point per parameter (e.g. where each
-    maximum lies, for Danskin gradients), by direct solves: no eigen-decomposition and no
-    cached model, as for a plant met once.
+    maximum lies, for Danskin gradients), by direct solves: no eigen-decomposition, as for a
+    plant met once.
 
     Parameters
     ----------
@@ -339,7 +324,7 @@ def sensitivity_grid(
     omega = band_omega(band, fmin_hz, fmax_hz, points)
     if band == "thesis":
         return omega
-    values = np.linalg.eigvals(_plant_model(p).A)
+    values = np.linalg.eigvals(p.plant_state_space().A)
     values = values[values.imag > 0.0]
     offsets = np.tan(np.linspace(-1.0, 1.0, MODE_POINTS) * math.atan(_MODE_SPAN))
     lo, hi = omega[0], omega[-1]
