@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from numba import njit
 
 from sftb_controller.analysis import loops
 from sftb_controller.analysis.loops import eigendecomposition
@@ -165,25 +166,10 @@ def _cached_modes(p: PlantParameters, _limit: float) -> tuple[np.ndarray, ...] |
 
 
 def _resolvent_products(
-    A: np.ndarray,
-    B: np.ndarray,
-    C: np.ndarray,
-    s: np.ndarray,
-    eig: tuple | None = None,
-    solve: bool = False,
+    A: np.ndarray, B: np.ndarray, C: np.ndarray, s: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Return ``C R(s)`` and ``(R(s) B)^T``, each of shape (len(s), n), ``R = (sI - A)^{-1}``.
-
-    ``eig``: :func:`~sftb_controller.analysis.loops.eigendecomposition` of ``A`` if already known;
-    ``solve``: batched solves instead (cheaper than the decomposition for a few points).
-    """
-    eig = None if solve else eigendecomposition(A) if eig is None else eig
-    if eig is not None:
-        values, V, W = eig
-        inverse_gap = 1.0 / (s[:, np.newaxis] - values)
-        left = (inverse_gap * (C @ V)[0]) @ W
-        right = (inverse_gap * (W @ B)[:, 0]) @ V.T
-        return left, right
+    """Return ``C R(s)`` and ``(R(s) B)^T``, each of shape (len(s), n), ``R = (sI - A)^{-1}``,
+    by batched solves (for a few points, or where ``A`` is nearly defective)."""
     shifted = s[:, np.newaxis, np.newaxis] * np.eye(A.shape[0]) - A
     right = np.linalg.solve(shifted, np.broadcast_to(B.astype(complex), (len(s), *B.shape)))
     left = np.linalg.solve(
@@ -192,14 +178,56 @@ def _resolvent_products(
     return left[..., 0], right[..., 0]
 
 
-def _scaled_derivatives(
-    p: PlantParameters, ss: StateSpace, name: str
+@njit(cache=True)
+def _modal_sensitivities(omega, eig, cv, wb, V, W, c, k, i, j, a_ij, dB, dC, values, out):
+    """:func:`sensitivity_functions` in the modal form, point by point (numpy's version made
+    a dozen temporaries per name and point and took ten times as long).
+
+    ``C R = ((C V) / (s - eig)) V^{-1}`` and ``R B = V ((V^{-1} B) / (s - eig))`` at
+    ``s = j omega``; ``dA`` as its non-zeros ``a_ij`` at ``(i, j)`` of name ``k``.
+    """
+    n = eig.shape[0]
+    left = np.empty(n, dtype=np.complex128)
+    right = np.empty(n, dtype=np.complex128)
+    gap_left = np.empty(n, dtype=np.complex128)
+    gap_right = np.empty(n, dtype=np.complex128)
+    dG = np.empty(values.shape[0], dtype=np.complex128)
+    for q in range(omega.shape[0]):
+        s = 1j * omega[q]
+        for m in range(n):
+            inverse_gap = 1.0 / (s - eig[m])
+            gap_left[m] = cv[m] * inverse_gap
+            gap_right[m] = wb[m] * inverse_gap
+        G = 0.0j
+        for col in range(n):
+            lc = 0.0j
+            rc = 0.0j
+            for m in range(n):
+                lc += gap_left[m] * W[m, col]
+                rc += V[col, m] * gap_right[m]
+            left[col] = lc
+            right[col] = rc
+            G += rc * c[col]
+        for r in range(values.shape[0]):
+            acc = 0.0j
+            for col in range(n):
+                acc += right[col] * dC[r, col] + left[col] * dB[r, col]
+            dG[r] = acc
+        for t in range(k.shape[0]):
+            dG[k[t]] += a_ij[t] * left[i[t]] * right[j[t]]
+        for r in range(values.shape[0]):
+            out[r, q] = dG[r] * (values[r] / G)
+
+
+def _derivative_stacks(
+    p: PlantParameters, ss: StateSpace, names: tuple[str, ...]
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``dA, dB, dC`` of :func:`~sftb_sim.plant.state_space_derivatives` in the scaled states
-    of ``ss`` (shapes (n, n), (n,), (n,))."""
+    """``dA, dB, dC`` of :func:`~sftb_sim.plant.state_space_derivatives` per name, in the scaled
+    states of ``ss``, stacked: shapes (k, n, n), (k, n), (k, n)."""
     T = ss.state_scale
-    dA, dB, dC = state_space_derivatives(p, name)
-    return dA * T[np.newaxis, :] / T[:, np.newaxis], dB[:, 0] / T, dC[0] * T
+    terms = [state_space_derivatives(p, name) for name in names]
+    dA, dB, dC = (np.stack([t[k] for t in terms]) for k in range(3))
+    return dA * (T[np.newaxis, :] / T[:, np.newaxis]), dB[:, :, 0] / T, dC[:, 0, :] * T
 
 
 def sensitivity_functions(
@@ -224,15 +252,22 @@ def sensitivity_functions(
     names = _check_names(names)
     omega = np.asarray(omega_rad_s, dtype=float).ravel()
     ss = p.plant_state_space()
-    left, right = _resolvent_products(ss.A, ss.B, ss.C, 1j * omega, _plant_modes(p))
-    G = right @ ss.C[0]
-    out = np.empty((len(names), omega.size), dtype=complex)
-    for row, name in enumerate(names):
-        dA, dB, dC = _scaled_derivatives(p, ss, name)
-        i, j = np.nonzero(dA)
-        dG = (left[:, i] * right[:, j]) @ dA[i, j] + right @ dC + left @ dB
-        out[row] = dG * (getattr(p, name) / G)
-    return out
+    dA, dB, dC = _derivative_stacks(p, ss, names)
+    k, i, j = np.nonzero(dA)  # every name's dA has a few non-zeros
+    values = np.array([getattr(p, name) for name in names])
+    eig = _plant_modes(p)
+    if eig is not None:
+        modes, V, W = eig
+        out = np.empty((len(names), omega.size), dtype=complex)
+        cv, wb = (ss.C @ V)[0], (W @ ss.B)[:, 0]
+        _modal_sensitivities(omega, modes, cv, wb, V, W, ss.C[0], k, i, j, dA[k, i, j], dB, dC,
+                             values, out)  # fmt: skip
+        return out
+    left, right = _resolvent_products(ss.A, ss.B, ss.C, 1j * omega)
+    weights = np.zeros((k.size, len(names)))  # sums the products of each name's non-zeros
+    weights[np.arange(k.size), k] = dA[k, i, j]
+    dG = (left[:, i] * right[:, j]) @ weights + right @ dC.T + left @ dB.T
+    return (dG * (values / (right @ ss.C[0])[:, np.newaxis])).T
 
 
 def sensitivities_at(
@@ -263,9 +298,8 @@ def sensitivities_at(
     if omega.size != len(names):
         raise ValueError(f"omega_rad_s: one frequency per name ({len(names)}, got {omega.size})")
     ss = p.plant_state_space()
-    left, right = _resolvent_products(ss.A, ss.B, ss.C, 1j * omega, solve=True)
-    terms = [_scaled_derivatives(p, ss, name) for name in names]
-    dA, dB, dC = (np.stack([t[k] for t in terms]) for k in range(3))
+    left, right = _resolvent_products(ss.A, ss.B, ss.C, 1j * omega)
+    dA, dB, dC = _derivative_stacks(p, ss, names)
     dG = (
         np.einsum("ki,kij,kj->k", left, dA, right)
         + np.einsum("kj,kj->k", right, dC)
