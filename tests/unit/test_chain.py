@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from thesis_tables import TABLE3, TABLE7, TABLE8, TRUE_BAND, as_printed
 
 from sftb_controller.chirp import thesis_chirp
 from sftb_controller.pi import PIConfig, PIController
@@ -32,14 +33,6 @@ from sftb_sim.twin_core import DiscreteTwin, discrete_matrices
 
 SFTB = load_description("sftb")
 RFTB = load_description("rftb")
-TABLE7 = PlantParameters(m1=0.746, m2=0.746, m3=1.373, k12=53058.0, ks=296.0, b1=100.0, b2=1000.0)
-# As printed in the thesis (MATLAB "format short" / "short e"), SENSITIVITY_NAMES order.
-TABLE3 = ("1.2300e-06", "0.2243", "0.7757", "1.3561e-05", "0.0011", "1.6936e-06", "1.4240e-05",
-          "1.2352e-14")  # fmt: skip
-TABLE8 = ("5.7787e-07", "0.4669", "0.5331", "2.7229e-05", "7.6341e-04", "1.6935e-06",
-          "2.8592e-05", "2.4802e-14")  # fmt: skip
-TRUE_BAND = {"ks": 1.2304e-6, "k0": 0.5553, "k12": 0.7757, "kc": 3.586e-4, "b1": 0.5286,
-             "b2": 6.136e-4, "kt": 3.524e-4, "bt": 1.107e-10}  # fmt: skip
 
 
 def chain_of(p: PlantParameters):
@@ -118,8 +111,7 @@ def chain_sensitivities(monkeypatch):
 def test_tables_3_and_8_from_the_description(chain_sensitivities, p, table):
     values = sensitivity.max_sensitivities(p, band="thesis").values
     for name, printed in zip(SENSITIVITY_NAMES, table, strict=True):
-        got = f"{values[name]:.4e}" if "e" in printed else f"{values[name]:.4f}"
-        assert got == printed, name
+        assert as_printed(values[name], printed) == printed, name
 
 
 def test_true_band_from_the_description(chain_sensitivities):

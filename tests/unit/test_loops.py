@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 import scipy.linalg
+from thesis_tables import TABLE7
 
 from sftb_controller.analysis import loops
 from sftb_controller.analysis.loops import (
@@ -27,7 +28,6 @@ from sftb_sim.plant import (
 )
 
 NOMINAL = PlantParameters()
-TABLE7 = PlantParameters(m1=0.746, m2=0.746, m3=1.373, k12=53058.0, ks=296.0, b1=100.0, b2=1000.0)
 DESIGNS = {
     "nominal": (NOMINAL, 1.4e-6, 3.3e-5),
     "controller-only": (NOMINAL, 1.465e-6, 3.256e-5),

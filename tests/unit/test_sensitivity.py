@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 import pytest
+from thesis_tables import TABLE3, TABLE7, TABLE8, TRUE_BAND, as_printed
 
 from sftb_controller.analysis import loops
 from sftb_optimizer.design.sensitivity import (
@@ -26,20 +27,6 @@ from sftb_sim.plant import (
 )
 
 NOMINAL = PlantParameters()
-TABLE7 = PlantParameters(m1=0.746, m2=0.746, m3=1.373, k12=53058.0, ks=296.0, b1=100.0, b2=1000.0)
-
-# As printed (MATLAB "format short" / "short e"), in SENSITIVITY_NAMES order.
-TABLE3 = ("1.2300e-06", "0.2243", "0.7757", "1.3561e-05", "0.0011", "1.6936e-06", "1.4240e-05",
-          "1.2352e-14")  # fmt: skip
-TABLE8 = ("5.7787e-07", "0.4669", "0.5331", "2.7229e-05", "7.6341e-04", "1.6935e-06",
-          "2.8592e-05", "2.4802e-14")  # fmt: skip
-TRUE_BAND = {"ks": 1.2304e-6, "k0": 0.5553, "k12": 0.7757, "kc": 3.586e-4, "b1": 0.5286,
-             "b2": 6.136e-4, "kt": 3.524e-4, "bt": 1.107e-10}  # fmt: skip
-
-
-def _as_printed(value: float, printed: str) -> str:
-    """Format value the way the thesis printed it (4 decimals, fixed or exponent form)."""
-    return f"{value:.4e}" if "e" in printed else f"{value:.4f}"
 
 
 def _plant_response(p, omega):
@@ -99,7 +86,7 @@ def test_tables_3_and_8_on_the_thesis_grid(p, table):
     assert result.band == "thesis" and result.points == 86
     assert tuple(result.values) == SENSITIVITY_NAMES
     for name, printed in zip(SENSITIVITY_NAMES, table, strict=True):
-        assert _as_printed(result.values[name], printed) == printed, name
+        assert as_printed(result.values[name], printed) == printed, name
         significant = float(printed)
         assert result.values[name] == pytest.approx(
             significant, rel=5e-4 if "e" in printed else 0.05
