@@ -437,36 +437,61 @@ class BridgeCore:
             The safe command when a watchdog trips, and again every watchdog time while a
             fault is active; else None.
         """
-        tripped = False
-        if (
-            Fault.RIG_SILENT not in self._active
-            and now_s - self._last_sample_s >= self.rig_watchdog_s
-        ):
-            self._counts["rig_timeouts"] += 1
-            self._set(
-                Fault.RIG_SILENT,
-                True,
-                f"no sample from the rig for {self.rig_watchdog_s:g} s: actuator commanded "
-                f"to its safe value ({self.safe.raw:g} raw)"
-                + ("" if self._sample_seen else "; no sample received yet since start"),
-                routine=not self._sample_seen,
-            )
-            tripped = True
-        if (
-            Fault.CONTROLLER_SILENT not in self._active
-            and now_s - self._last_command_s >= self.command_watchdog_s
-        ):
-            self._counts["command_timeouts"] += 1
-            self._set(
-                Fault.CONTROLLER_SILENT,
-                True,
-                f"no command from the controller for {self.command_watchdog_s:g} s: actuator "
-                f"commanded to its safe value ({self.safe.raw:g} raw)"
-                + ("" if self._command_seen else "; no command received yet since start"),
-                routine=not self._command_seen,
-            )
-            tripped = True
+        rig = self._watch(
+            Fault.RIG_SILENT, "rig_timeouts", "sample", "the rig",
+            now_s - self._last_sample_s, self.rig_watchdog_s, self._sample_seen,
+        )  # fmt: skip
+        law = self._watch(
+            Fault.CONTROLLER_SILENT, "command_timeouts", "command", "the controller",
+            now_s - self._last_command_s, self.command_watchdog_s, self._command_seen,
+        )  # fmt: skip
+        tripped = rig or law
         repeat_s = min(self.rig_watchdog_s, self.command_watchdog_s)
         if tripped or (self._active and now_s - self._last_safe_s >= repeat_s):
             return self.safe_command(now_s)
         return None
+
+    def _watch(
+        self,
+        fault: Fault,
+        count: str,
+        what: str,
+        source: str,
+        silent_s: float,
+        watchdog_s: float,
+        seen: bool,
+    ) -> bool:
+        """Trip one watchdog: ``fault`` when ``source`` sent no ``what`` for ``watchdog_s``.
+
+        Parameters
+        ----------
+        fault
+            The watchdog's fault (not raised again while active).
+        count
+            Its counter in the counts.
+        what, source
+            What is awaited and from whom, for the message (e.g. ``"sample"``, ``"the rig"``).
+        silent_s
+            Time since the last one arrived [s].
+        watchdog_s
+            The watchdog time [s].
+        seen
+            Whether one ever arrived; if not, the silence is routine (start-up).
+
+        Returns
+        -------
+        bool
+            Whether the watchdog tripped now.
+        """
+        if fault in self._active or not silent_s >= watchdog_s:  # (as written, NaN: no trip)
+            return False
+        self._counts[count] += 1
+        self._set(
+            fault,
+            True,
+            f"no {what} from {source} for {watchdog_s:g} s: actuator commanded to its safe "
+            f"value ({self.safe.raw:g} raw)"
+            + ("" if seen else f"; no {what} received yet since start"),
+            routine=not seen,
+        )
+        return True
