@@ -13,6 +13,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Iterator
+from configparser import ConfigParser
 from pathlib import Path
 
 import pytest
@@ -24,6 +25,26 @@ from sftb_sim.supervise import ProcessGroup
 ROOT = Path(__file__).resolve().parents[1]
 SUPPORT = ROOT / "tests" / "support"
 ROS_TESTS = ROOT / "tests" / "ros"
+
+PACKAGES = ("sftb_sim", "sftb_controller", "sftb_optimizer")
+"""The ament_python packages (under ``src``)."""
+
+
+def console_scripts() -> dict[str, str]:
+    """``command -> "module:function"`` of every console entry point the packages declare.
+
+    Read from each package's ``setup.cfg`` (``[options.entry_points] console_scripts``), so a
+    new tool is found as soon as it is declared.
+    """
+    found = {}
+    for pkg in PACKAGES:
+        cfg = ConfigParser()
+        cfg.read(ROOT / "src" / pkg / "setup.cfg")
+        for line in cfg.get("options.entry_points", "console_scripts").strip().splitlines():
+            command, _, target = line.partition("=")
+            found[command.strip()] = target.strip()
+    return found
+
 
 # The test process's own participants run with the project's defaults too (Fast DDS reads
 # its profiles file once, when the process creates its first participant).

@@ -1,6 +1,6 @@
 """Every entry point's command line follows one convention (pure: the parsers, no ROS).
 
-The entry points are read from the packages' ``setup.py`` (``console_scripts``), so a new
+The entry points are read from the packages' ``setup.cfg`` (``console_scripts``), so a new
 tool is checked as soon as it exists: one meaning per option name across tools (a renamed
 option's old spelling is only an error naming the new one), ``--json`` always a flag, every
 default shown in ``--help``, and a unit for every number.
@@ -9,14 +9,11 @@ default shown in ``--help``, and a unit for every number.
 from __future__ import annotations
 
 import argparse
-import ast
 import importlib
 import re
-from pathlib import Path
 
 import pytest
-
-ROOT = Path(__file__).resolve().parents[2]
+from conftest import console_scripts
 
 #: What each option name means wherever it appears: a pattern its help text must match.
 #: An option name used by two or more tools must be here.
@@ -65,15 +62,8 @@ UNITLESS = re.compile(
 
 
 def entry_points() -> dict[str, str]:
-    """``command -> module`` of every ``console_scripts`` entry of ``src/*/setup.py``."""
-    found = {}
-    for setup in sorted(ROOT.glob("src/*/setup.py")):
-        for node in ast.walk(ast.parse(setup.read_text())):
-            if isinstance(node, ast.Constant) and isinstance(node.value, str):
-                name, sep, target = node.value.partition(" = ")
-                if sep and name.startswith("sftb-"):
-                    found[name] = target.split(":")[0]
-    return found
+    """``command -> module`` of every console entry point (:func:`conftest.console_scripts`)."""
+    return {command: target.split(":")[0] for command, target in console_scripts().items()}
 
 
 def parsers() -> list[tuple[str, argparse.ArgumentParser]]:

@@ -9,23 +9,7 @@ import time
 from configparser import ConfigParser
 
 import pytest
-from conftest import ROOT
-
-PACKAGES = ("sftb_sim", "sftb_controller", "sftb_optimizer")
-
-
-def console_scripts() -> list[str]:
-    """Names of every console entry point the ament_python packages declare."""
-    import ast
-
-    names = []
-    for pkg in PACKAGES:
-        tree = ast.parse((ROOT / "src" / pkg / "setup.py").read_text())
-        for node in ast.walk(tree):
-            if isinstance(node, ast.keyword) and node.arg == "entry_points":
-                scripts = ast.literal_eval(node.value)["console_scripts"]
-                names += [s.split("=")[0].strip() for s in scripts]
-    return names
+from conftest import PACKAGES, ROOT, console_scripts
 
 
 def test_packages_declare_their_dependencies():
@@ -45,7 +29,7 @@ def test_packages_declare_their_dependencies():
         assert cfg.get("install", "install_scripts") == "$base/bin"
 
 
-@pytest.mark.parametrize("script", console_scripts())
+@pytest.mark.parametrize("script", list(console_scripts()))
 def test_entry_point_help(script):
     path = shutil.which(script)
     assert path, f"{script} is not on PATH (bootstrap builds it)"
