@@ -15,7 +15,7 @@ import socket
 import sys
 
 from sftb_sim.contracts import CONTROLLER_NODE, DEFAULT_NAMESPACE, SOURCE_PARAMETER, qualified_name
-from sftb_sim.rosutil import add_renamed_option, apply_network_defaults
+from sftb_sim.rosutil import add_server_option, apply_network_defaults
 
 DEFAULT_NODE = qualified_name(DEFAULT_NAMESPACE, CONTROLLER_NODE)
 
@@ -25,11 +25,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="sftb-gains", description="Read or set the PI gains of a running sftb-controller."
     )
-    parser.add_argument(
-        "--controller", default=DEFAULT_NODE, metavar="NODE",
-        help=f"the sftb-controller node (default {DEFAULT_NODE})",
-    )  # fmt: skip
-    add_renamed_option(parser, "--node", "--controller")
+    add_server_option(parser, "--controller", DEFAULT_NODE, "sftb-controller")
     parser.add_argument(
         "--timeout", type=float, default=10.0, metavar="S",
         help="seconds to wait for the node (default 10)",

@@ -647,6 +647,29 @@ def add_renamed_option(parser: Any, old: str, new: str, flag: bool = False) -> N
     parser.add_argument(old, action=_Renamed, nargs=0 if flag else None, help=argparse.SUPPRESS)
 
 
+def add_server_option(parser: Any, option: str, default: str, server: str) -> None:
+    """Add a client's ``option`` naming the running ``server`` node it talks to.
+
+    The option was ``--node`` in every client before; that spelling is now an error naming
+    ``option`` (:func:`add_renamed_option`).
+
+    Parameters
+    ----------
+    parser
+        The client's ``argparse`` parser.
+    option
+        The option, e.g. ``"--controller"``.
+    default
+        The node's fully qualified default name, e.g. ``"/sftb/controller"``.
+    server
+        The executable of the node, for the help text, e.g. ``"sftb-controller"``.
+    """
+    parser.add_argument(
+        option, default=default, metavar="NODE", help=f"the {server} node (default {default})"
+    )
+    add_renamed_option(parser, "--node", option)
+
+
 def apply_rt_priority(prog: str, priority: int) -> None:
     """:func:`set_realtime_priority` for a node's ``--rt-priority`` (0: leave it alone).
 

@@ -20,7 +20,7 @@ from typing import Any, NoReturn
 
 from sftb_controller.chirp import CHIRP_KINDS, ChirpError, ChirpProfile, thesis_chirp
 from sftb_sim.contracts import DEFAULT_NAMESPACE, OPTIMIZER_NODE, qualified_name
-from sftb_sim.rosutil import add_renamed_option, apply_network_defaults, message_to_dict
+from sftb_sim.rosutil import add_server_option, apply_network_defaults, message_to_dict
 
 DEFAULT_NODE = qualified_name(DEFAULT_NAMESPACE, OPTIMIZER_NODE)
 #: Longest wait for the optimizer's service or action to appear [s].
@@ -101,11 +101,7 @@ def add_client_options(parser: argparse.ArgumentParser, timeout_s: float) -> Non
     timeout_s : float
         Default of ``--timeout`` [s].
     """
-    parser.add_argument(
-        "--optimizer", default=DEFAULT_NODE, metavar="NODE",
-        help=f"the sftb-optimizer node (default {DEFAULT_NODE})",
-    )  # fmt: skip
-    add_renamed_option(parser, "--node", "--optimizer")
+    add_server_option(parser, "--optimizer", DEFAULT_NODE, "sftb-optimizer")
     parser.add_argument(
         "--timeout", type=number(0.0, strict=True), default=timeout_s, metavar="S",
         help=f"seconds to wait for the result (default {timeout_s:g}); at most "
