@@ -273,11 +273,9 @@ def main(argv: list[str] | None = None) -> int:
             executor.spin_once(timeout_sec=0.2)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except InvalidParameterTypeException as exc:
+    except (InvalidParameterTypeException, UnknownParameterError) as exc:
+        # The reason names a mistyped parameter; an unknown one's text is already its reason.
         print(f"sftb-optimizer: {parameter_type_reason(exc)}", file=sys.stderr)
-        return 1
-    except UnknownParameterError as exc:
-        print(f"sftb-optimizer: {exc}", file=sys.stderr)
         return 1
     finally:
         rclpy.try_shutdown()
