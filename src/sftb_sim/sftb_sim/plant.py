@@ -290,7 +290,7 @@ class PlantParameters:
         return plant_models(self)[2]
 
 
-@functools.lru_cache(maxsize=1024)
+@functools.lru_cache(maxsize=4096)  # a co-design meets ~10 000 plants, revisiting its recent ones
 def plant_models(p: PlantParameters) -> tuple[StateSpace, StateSpace, StateSpace]:
     """The mechanism, the load cell and both in series, built once per set of parameter values.
 

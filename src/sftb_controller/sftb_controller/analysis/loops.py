@@ -327,13 +327,21 @@ def eigendecomposition(A: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarra
     Returns
     -------
     tuple or None
-        ``(values, V, V^{-1})``, or None when ``cond(V) > EIGENVECTOR_COND_LIMIT`` (nearly
-        defective A), in which case callers fall back to direct solves.
+        ``(values, V, V^{-1})``, or None when the 1-norm condition number
+        ``|V|_1 |V^{-1}|_1`` exceeds :data:`EIGENVECTOR_COND_LIMIT` or V is singular (nearly
+        defective A), in which case callers fall back to direct solves. (The 1-norm figure
+        lies within a factor n of the 2-norm one and needs no singular values: a search
+        decomposes thousands of plants.)
     """
     values, vectors = np.linalg.eig(A)
-    if np.linalg.cond(vectors) > EIGENVECTOR_COND_LIMIT:
+    try:
+        inverse = np.linalg.inv(vectors)
+    except np.linalg.LinAlgError:
         return None
-    return values, vectors, np.linalg.inv(vectors)
+    cond = np.abs(vectors).sum(axis=0).max() * np.abs(inverse).sum(axis=0).max()
+    if not cond <= EIGENVECTOR_COND_LIMIT:
+        return None
+    return values, vectors, inverse
 
 
 def transition_matrix(A: np.ndarray, period_s: float) -> np.ndarray:

@@ -57,6 +57,8 @@ THESIS_STEP_RAD_S = 0.01
 """Step of the thesis's frequency grid [rad/s]."""
 
 _MODE_SPAN = 50.0
+_MODE_OFFSETS = np.tan(np.linspace(-1.0, 1.0, MODE_POINTS) * math.atan(_MODE_SPAN))
+_MODE_OFFSETS.flags.writeable = False
 _BAND_TEXT = {
     "hz": "true band: w = 2*pi*f rad/s, f in [fmin_hz, fmax_hz]",
     "thesis": (
@@ -135,9 +137,20 @@ def band_omega(
         Ascending frequencies [rad/s].
     """
     _check_band(band, fmin_hz, fmax_hz)
+    return _band_omega(band, float(fmin_hz), float(fmax_hz), int(points))
+
+
+@functools.lru_cache(maxsize=16)
+def _band_omega(band: str, fmin_hz: float, fmax_hz: float, points: int) -> np.ndarray:
+    """:func:`band_omega`, once per band (read-only; a search asks for it per plant)."""
     if band == "thesis":
-        return matlab_colon(fmin_hz * math.pi / 180.0, THESIS_STEP_RAD_S, fmax_hz * math.pi / 180.0)
-    return 2.0 * math.pi * np.geomspace(fmin_hz, fmax_hz, points)
+        omega = matlab_colon(
+            fmin_hz * math.pi / 180.0, THESIS_STEP_RAD_S, fmax_hz * math.pi / 180.0
+        )
+    else:
+        omega = 2.0 * math.pi * np.geomspace(fmin_hz, fmax_hz, points)
+    omega.flags.writeable = False
+    return omega
 
 
 def _check_names(names: Sequence[str]) -> tuple[str, ...]:
@@ -358,9 +371,10 @@ def sensitivity_grid(
     omega = band_omega(band, fmin_hz, fmax_hz, points)
     if band == "thesis":
         return omega
-    values = np.linalg.eigvals(p.plant_state_space().A)
+    eig = _plant_modes(p)  # its sensitivities need the decomposition next
+    values = np.linalg.eigvals(p.plant_state_space().A) if eig is None else eig[0]
     values = values[values.imag > 0.0]
-    offsets = np.tan(np.linspace(-1.0, 1.0, MODE_POINTS) * math.atan(_MODE_SPAN))
+    offsets = _MODE_OFFSETS
     lo, hi = omega[0], omega[-1]
     parts = [omega]
     for value in values:
