@@ -4,8 +4,9 @@ Run from the repository root (after ``. ros_ws/env.sh``)::
 
     python bench/bench_codesign.py
 
-Run with ``--profile`` to print where the co-design's time goes (cProfile, process time,
-the 25 most expensive calls by cumulative time) after the figures.
+Run with ``--parts`` to print where the co-design's wall time goes (its main parts wrapped
+with counters, each part without the parts it calls), or ``--profile`` for cProfile (process
+time, the 25 most expensive calls by cumulative time) after the figures.
 
 Problem: the defaults of :class:`sftb_optimizer.design.codesign.CodesignConfig` (integrated mode,
 relative ceilings on the true 1-50 Hz band, deployed loop at Ts = 1e-4 s with one sample of
@@ -41,9 +42,11 @@ ceiling Jacobian from each parameter's sensitivity at its own maximising frequen
 solves; a start joins a known optimum only near where that one ended (the old rule, on the
 index alone, made the Table 5 / thesis-band optimum depend on the last bit: 1147 instead of
 1136 with 1e-9 of noise on the Jacobians, one start stopping at the first optimum's index
-level on its way to the better one). What remains is mostly building plant models
-(``plant_with_sensor``, ``discrete_matrices``, ``plant_state_space``: each gradient stencil
-meets 14 new plants, each built for the simulation, the margins and the sensitivities).
+level on its way to the better one). Then (2026-12-24) the plant models were
+built once per plant and the band's sensitivities compiled: per call 1.8x (maxima) and 1.7x
+(model building) cheaper, but the search's path moved with the last bits (6 239 simulations
+instead of 5 179), so the wall time stayed the same; ``--parts`` shows the split, and
+``bench/README.md`` has the figures.
 
 BLAS threads: small matrix products (7x7 eigen-decompositions, expm) slow down by up to 20x
 when OpenBLAS threads compete with numba's threads or other processes; the value of
@@ -59,13 +62,17 @@ import os
 import pstats
 import sys
 import time
+from collections.abc import Callable
 
 import bench_cores
 import numpy as np
 import scipy.optimize
 from timing import best_time, machine_flop_rate
 
+import sftb_controller.analysis.loops as loops
 import sftb_optimizer.design.codesign.problem as codesign_problem
+import sftb_sim.plant as plant
+import sftb_sim.twin_core as twin_core
 from sftb_controller.analysis.loops import LoopResponse
 from sftb_controller.analysis.margins import loop_margins, margin_grid
 from sftb_controller.chirp import thesis_chirp
@@ -87,6 +94,62 @@ THESIS_EVALUATIONS = 208
 NOMINAL = PlantParameters()
 THESIS_GAINS = (1.4e-6, 3.3e-5)
 PROFILE = thesis_chirp()
+
+
+#: The co-design's parts ``--parts`` times: (module or class, attribute), each one's own wall
+#: time (without the parts it calls) and its calls.
+PARTS = (
+    (codesign_problem, "simulate_batch"),
+    (codesign_problem, "max_sensitivities"),
+    (codesign_problem, "sensitivities_at"),
+    (codesign_problem, "_margin_grid"),
+    (codesign_problem, "margin_clearance"),
+    (codesign_problem, "_modal_refine"),
+    (LoopResponse, "__init__"),
+    (LoopResponse, "__call__"),
+    (loops, "_cached_loop_modes"),
+    (plant, "plant_models"),
+    (twin_core, "discretize_zoh"),
+    (PlantParameters, "replace"),
+)
+
+
+def time_parts() -> tuple[dict[str, list[float]], Callable[[], None]]:
+    """Wrap :data:`PARTS` with wall-time counters; returns the counters (name -> [seconds,
+    calls]) and the function that unwraps them. A part's time excludes the parts it calls
+    (cProfile inflates the many small calls of model building several times; this does not)."""
+    totals: dict[str, list[float]] = {}
+    stack: list[float] = []
+    originals = []
+
+    def wrap(owner: object, name: str) -> None:
+        function = getattr(owner, name)
+        label = ".".join(f"{owner.__name__}.{name}".rsplit(".", 2)[-2:])  # e.g. problem.x
+        totals[label] = [0.0, 0]
+
+        def timed(*args, **kwargs):
+            start = time.perf_counter()
+            stack.append(0.0)
+            try:
+                return function(*args, **kwargs)
+            finally:
+                spent = time.perf_counter() - start
+                totals[label][0] += spent - stack.pop()
+                totals[label][1] += 1
+                if stack:
+                    stack[-1] += spent
+
+        originals.append((owner, name, function))
+        setattr(owner, name, timed)
+
+    for owner, name in PARTS:
+        wrap(owner, name)
+
+    def unwrap() -> None:
+        for owner, name, function in originals:
+            setattr(owner, name, function)
+
+    return totals, unwrap
 
 
 def verdict(seconds: float, goal_s: float) -> str:
@@ -172,11 +235,13 @@ def main() -> None:
 
     codesign_problem.simulate_batch = timed_batch
     profiler = cProfile.Profile(time.process_time) if "--profile" in sys.argv else None
+    parts, unwrap = time_parts() if "--parts" in sys.argv else (None, lambda: None)
     if profiler is not None:
         profiler.enable()
     result = optimize_design(NOMINAL, *THESIS_GAINS, PROFILE, config)
     if profiler is not None:
         profiler.disable()
+    unwrap()
     codesign_problem.simulate_batch = batch
     controller = optimize_design(NOMINAL, *THESIS_GAINS, PROFILE,
                                  CodesignConfig(mode="controller"))  # fmt: skip
@@ -187,6 +252,11 @@ def main() -> None:
         f"IAE {result.objective_final:.1f} (controller-only {controller.objective_final:.1f}, "
         f"{100 * (1 - result.objective_final / controller.objective_final):.1f} % lower; "
         f"controller-only took {controller.wall_s:.2f} s, {controller.evaluations} simulations)"
+    )
+    print(
+        f"   per simulation: {result.wall_s / result.evaluations * 1e3:.2f} ms of the co-design's "
+        f"wall time (the evaluation count follows the search's path, which last-bit differences "
+        f"move; compare this figure between versions)"
     )
     print(f"   final GM {m['gain_db']:.2f} dB, PM {m['phase_deg']:.2f} deg; binding: "
           f"{', '.join(result.binding)}")  # fmt: skip
@@ -230,6 +300,15 @@ def main() -> None:
         f"{ratio:.2f} x the simulations one by one vs goal {GOAL_RATIO:g}: "
         f"{'goal met' if ratio <= GOAL_RATIO else 'goal missed'}"
     )
+    if parts is not None:
+        print("\nwall time of the co-design's parts (each without the parts it calls):")
+        for label, (seconds, calls) in sorted(parts.items(), key=lambda kv: -kv[1][0]):
+            print(
+                f"   {label:32s} {seconds:6.2f} s {100 * seconds / result.wall_s:5.1f} % "
+                f"{calls:7d} calls {seconds / max(calls, 1) * 1e3:.3f} ms each"
+            )
+        rest = result.wall_s - sum(v[0] for v in parts.values())
+        print(f"   {'the rest (search, bookkeeping)':32s} {rest:6.2f} s")
     if profiler is not None:
         print("\nprofile of the integrated co-design (process time):")
         pstats.Stats(profiler).sort_stats("cumulative").print_stats(25)
