@@ -137,6 +137,24 @@ def test_sensor_and_series():
     assert doubled.n_states == 2
 
 
+def test_models_are_shared_read_only_and_follow_the_values():
+    # Equal values share one model (a search meets each plant several times); nobody can
+    # change a shared model in place; other values get their own, exact model.
+    same = PlantParameters(**NOMINAL.as_dict())
+    assert same.plant_with_sensor() is NOMINAL.plant_with_sensor()
+    for ss in (NOMINAL.plant_state_space(), NOMINAL.plant_with_sensor()):
+        for array in (ss.A, ss.B, ss.C, ss.D, ss.state_scale):
+            with pytest.raises(ValueError, match="read-only"):
+                array[(0,) * array.ndim] = 1.0
+    heavier = NOMINAL.replace(m1=2.0 * NOMINAL.m1)
+    omega = np.array([0.05, 10.0, 500.0, 2e4])
+    ps = heavier.plant_with_sensor()
+    G = _response(*physical_state_space(heavier), omega)
+    expected = G * 1j * omega / (1j * omega + heavier.sensor_pole)
+    np.testing.assert_allclose(_response(ps.A, ps.B, ps.C, ps.D, omega), expected, rtol=1e-9)
+    assert not np.allclose(ps.A, NOMINAL.plant_with_sensor().A)
+
+
 @pytest.mark.parametrize("period_s", [1e-4, 1e-3])
 def test_discretize_zoh_matches_scipy(period_s):
     ps = NOMINAL.plant_with_sensor()
