@@ -114,10 +114,11 @@ PARTS = (
 )
 
 
-def time_parts() -> tuple[dict[str, list[float]], Callable[[], None]]:
-    """Wrap :data:`PARTS` with wall-time counters; returns the counters (name -> [seconds,
-    calls]) and the function that unwraps them. A part's time excludes the parts it calls
-    (cProfile inflates the many small calls of model building several times; this does not)."""
+def time_parts(parts: tuple = PARTS) -> tuple[dict[str, list[float]], Callable[[], None]]:
+    """Wrap ``parts`` with wall-time counters; returns the counters (name -> [own seconds,
+    seconds with the parts it calls, calls]) and the function that unwraps them. A part's own
+    time excludes the wrapped parts it calls (cProfile inflates the many small calls of model
+    building several times; this does not)."""
     totals: dict[str, list[float]] = {}
     stack: list[float] = []
     originals = []
@@ -125,7 +126,7 @@ def time_parts() -> tuple[dict[str, list[float]], Callable[[], None]]:
     def wrap(owner: object, name: str) -> None:
         function = getattr(owner, name)
         label = ".".join(f"{owner.__name__}.{name}".rsplit(".", 2)[-2:])  # e.g. problem.x
-        totals[label] = [0.0, 0]
+        totals[label] = [0.0, 0.0, 0]
 
         def timed(*args, **kwargs):
             start = time.perf_counter()
@@ -134,15 +135,17 @@ def time_parts() -> tuple[dict[str, list[float]], Callable[[], None]]:
                 return function(*args, **kwargs)
             finally:
                 spent = time.perf_counter() - start
-                totals[label][0] += spent - stack.pop()
-                totals[label][1] += 1
+                entry = totals[label]
+                entry[0] += spent - stack.pop()
+                entry[1] += spent
+                entry[2] += 1
                 if stack:
                     stack[-1] += spent
 
         originals.append((owner, name, function))
         setattr(owner, name, timed)
 
-    for owner, name in PARTS:
+    for owner, name in parts:
         wrap(owner, name)
 
     def unwrap() -> None:
@@ -223,26 +226,15 @@ def main() -> None:
     )
     warm_up = CodesignConfig(mode="controller", starts=1, report_samples=1)
     optimize_design(NOMINAL, *THESIS_GAINS, PROFILE, warm_up)  # numba compilation, caches
-    inside = {"seconds": 0.0}
-    batch = codesign_problem.simulate_batch
-
-    def timed_batch(*args, **kwargs):
-        start = time.perf_counter()
-        try:
-            return batch(*args, **kwargs)
-        finally:
-            inside["seconds"] += time.perf_counter() - start
-
-    codesign_problem.simulate_batch = timed_batch
     profiler = cProfile.Profile(time.process_time) if "--profile" in sys.argv else None
-    parts, unwrap = time_parts() if "--parts" in sys.argv else (None, lambda: None)
+    parts, unwrap = time_parts(PARTS if "--parts" in sys.argv else PARTS[:1])
     if profiler is not None:
         profiler.enable()
     result = optimize_design(NOMINAL, *THESIS_GAINS, PROFILE, config)
     if profiler is not None:
         profiler.disable()
     unwrap()
-    codesign_problem.simulate_batch = batch
+    inside_s = parts["problem.simulate_batch"][1]
     controller = optimize_design(NOMINAL, *THESIS_GAINS, PROFILE,
                                  CodesignConfig(mode="controller"))  # fmt: skip
     m = result.final["margins"]
@@ -272,8 +264,8 @@ def main() -> None:
         f"{sequential:.2f} s; ratio ours/anchor = {result.wall_s / sequential:.2f}"
     )
     print(
-        f"   inside simulate_batch during the co-design: {inside['seconds']:.2f} s; ratio "
-        f"ours/that = {result.wall_s / inside['seconds']:.2f} (goal {GOAL_RATIO:g})"
+        f"   inside simulate_batch during the co-design: {inside_s:.2f} s; ratio "
+        f"ours/that = {result.wall_s / inside_s:.2f} (goal {GOAL_RATIO:g})"
     )
     samples = round(PROFILE.duration_s / config.period_s) + 1
     flops = result.evaluations * samples * bench_cores.DEPLOYED_SAMPLE_FLOPS
@@ -300,9 +292,9 @@ def main() -> None:
         f"{ratio:.2f} x the simulations one by one vs goal {GOAL_RATIO:g}: "
         f"{'goal met' if ratio <= GOAL_RATIO else 'goal missed'}"
     )
-    if parts is not None:
+    if "--parts" in sys.argv:
         print("\nwall time of the co-design's parts (each without the parts it calls):")
-        for label, (seconds, calls) in sorted(parts.items(), key=lambda kv: -kv[1][0]):
+        for label, (seconds, _, calls) in sorted(parts.items(), key=lambda kv: -kv[1][0]):
             print(
                 f"   {label:32s} {seconds:6.2f} s {100 * seconds / result.wall_s:5.1f} % "
                 f"{calls:7d} calls {seconds / max(calls, 1) * 1e3:.3f} ms each"
