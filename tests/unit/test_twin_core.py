@@ -122,6 +122,24 @@ def test_pipelined_advance_gives_the_samples_of_apply(make, delay):
     assert len(unanswered) <= delay + 1
 
 
+@pytest.mark.parametrize("make", [_sftb_twin, _rftb_twin], ids=["sftb", "rftb"])
+def test_loading_the_kernels_leaves_the_twin_as_it_is(make):
+    """load_kernels (the twin node calls it while discovery runs) mid-trial: the samples,
+    the state and the delay line go on exactly as in a twin that never called it."""
+    ref, loaded = make(1), make(1)
+    got, expected = [], []
+    for k in range(30):
+        if k in (0, 7):
+            loaded.load_kernels()
+        expected.append(ref.measure())
+        got.append(loaded.measure())
+        ref.apply(1e-3 * (k % 5))
+        loaded.apply(1e-3 * (k % 5))
+    assert got == expected
+    np.testing.assert_array_equal(loaded.physical_state, ref.physical_state)
+    assert loaded.sample_index == ref.sample_index == 30
+
+
 def test_command_queue_refuses_what_the_twin_cannot_use():
     twin = DiscreteTwin(QUIET, 1e-4, 1)
     twin.advance()  # u_{-1} = 0 is known

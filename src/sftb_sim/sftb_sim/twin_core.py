@@ -405,6 +405,14 @@ class SampledTwin:
         """Sensed pressure of the current sample [Pa] (the same value within a sample)."""
         raise NotImplementedError
 
+    def load_kernels(self) -> None:
+        """Load the compiled kernels a step runs, leaving the twin as it is.
+
+        A process's first call of a compiled kernel takes about a second (numba reads it
+        from its cache and sets up its target), which would otherwise fall on the first
+        sample. A twin without compiled kernels has nothing to load.
+        """
+
     @property
     def plant(self) -> Plant:
         """The current plant (its parameters and noise variance)."""
@@ -536,6 +544,13 @@ class DiscreteTwin(SampledTwin):
 
     def _step(self, command_v: float) -> None:
         advance_kernel(self._ad_t, self._bd, self._x, self._work, self._no_delay, 0, command_v)
+
+    def load_kernels(self) -> None:
+        """Load :func:`measure_kernel` and :func:`advance_kernel` for this twin's array
+        types (a step on scratch copies: the state is unchanged)."""
+        measure_kernel(self._c, self._x, 0.0)
+        x, work = np.zeros_like(self._x), np.zeros_like(self._work)
+        advance_kernel(self._ad_t, self._bd, x, work, self._no_delay, 0, 0.0)
 
     def reset(
         self,

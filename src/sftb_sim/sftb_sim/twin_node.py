@@ -413,9 +413,12 @@ class TwinNode:
         answers a parameter probe (:meth:`_probe`), so a twin restarted after a kill starts.
         """
         deadline = time.monotonic() + ONE_LOOP_DISCOVERY_S
+        for channel in self.channels:  # while discovery runs: not on the first sample
+            channel.twin.load_kernels()
+        self._other_load_cell_publishers()  # at least once, however long the loading took
         while time.monotonic() < deadline:
-            self._other_load_cell_publishers()
             time.sleep(0.05)
+            self._other_load_cell_publishers()
         self._refuse_live_others()
 
     def _other_load_cell_publishers(self) -> None:
