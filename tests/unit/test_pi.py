@@ -52,6 +52,17 @@ def test_step_result_terms():
     assert second.i_term == pytest.approx(10.0 * TS * 4.0, rel=1e-15)
 
 
+def test_loading_the_kernel_leaves_the_law_as_it_is():
+    """load_kernels (the controller node calls it at start-up) between samples changes no
+    output and no state: the same outputs as a law that never called it."""
+    ref, loaded = (PIController(PIConfig(2.0, 10.0, TS, -1.0, 1.0)) for _ in range(2))
+    for k, e in enumerate([3.0, 0.01, -0.2, 0.05, 0.3]):
+        if k in (0, 2):
+            loaded.load_kernels()
+        assert loaded.step(e) == ref.step(e)
+    assert loaded.integral_v == ref.integral_v
+
+
 def test_p_only_when_ki_is_zero():
     ctrl = PIController(PIConfig(0.5, 0.0, TS))
     for e in (1.0, -3.0, 7.0, 0.0):

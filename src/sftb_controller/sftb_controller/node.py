@@ -214,6 +214,7 @@ class ControllerNode:
         node.create_timer(watchdog_check_period(self.watchdog_s), self._watchdog)
         node.create_timer(GRAPH_CHECK_PERIOD_S, self._check_graph)
         node.create_timer(PENDING_RETRY_S, self._retry_pending)
+        self.sup.pi.load_kernels()  # while discovery runs: not on the first sample
         log = node.get_logger()
         log.info(
             f"controller up: mode {self.mode}, period {self.period_s:g} s, delay {self.delay}, "

@@ -318,6 +318,12 @@ class PIController:
         self._config = config
         self._cfg = config.kernel_array()
 
+    def load_kernels(self) -> None:
+        """Load the compiled :func:`pi_step` now (a sample on scratch state: this law is
+        unchanged), so that a process's first sample does not wait about a second for
+        numba to read it from its cache."""
+        pi_step(self._cfg, initial_state(), 0.0)
+
     def reset(self) -> None:
         """Return to rest: zero integral, no last error."""
         self._state[:] = 0.0
