@@ -75,7 +75,13 @@ def test_lockstep_runs_ahead_by_the_delay_and_retransmits_the_unanswered(procs, 
     procs.start("sftb-twin", "--ros-args", "-p", f"delay:={delay}", "-p", "retransmit_s:=0.2",
                 "-p", f"controller:={ros_node.get_fully_qualified_name()}")  # fmt: skip
     got: list = []
-    ros_node.create_subscription(FluidPressure, "/sftb/load_cell", got.append, sample_qos())
+    received = [0.0]  # when the last sample came [s, monotonic]
+
+    def on_sample(msg) -> None:
+        got.append(msg)
+        received[0] = time.monotonic()
+
+    ros_node.create_subscription(FluidPressure, "/sftb/load_cell", on_sample, sample_qos())
     pub = ros_node.create_publisher(ActuatorCommand, "/sftb/command", sample_qos())
     spin_until(ros_node, lambda: pub.get_subscription_count() > 0, what="the twin")
 
@@ -103,6 +109,9 @@ def test_lockstep_runs_ahead_by_the_delay_and_retransmits_the_unanswered(procs, 
     settle(0.3)
     assert set(stamps()) <= {k * period_ns for k in range(out)}
     for answered in range(2):
+        # Between two retransmissions (every 0.2 s, a burst of milliseconds): a burst still
+        # arriving would come before the answer's sample.
+        spin_until(ros_node, lambda: time.monotonic() - received[0] > 0.03, what="a pause")
         got.clear()
         cmd = ActuatorCommand()
         cmd.header.stamp.nanosec = answered * period_ns
