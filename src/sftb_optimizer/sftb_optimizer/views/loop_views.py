@@ -29,7 +29,7 @@ import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from matplotlib.figure import Figure
@@ -320,6 +320,45 @@ def _check(views: Sequence[LoopView]) -> None:
         raise PlotError("views: no design to draw")
 
 
+class _MarginMark(NamedTuple):
+    """Where :func:`bode_figure` marks a margin: at its crossover ``hz`` [Hz], a marker on
+    ``|L|`` at ``mag_db`` [dB] and on ``arg L`` at ``phase_deg`` [deg]; on one panel (the
+    phase's if ``on_phase``) a bar between ``bar`` [deg or dB] and the margin's value ``text``
+    beside the marker (``offset`` [points])."""
+
+    name: str
+    hz: float
+    marker: str
+    mag_db: float
+    phase_deg: float
+    on_phase: bool
+    bar: tuple[float, float]
+    text: str
+    offset: tuple[int, int]
+
+
+def _margin_marks(m: Margins, f_hz: np.ndarray, phase_deg: np.ndarray) -> list[_MarginMark]:
+    """The marks of PM and GM, one per crossover that exists.
+
+    PM: at 0 dB and at the phase there, its bar from the nearest -180 deg line up to it. GM:
+    at ``-GM`` dB, its bar up to 0 dB, and on that -180 deg line.
+    """
+    marks = []
+    for name, hz in (("PM", m.gain_crossover_hz), ("GM", m.phase_crossover_hz)):
+        if hz is None:
+            continue
+        at = float(np.interp(math.log(hz), np.log(f_hz), phase_deg))
+        minus_180 = -180.0 + 360.0 * round((at + 180.0) / 360.0)
+        if name == "PM":
+            mark = _MarginMark(name, hz, "o", 0.0, at, True, (minus_180, at),
+                               f"PM {m.phase_deg:.3g} deg", (6, 6))  # fmt: skip
+        else:
+            mark = _MarginMark(name, hz, "s", -m.gain_db, minus_180, False, (-m.gain_db, 0.0),
+                               f"GM {m.gain_db:.3g} dB", (6, -12))  # fmt: skip
+        marks.append(mark)
+    return marks
+
+
 def bode_figure(views: Sequence[LoopView]) -> Figure:
     """Bode of each design's open loop with its crossover, GM and PM marked.
 
@@ -344,28 +383,15 @@ def bode_figure(views: Sequence[LoopView]) -> Figure:
                         label=view.design.label)  # fmt: skip
         phase = np.degrees(np.unwrap(np.angle(view.open_loop)))
         phase_ax.semilogx(f, phase, color=colour, lw=1.0, label=view.design.label)
-        if m.gain_crossover_hz is not None:
-            fc = m.gain_crossover_hz
-            at = float(np.interp(math.log(fc), np.log(f), phase))
-            minus_180 = -180.0 + 360.0 * round((at + 180.0) / 360.0)
-            mag_ax.plot([fc], [0.0], "o", color=colour, ms=6,
-                        label=f"{view.design.label}: PM")  # fmt: skip
-            phase_ax.plot([fc], [at], "o", color=colour, ms=6,
-                          label=f"{view.design.label}: PM")  # fmt: skip
-            phase_ax.vlines(fc, minus_180, at, color=colour, lw=2.0)
-            phase_ax.annotate(f"PM {m.phase_deg:.3g} deg", (fc, at), xytext=(6, 6),
-                              textcoords="offset points", color=colour, fontsize=8)  # fmt: skip
-        if m.phase_crossover_hz is not None:
-            fp = m.phase_crossover_hz
-            at = float(np.interp(math.log(fp), np.log(f), phase))
-            minus_180 = -180.0 + 360.0 * round((at + 180.0) / 360.0)
-            mag_ax.plot([fp], [-m.gain_db], "s", color=colour, ms=6,
-                        label=f"{view.design.label}: GM")  # fmt: skip
-            mag_ax.vlines(fp, -m.gain_db, 0.0, color=colour, lw=2.0)
-            mag_ax.annotate(f"GM {m.gain_db:.3g} dB", (fp, -m.gain_db), xytext=(6, -12),
-                            textcoords="offset points", color=colour, fontsize=8)  # fmt: skip
-            phase_ax.plot([fp], [minus_180], "s", color=colour, ms=6,
-                          label=f"{view.design.label}: GM")  # fmt: skip
+        for mark in _margin_marks(m, f, phase):
+            label = f"{view.design.label}: {mark.name}"
+            mag_ax.plot([mark.hz], [mark.mag_db], mark.marker, color=colour, ms=6, label=label)
+            phase_ax.plot([mark.hz], [mark.phase_deg], mark.marker, color=colour, ms=6,
+                          label=label)  # fmt: skip
+            ax, y = (phase_ax, mark.phase_deg) if mark.on_phase else (mag_ax, mark.mag_db)
+            ax.vlines(mark.hz, *mark.bar, color=colour, lw=2.0)
+            ax.annotate(mark.text, (mark.hz, y), xytext=mark.offset, textcoords="offset points",
+                        color=colour, fontsize=8)  # fmt: skip
     mag_ax.axhline(0.0, color="0.4", lw=0.8, ls="--")
     low, high = phase_ax.get_ylim()
     for level in np.arange(-180.0 + 360.0 * math.ceil((low + 180.0) / 360.0), high, 360.0):
