@@ -130,11 +130,73 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _add_optimize_parser(sub: argparse._SubParsersAction) -> None:
-    """The ``optimize`` subcommand: the start-design and loop options of ``evaluate``
-    (:func:`_add_start_options`), plus the co-design's own."""
-    from sftb_optimizer.design.codesign import CEILING_SCHEMES, MODES, OBJECTIVES
+def add_codesign_options(parser: argparse.ArgumentParser, *, goal: bool = False) -> None:
+    """Add the co-design options that ``sftb-codesign optimize`` and ``sftb-optimize`` share.
 
+    ``--mode``, ``--objective``, ``--ceilings``, ``--band``, ``--starts``, ``--global``,
+    ``--robust`` and the margin floors ``--min-gm`` and ``--min-pm``, each with the default of
+    :class:`~sftb_optimizer.design.codesign.CodesignConfig`.
+
+    Parameters
+    ----------
+    parser : argparse.ArgumentParser
+        The command's parser.
+    goal : bool
+        Whether the options fill an ``sftb_msgs/Optimize`` goal (``sftb-optimize``) rather
+        than a configuration. A goal's ``robust`` cannot say off (False is the optimizer's
+        choice), so there is no ``--no-robust``; its floor 0 means "not given", so a floor
+        must be a finite number > 0 (offline the configuration checks the floors, naming
+        ``min_gm_db`` / ``min_pm_deg``); its ``starts`` are at most
+        :data:`~sftb_optimizer.trials.checks.MAX_STARTS`.
+    """
+    from sftb_optimizer.design.codesign import CEILING_SCHEMES, MODES, OBJECTIVES
+    from sftb_optimizer.design.sensitivity import BANDS
+    from sftb_optimizer.ros.optimizer_client import number
+    from sftb_optimizer.trials.checks import MAX_STARTS
+
+    # (option, choices, default, help): every default shown in --help
+    for option, choices, default, text in (
+        ("--mode", MODES, "integrated", "design variables: the PI gains (controller) or gains "
+         "and mechanism (integrated, the default)"),
+        ("--objective", OBJECTIVES, "iae", "index to minimise: iae [Pa*s], ise [Pa^2*s], "
+         "itae [Pa*s^2], itse [Pa^2*s^2] (default iae)"),
+        ("--ceilings", CEILING_SCHEMES, "relative", "sensitivity ceilings: factor x the "
+         "Table 1 design's maxima (relative, the default) or the thesis's Table 5 (table5)"),
+        ("--band", BANDS, "hz", "band of the sensitivity maxima: true 1-50 Hz (hz, the "
+         "default) or the thesis's MATLAB grid (thesis)"),
+    ):  # fmt: skip
+        parser.add_argument(option, choices=choices, default=default, help=text)
+    limit = f", 1 to {MAX_STARTS}" if goal else ""
+    parser.add_argument(
+        "--starts", type=int, default=8, metavar="N", help=f"local searches{limit} (default 8)"
+    )
+    parser.add_argument(
+        "--global", dest="global_search", action="store_true",
+        help="run differential evolution before the local searches",
+    )  # fmt: skip
+    chooser = "the optimizer's choice, " if goal else ""
+    parser.add_argument(
+        "--robust",
+        action="store_true" if goal else argparse.BooleanOptionalAction,
+        default=False if goal else None,
+        help=f"hold the margin floor over the manufacturing tolerances (default: {chooser}on "
+        "for deployed loops with a period >= 5e-4 s)",
+    )
+    floor = number(0.0, strict=True) if goal else float
+    parser.add_argument(
+        "--min-gm", type=floor, default=MIN_GAIN_MARGIN_DB, metavar="DB",
+        help=f"gain-margin floor [dB] (default {MIN_GAIN_MARGIN_DB:g})",
+    )  # fmt: skip
+    parser.add_argument(
+        "--min-pm", type=floor, default=MIN_PHASE_MARGIN_DEG, metavar="DEG",
+        help=f"phase-margin floor [deg] (default {MIN_PHASE_MARGIN_DEG:g})",
+    )  # fmt: skip
+
+
+def _add_optimize_parser(sub: argparse._SubParsersAction) -> None:
+    """The ``optimize`` subcommand: the co-design options (:func:`add_codesign_options`), the
+    start-design and loop options of ``evaluate`` (:func:`_add_start_options`) and its
+    outputs."""
     op = sub.add_parser(
         "optimize",
         help="co-design the PI gains (controller) or gains and mechanism (integrated)",
@@ -144,45 +206,10 @@ def _add_optimize_parser(sub: argparse._SubParsersAction) -> None:
         "stderr, summary on stdout. Exit 0: every constraint verified; 1: infeasible "
         "(least-violating design), failed or interrupted (best design so far); 2: bad input.",
     )
-    op.add_argument(
-        "--mode", choices=MODES, default="integrated",
-        help="design variables: the PI gains (controller) or gains and mechanism (integrated, "
-        "the default)",
-    )  # fmt: skip
+    add_codesign_options(op)
     _add_start_options(
         op, set_prefix="start design: ", params_help="start design: ROS-style YAML params file"
     )
-    op.add_argument(
-        "--objective", choices=OBJECTIVES, default="iae", help="index to minimise (default iae)"
-    )
-    op.add_argument(
-        "--ceilings", choices=CEILING_SCHEMES, default="relative",
-        help="sensitivity ceilings: factor x the Table 1 design's maxima (relative, the "
-        "default) or the thesis's Table 5 (table5)",
-    )  # fmt: skip
-    op.add_argument(
-        "--band", choices=("hz", "thesis"), default="hz",
-        help="band of the sensitivity maxima: true 1-50 Hz (hz, the default) or the thesis's "
-        "MATLAB grid (thesis)",
-    )  # fmt: skip
-    op.add_argument("--starts", type=int, default=8, metavar="N", help="local searches (default 8)")
-    op.add_argument(
-        "--global", dest="global_search", action="store_true",
-        help="run differential evolution before the local searches",
-    )  # fmt: skip
-    op.add_argument(
-        "--robust", action=argparse.BooleanOptionalAction, default=None,
-        help="hold the margin floor over the manufacturing tolerances (default: on for "
-        "deployed loops with a period >= 5e-4 s)",
-    )  # fmt: skip
-    op.add_argument(
-        "--min-gm", type=float, default=MIN_GAIN_MARGIN_DB, metavar="DB",
-        help=f"gain-margin floor [dB] (default {MIN_GAIN_MARGIN_DB:g})",
-    )  # fmt: skip
-    op.add_argument(
-        "--min-pm", type=float, default=MIN_PHASE_MARGIN_DEG, metavar="DEG",
-        help=f"phase-margin floor [deg] (default {MIN_PHASE_MARGIN_DEG:g})",
-    )  # fmt: skip
     op.add_argument("--json", action="store_true", help="print the full result as one JSON object")
     op.add_argument("--out", metavar="FILE", help="write the full result as JSON to FILE")
     op.add_argument(

@@ -21,7 +21,7 @@ import sys
 import time
 from typing import Any
 
-from sftb_controller.analysis.margins import MIN_GAIN_MARGIN_DB, MIN_PHASE_MARGIN_DEG
+from sftb_optimizer.cli.codesign_cli import add_codesign_options
 from sftb_optimizer.ros.optimizer_client import (
     Parser,
     ServerWatch,
@@ -30,7 +30,6 @@ from sftb_optimizer.ros.optimizer_client import (
     chirp_profile,
     client_node,
     node_path,
-    number,
     print_json,
     wait_for_optimizer,
 )
@@ -44,10 +43,8 @@ ANSWER_S = 30.0
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """Command-line interface of ``sftb-optimize``; defaults as ``sftb-codesign optimize``."""
-    from sftb_optimizer.design.codesign import CEILING_SCHEMES, MODES, OBJECTIVES
-    from sftb_optimizer.design.sensitivity import BANDS
-
+    """Command-line interface of ``sftb-optimize``: the co-design options of ``sftb-codesign
+    optimize`` for a goal (:func:`~sftb_optimizer.cli.codesign_cli.add_codesign_options`)."""
     parser = Parser(
         prog=PROG,
         description="Co-design the PI gains (controller) or the gains and the mechanism "
@@ -59,50 +56,7 @@ def build_parser() -> argparse.ArgumentParser:
         "(another run in progress); 2: bad input, no optimizer, or no result in time. "
         "Example: sftb-optimize --mode controller --starts 2 --push",
     )
-    parser.add_argument(
-        "--mode", choices=MODES, default="integrated",
-        help="design variables: the PI gains (controller) or gains and mechanism (integrated, "
-        "the default)",
-    )  # fmt: skip
-    parser.add_argument(
-        "--objective", choices=OBJECTIVES, default="iae",
-        help="index to minimise: iae [Pa*s], ise [Pa^2*s], itae [Pa*s^2], itse [Pa^2*s^2] "
-        "(default iae)",
-    )  # fmt: skip
-    parser.add_argument(
-        "--ceilings", choices=CEILING_SCHEMES, default="relative",
-        help="sensitivity ceilings: factor x the Table 1 design's maxima (relative, the "
-        "default) or the thesis's Table 5 (table5)",
-    )  # fmt: skip
-    parser.add_argument(
-        "--band", choices=BANDS, default="hz",
-        help="band of the sensitivity maxima: true 1-50 Hz (hz, the default) or the thesis's "
-        "MATLAB grid (thesis)",
-    )  # fmt: skip
-    parser.add_argument(
-        "--starts",
-        type=int,
-        default=8,
-        metavar="N",
-        help=f"local searches, 1 to {MAX_STARTS} (default 8)",
-    )
-    parser.add_argument(
-        "--global", dest="global_search", action="store_true",
-        help="run differential evolution before the local searches",
-    )  # fmt: skip
-    parser.add_argument(
-        "--robust", action="store_true",
-        help="hold the margin floor over the uncertainty set (default: the optimizer's "
-        "choice, on for deployed loops with a period >= 5e-4 s)",
-    )  # fmt: skip
-    parser.add_argument(
-        "--min-gm", type=number(0.0, strict=True), default=MIN_GAIN_MARGIN_DB, metavar="DB",
-        help=f"gain-margin floor [dB] (default {MIN_GAIN_MARGIN_DB:g})",
-    )  # fmt: skip
-    parser.add_argument(
-        "--min-pm", type=number(0.0, strict=True), default=MIN_PHASE_MARGIN_DEG, metavar="DEG",
-        help=f"phase-margin floor [deg] (default {MIN_PHASE_MARGIN_DEG:g})",
-    )  # fmt: skip
+    add_codesign_options(parser, goal=True)
     parser.add_argument(
         "--push", action="store_true",
         help="leave the gains on the controller when the design is verified (default: the "
