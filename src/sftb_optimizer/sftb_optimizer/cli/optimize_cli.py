@@ -33,7 +33,7 @@ from sftb_optimizer.ros.optimizer_client import (
     print_json,
     wait_for_optimizer,
 )
-from sftb_optimizer.trials.checks import MAX_STARTS, MAX_TRIAL_DURATION_S
+from sftb_optimizer.trials.checks import MAX_STARTS
 from sftb_sim.contracts import OPTIMIZE_ACTION
 
 PROG = "sftb-optimize"
@@ -344,8 +344,6 @@ def main(argv: list[str] | None = None) -> int:
     profile = chirp_profile(parser, args)
     if not 1 <= args.starts <= MAX_STARTS:
         parser.error(f"--starts: must be 1 to {MAX_STARTS} (got {args.starts})")
-    if profile.duration_s > MAX_TRIAL_DURATION_S:
-        parser.error(f"--duration: at most {MAX_TRIAL_DURATION_S:g} s (got {args.duration:g})")
     node_name = node_path(args.optimizer)
     from rclpy.action import ActionClient
 

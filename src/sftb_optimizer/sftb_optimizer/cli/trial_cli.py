@@ -33,7 +33,6 @@ from sftb_optimizer.ros.optimizer_client import (
 )
 from sftb_optimizer.trials.checks import (
     LOCKSTEP_EXPECTED_STEPS_PER_S,
-    MAX_TRIAL_DURATION_S,
     MAX_TRIAL_ID_CHARS,
     RATE_PARAMETER,
     TrialRequestError,
@@ -193,8 +192,6 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     profile = chirp_profile(parser, args)
-    if profile.duration_s > MAX_TRIAL_DURATION_S:
-        parser.error(f"--duration: at most {MAX_TRIAL_DURATION_S:g} s (got {args.duration:g})")
     if (args.kp is None) != (args.ki is None):
         parser.error(f"{'--ki' if args.ki is None else '--kp'}: give both gains or neither")
     node_name = node_path(args.optimizer)

@@ -19,6 +19,7 @@ from contextlib import contextmanager
 from typing import Any, NoReturn
 
 from sftb_controller.chirp import CHIRP_KINDS, ChirpError, ChirpProfile, thesis_chirp
+from sftb_optimizer.trials.checks import MAX_TRIAL_DURATION_S
 from sftb_sim.contracts import DEFAULT_NAMESPACE, OPTIMIZER_NODE, qualified_name
 from sftb_sim.rosutil import add_server_option, apply_network_defaults, message_to_dict
 
@@ -165,7 +166,8 @@ def add_chirp_options(parser: argparse.ArgumentParser) -> None:
 
 
 def chirp_profile(parser: argparse.ArgumentParser, args: argparse.Namespace) -> ChirpProfile:
-    """The validated profile of :func:`add_chirp_options`' options.
+    """The validated profile of :func:`add_chirp_options`' options, no longer than the
+    optimizer runs a trial (:data:`~sftb_optimizer.trials.checks.MAX_TRIAL_DURATION_S`).
 
     Parameters
     ----------
@@ -180,7 +182,7 @@ def chirp_profile(parser: argparse.ArgumentParser, args: argparse.Namespace) -> 
         The profile.
     """
     try:
-        return ChirpProfile(
+        profile = ChirpProfile(
             kind=args.kind,
             f0_hz=args.f0,
             f1_hz=args.f1,
@@ -194,6 +196,9 @@ def chirp_profile(parser: argparse.ArgumentParser, args: argparse.Namespace) -> 
     except ChirpError as exc:
         field, _, rule = str(exc).partition(": ")
         parser.error(f"{CHIRP_OPTIONS.get(field, field)}: {field} {rule}")
+    if profile.duration_s > MAX_TRIAL_DURATION_S:
+        parser.error(f"--duration: at most {MAX_TRIAL_DURATION_S:g} s (got {args.duration:g})")
+    return profile
 
 
 def node_path(name: str) -> str:
