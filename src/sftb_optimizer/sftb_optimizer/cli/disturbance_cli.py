@@ -13,6 +13,7 @@ anything runs, exit 2.
 from __future__ import annotations
 
 import argparse
+import functools
 import sys
 import time
 
@@ -44,19 +45,28 @@ COLUMNS = {
 }
 
 
+#: Signal kind -> the value form of its option and the sftb_msgs/DisturbanceSignal fields
+#: its numbers fill (a periodic signal's phase may be left out).
+_SIGNAL_FORMS = {
+    "step": ("NAME=TIME_S:HEIGHT", ("time_s", "height")),
+    "periodic": ("NAME=RPM:AMPLITUDE[:PHASE_RAD]", ("rpm", "amplitude", "phase_rad")),
+}
+#: Numeric fields of sftb_msgs/DisturbanceSignal.
+_SIGNAL_FIELDS = ("time_s", "height", "rpm", "amplitude", "phase_rad")
+
+
 def _signal(text: str, kind: str) -> dict:
     """``NAME=A:B[:C]`` -> the fields of one sftb_msgs/DisturbanceSignal, checked by the rules
     every input has (finite values, rpm >= 0); the twin's inputs are checked by the optimizer."""
     from sftb_sim.chain import DescriptionError, signal_from_msg
 
     name, sep, values = text.partition("=")
-    keys = ("time_s", "height") if kind == "step" else ("rpm", "amplitude", "phase_rad")
+    form, keys = _SIGNAL_FORMS[kind]
     try:
         numbers = [float(v) for v in values.split(":")]
     except ValueError:
         numbers = []
     if not (sep and name and len(keys) - (kind == "periodic") <= len(numbers) <= len(keys)):
-        form = "NAME=TIME_S:HEIGHT" if kind == "step" else "NAME=RPM:AMPLITUDE[:PHASE_RAD]"
         raise argparse.ArgumentTypeError(f"--{kind}: expected {form} (got {text!r})")
     fields = {"name": name, "kind": kind, **dict(zip(keys, numbers, strict=False))}
     try:
@@ -64,10 +74,6 @@ def _signal(text: str, kind: str) -> dict:
     except DescriptionError as exc:
         raise argparse.ArgumentTypeError(f"--{kind} {name}: {exc}") from None
     return fields
-
-
-#: Numeric fields of sftb_msgs/DisturbanceSignal.
-_SIGNAL_FIELDS = ("time_s", "height", "rpm", "amplitude", "phase_rad")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -93,18 +99,17 @@ def build_parser() -> argparse.ArgumentParser:
         help="trial duration [s]; given, only the --step/--periodic signals act (default: the "
         "description's nominal trial, its signals replaced by the ones given)",
     )  # fmt: skip
-    parser.add_argument(
-        "--step", action="append", default=[], type=lambda t: _signal(t, "step"),
-        metavar="NAME=TIME_S:HEIGHT",
-        help="a step input [s, m or N], e.g. sample_entry=1.0:1e-4 (the sample enters at 1 s, "
-        "0.1 mm); NAME an input of the twin's description (repeatable)",
-    )  # fmt: skip
-    parser.add_argument(
-        "--periodic", action="append", default=[], type=lambda t: _signal(t, "periodic"),
-        metavar="NAME=RPM:AMPLITUDE[:PHASE_RAD]",
-        help="a periodic input [1/min, m or N, rad], e.g. roller_runout=80:2e-5 (20 um at "
-        "80 RPM, the RFTB's max_rpm); NAME an input of the twin's description (repeatable)",
-    )  # fmt: skip
+    for kind, text in (
+        ("step", "a step input [s, m or N], e.g. sample_entry=1.0:1e-4 (the sample enters at "
+         "1 s, 0.1 mm)"),
+        ("periodic", "a periodic input [1/min, m or N, rad], e.g. roller_runout=80:2e-5 (20 um "
+         "at 80 RPM, the RFTB's max_rpm)"),
+    ):  # fmt: skip
+        parser.add_argument(
+            f"--{kind}", action="append", default=[], type=functools.partial(_signal, kind=kind),
+            metavar=_SIGNAL_FORMS[kind][0],
+            help=f"{text}; NAME an input of the twin's description (repeatable)",
+        )  # fmt: skip
     parser.add_argument(
         "--seed", type=int, default=0, help="noise seed (channel i: seed + i; default 0)"
     )
