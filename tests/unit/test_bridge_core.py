@@ -537,6 +537,17 @@ def test_driver_whose_vendor_library_fails_to_load(monkeypatch):
         import_driver("labjack.ljm", "labjack-ljm", "labjack")
 
 
+def assert_silence_is_then_a_fault(core: BridgeCore, trip_s: float, before_any: str) -> None:
+    """After the first input (which cleared the routine trip), silence until ``trip_s`` [s]
+    trips the watchdog again as a fault, its message without the ``before_any`` note."""
+    (change,) = core.drain_changes()
+    assert not change.active
+    assert core.check(trip_s) == Outgoing(0.0, True)
+    (change,) = core.drain_changes()
+    assert change.active and not change.routine
+    assert before_any not in change.message
+
+
 def test_command_silence_before_any_command_is_routine_after_one_a_fault():
     """At start the controller is not up yet: the command watchdog trips (safe value sent
     all the same) but the change is routine (logged at INFO); once a command arrived, the
@@ -548,12 +559,7 @@ def test_command_silence_before_any_command_is_routine_after_one_a_fault():
     assert change.message.startswith("no command from the controller for 0.02 s")
     assert "no command received yet" in change.message
     assert core.on_command(0.5, 0.021) == Outgoing(0.5, False)
-    (change,) = core.drain_changes()
-    assert not change.active
-    assert core.check(0.041) == Outgoing(0.0, True)
-    (change,) = core.drain_changes()
-    assert change.active and not change.routine
-    assert "no command received yet" not in change.message
+    assert_silence_is_then_a_fault(core, 0.041, "no command received yet")
 
 
 def test_command_silence_after_only_safe_commands_is_routine():
@@ -577,9 +583,4 @@ def test_rig_silence_before_any_sample_is_routine_after_one_a_fault():
     assert change.fault is Fault.RIG_SILENT and change.active and change.routine
     assert "no sample received yet since start" in change.message
     assert core.on_reading(ok(3.0), 0.031) == 16.0
-    (change,) = core.drain_changes()
-    assert not change.active
-    assert core.check(0.062) == Outgoing(0.0, True)
-    (change,) = core.drain_changes()
-    assert change.active and not change.routine
-    assert "no sample received yet" not in change.message
+    assert_silence_is_then_a_fault(core, 0.062, "no sample received yet")
