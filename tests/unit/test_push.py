@@ -11,6 +11,7 @@ import pytest
 
 from sftb_optimizer.design.codesign import CodesignConfig
 from sftb_optimizer.trials.checks import loop_topics, recording_mismatch, trial_episode
+from sftb_optimizer.trials.live_trial import EpisodeStates
 from sftb_optimizer.trials.push import (
     RIG_IAE_NOISE_FACTOR,
     RIG_TOLERANCE,
@@ -116,12 +117,30 @@ def test_loop_topics_are_each_channels_and_the_clock():
     ]
 
 
-def test_the_trials_episode_starts_at_its_own_last_sample_zero():
-    received = [(0, 5.0), (1, 4.0), (0, 3.0), (0, 9.0), (1, 2.0), (1, 7.0), (2, 1.0)]
-    # an earlier episode (first error 5), the trial's own (3), a watchdog answer to 0 (9)
-    assert trial_episode(received, 3.0) == {0: 3.0, 1: 2.0, 2: 1.0}
-    assert trial_episode([(0, math.nan), (1, 1.0)], math.nan) == {0: math.nan, 1: 1.0}
-    assert trial_episode([(1, 1.0)], 3.0) == {1: 1.0}  # no start: from the first state
+def test_the_trials_episode_is_the_one_that_starts_last():
+    a, b = "load_cell#1", "load_cell#2"
+    received = [
+        (0, a, 5.0), (1, a, 4.0),  # an earlier episode
+        (0, a, math.nan),  # the watchdog's routine answer to its held sample 0
+        (0, b, 3.0), (0, b, 9.0), (1, b, 2.0), (1, b, 7.0), (2, b, 1.0),  # the trial, resent
+        (2, b, math.nan),  # the watchdog's answer after the trial's last sample
+    ]  # fmt: skip
+    assert trial_episode(received) == {0: 3.0, 1: 2.0, 2: 1.0}
+    assert trial_episode([(1, a, 1.0)]) == {}  # no start: no episode
+    # The same episode from sample 0 again after later samples (a restarted twin): over.
+    assert trial_episode([(0, a, 1.0), (1, a, 2.0), (0, a, 3.0)]) == {0: 3.0}
+
+
+def test_a_routine_watchdog_answer_before_the_trial_is_not_its_sample_0():
+    """Seen in the demo: the controller's watchdog answered the held twin's start-up sample 0
+    (episode 1) just after the trial's reset; the trial (episode 2) must not take it."""
+    episode = EpisodeStates()
+    episode.add(0, "load_cell#1", "safe answer of episode 1")
+    for k in range(3):
+        episode.add(k, "load_cell#2", f"trial sample {k}")
+    episode.add(1, "load_cell#1", "late state of episode 1")
+    assert episode.frame_id == "load_cell#2"
+    assert episode.states == {0: "trial sample 0", 1: "trial sample 1", 2: "trial sample 2"}
 
 
 def test_a_recording_without_every_sample_is_named():

@@ -9,8 +9,8 @@ through the real twin and controller processes:
 3. the twin's ``reset`` (noise re-seeded, ``run_steps = N + 1``) -> sample 0 stamped 0;
 4. the controller's ``controller_state`` for stamps ``0 .. N*period`` is collected (one per
    stamp: lockstep retransmissions are answered twice with the same values). The trial is
-   the episode that starts at stamp 0 after the reset request; states that arrive earlier
-   (the previous episode, in order from the same writer) are dropped.
+   the episode (the samples' frame id, which the controller echoes) that starts last;
+   states of earlier episodes are dropped (:class:`.live_trial.EpisodeStates`).
 
 A chain twin (``sftb-twin -p model:=rftb``) has one controller per channel ``<c>``, started
 in the namespace ``<namespace>/<c>`` (node ``<namespace>/<c>/controller``);
@@ -33,6 +33,7 @@ import numpy as np
 
 from sftb_controller.chirp import ChirpProfile
 from sftb_optimizer.trials.live_trial import (
+    EpisodeStates,
     LiveLoopError,
     LiveTrial,
     RigProgress,
@@ -45,7 +46,12 @@ from sftb_sim.contracts import (
     SOURCE_PARAMETER,
 )
 from sftb_sim.rosutil import PUBLISHER_DISCOVERY_S
-from sftb_sim.sample_time import last_sample_index, period_ns_from_s, time_from_stamp_ns
+from sftb_sim.sample_time import (
+    header_stamp_ns,
+    last_sample_index,
+    period_ns_from_s,
+    time_from_stamp_ns,
+)
 
 if TYPE_CHECKING:  # the design code (numba) loads only when a disturbance trial runs
     from sftb_optimizer.design.disturbance import DisturbanceTrial
@@ -211,7 +217,7 @@ class _StateCollector:
 
         from sftb_msgs.msg import ControllerState
 
-        self.states: dict[int, object] = {}
+        self._episode = EpisodeStates()
         self.until_ns: int | None = None  # collecting stamps up to this one; None: idle
         self.abort_reason = ""  # a fault of abort_fault_codes() seen during the episode
         self._abort_codes = abort_fault_codes()
@@ -231,11 +237,16 @@ class _StateCollector:
 
         ``on_full()`` is called (from the executor) when the last of them arrives.
         """
-        self.states = {}
+        self._episode = EpisodeStates()
         self.until_ns = until_ns
         self.abort_reason = ""
         self._count, self._on_full = count, on_full
         self.last_wall = time.monotonic()
+
+    @property
+    def states(self) -> dict[int, object]:
+        """The states of the trial's episode so far, by stamp [ns]."""
+        return self._episode.states
 
     @property
     def full(self) -> bool:
@@ -245,16 +256,14 @@ class _StateCollector:
     def _on_state(self, msg) -> None:
         if self.until_ns is None:
             return
-        stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
-        if stamp == 0 and self.states.keys() - {0}:
-            # The trial's sample 0: everything before it belongs to the previous episode (the
-            # controller's states arrive in order from one writer).
-            self.states = {}
+        stamp = header_stamp_ns(msg)
         if msg.fault_code in self._abort_codes and not self.abort_reason:
             name = self._abort_codes[msg.fault_code]
             self.abort_reason = f"controller fault {name}: {msg.fault_text or 'no reason given'}"
         if stamp <= self.until_ns:
-            self.states.setdefault(stamp, msg)
+            # The controller's states arrive in order from one writer: the trial's episode
+            # is the one that starts last.
+            self._episode.add(stamp, msg.header.frame_id, msg)
             self.last_wall = time.monotonic()
             if len(self.states) == self._count:
                 self._on_full()

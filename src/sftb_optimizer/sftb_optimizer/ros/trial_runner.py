@@ -255,8 +255,8 @@ class TrialRunner:
         received = sorted(
             read_messages(path, [topic], written=True), key=lambda m: m.publish_time_ns
         )
-        states = [(m.log_time_ns, m.message.error_pa) for m in received]
-        self._compare(result, trial, trial_episode(states, float(trial.e[0])), topic)
+        states = [(m.log_time_ns, m.message.header.frame_id, m.message.error_pa) for m in received]
+        self._compare(result, trial, trial_episode(states), topic)
 
     def check_rig_recording(self, result, trial: LiveTrial, path: Path) -> None:
         """Fail ``result`` unless the recording as written so far holds every controller state

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from sftb_controller.chirp import ChirpProfile
+from sftb_optimizer.trials.live_trial import EpisodeStates
 from sftb_sim.sample_time import last_sample_index, period_ns_from_s
 
 #: Longest trial a request may ask for [s]: a trial's samples are held in memory and in
@@ -411,36 +412,28 @@ def loop_topics(namespace: str, channels: list[str]) -> list[str]:
     return ["/clock", *(p + n for p in prefixes for n in names)]
 
 
-def trial_episode(received: list[tuple[int, float]], first_error: float) -> dict[int, float]:
-    """The lockstep trial's own controller states among a recording's, by stamp.
-
-    The trial's episode starts at the last state stamped 0 that is the trial's own (the
-    error ``first_error`` [Pa] of its first sample): before it the recording may hold
-    earlier episodes with the same stamps and a twin held at sample 0 answered again and
-    again, after it the watchdog's safe answer to sample 0 when the loop stalls there (both
-    seen in CI). In the episode, the first state per stamp, as the trial took it.
+def trial_episode(received: list[tuple[int, str, float]]) -> dict[int, float]:
+    """The lockstep trial's own controller states among a recording's, by stamp: those of
+    the episode that starts last (:class:`~sftb_optimizer.trials.live_trial.EpisodeStates`,
+    the rule by which the live trial took them). Before it the recording may hold earlier
+    episodes with the same stamps (e.g. a twin held at sample 0, answered again and again),
+    after its samples the watchdog's safe answer to the last one (both seen in CI).
 
     Parameters
     ----------
     received
-        ``(stamp [ns], error [Pa])`` of the recorded states, in the order published.
-    first_error
-        The trial's first error [Pa] (NaN matches NaN).
+        ``(stamp [ns], frame id, error [Pa])`` of the recorded states, in the order
+        published.
 
     Returns
     -------
     dict
         Stamp [ns] -> error [Pa].
     """
-
-    def trials_own(e: float) -> bool:
-        return e == first_error or (math.isnan(e) and math.isnan(first_error))
-
-    starts = [i for i, (stamp, e) in enumerate(received) if stamp == 0 and trials_own(e)]
-    recorded: dict[int, float] = {}
-    for stamp, e in received[starts[-1] if starts else 0 :]:
-        recorded.setdefault(stamp, e)
-    return recorded
+    episode = EpisodeStates()
+    for stamp, frame_id, error in received:
+        episode.add(stamp, frame_id, error)
+    return episode.states
 
 
 def recording_mismatch(

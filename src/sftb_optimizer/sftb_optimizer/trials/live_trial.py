@@ -39,6 +39,31 @@ class LiveTrial:
     """The first of them: its stamp [ns], fault code and text ("" when none)."""
 
 
+class EpisodeStates:
+    """The controller states of the newest lockstep episode, by stamp [ns], fed in the order
+    the controller published them.
+
+    A state's episode is its header's frame id (the twin's ``load_cell#<episode>``, which the
+    controller echoes). A state stamped 0 of another episode than the one held, or stamped 0
+    after later stamps of it, starts the collection over: the trial is the episode that
+    starts last (an earlier episode's states come first, e.g. the controller's routine
+    watchdog answer to a held twin's last sample). States of other episodes are dropped, and
+    the first state per stamp is kept (a lockstep retransmission is answered again).
+    """
+
+    def __init__(self) -> None:
+        self.states: dict[int, object] = {}
+        self.frame_id: str | None = None
+
+    def add(self, stamp_ns: int, frame_id: str, state: object) -> None:
+        """Take one state (stamp [ns], its header's frame id, the state or its value)."""
+        if stamp_ns == 0 and (frame_id != self.frame_id or self.states.keys() - {0}):
+            self.states, self.frame_id = {}, frame_id
+        elif frame_id != self.frame_id:
+            return
+        self.states.setdefault(stamp_ns, state)
+
+
 def _origins(states: list, profile: ChirpProfile) -> list[int]:
     """Indices of the states that can be a rig trial's first sample: answered without a
     fault, with the profile's reference at t = 0."""
