@@ -7,6 +7,7 @@ import re
 import numpy as np
 import pytest
 from conftest import spin_until
+from test_rig import realtime
 
 
 def set_params(node, target: str, **values):
@@ -130,7 +131,10 @@ def test_realtime_mode_runs_on_the_wall_clock(procs, ros_node):
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import FluidPressure
 
-    procs.start("sftb-twin", "--ros-args", "-p", "mode:=realtime", "-p", "period:=0.002")
+    # Under SCHED_FIFO where permitted, as real-time work runs (README): at normal priority a
+    # loaded machine ran the 2-ms timer late enough to miss 13 % of its steps (CI, 2026-12-25).
+    procs.start("sftb-twin", *realtime(), "--ros-args", "-p", "mode:=realtime",
+                "-p", "period:=0.002")  # fmt: skip
     got: list = []
     ros_node.create_subscription(
         FluidPressure, "/sftb/load_cell", got.append,
