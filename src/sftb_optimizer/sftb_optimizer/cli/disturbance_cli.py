@@ -51,8 +51,8 @@ _SIGNAL_FORMS = {
     "step": ("NAME=TIME_S:HEIGHT", ("time_s", "height")),
     "periodic": ("NAME=RPM:AMPLITUDE[:PHASE_RAD]", ("rpm", "amplitude", "phase_rad")),
 }
-#: Numeric fields of sftb_msgs/DisturbanceSignal.
-_SIGNAL_FIELDS = ("time_s", "height", "rpm", "amplitude", "phase_rad")
+#: Numeric fields of sftb_msgs/DisturbanceSignal (those of every kind).
+_SIGNAL_FIELDS = tuple(f for _, fields in _SIGNAL_FORMS.values() for f in fields)
 
 
 def _signal(text: str, kind: str) -> dict:
