@@ -86,6 +86,12 @@ if [ "$(cat "$STAMPS/build" 2>/dev/null)" != "$build_hash" ] || [ ! -d "$WS/inst
   echo "$build_hash" > "$STAMPS/build"
 fi
 
+# The project's modules byte-compiled next to their sources (git-ignored __pycache__): an
+# environment with PYTHONDONTWRITEBYTECODE set (as some CI images have) would otherwise
+# compile them again in every process, 0.2-0.3 s of each node's and CLI's start. Only
+# changed files are compiled; a file edited later is still read from its source.
+"$PY" -m compileall -q "$ROOT/src" "$ROOT/tests/support"
+
 # numba's on-disk cache of a jitted loop does not notice edits to the kernels it inlines
 # from other modules (pi.py, twin_core.py, metrics.py): drop it whenever any source changed.
 mapfile -t py_sources < <(cd "$ROOT" && find src -name '*.py' | sort)
