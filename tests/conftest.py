@@ -1,7 +1,8 @@
 """Shared fixtures: an isolated ROS environment and processes cleaned up by PID.
 
 The folder says the kind: ``tests/unit`` starts no ROS process, every test in ``tests/ros``
-gets the ``ros`` marker here (its loops run on the wall clock: one at a time), and
+gets the ``ros`` marker here (its loops run on the wall clock: one at a time, except the
+``sim_time`` ones, two at a time), and
 ``tests/support`` holds the fakes, peers and checks both use (on the path by pyproject).
 """
 
@@ -50,8 +51,17 @@ def console_scripts() -> dict[str, str]:
 # its profiles file once, when the process creates its first participant).
 apply_network_defaults()
 
-# One DDS domain per test session, so concurrent runs on a machine don't see each other.
-SESSION_DOMAIN_ID = str(random.Random(os.getpid()).randrange(100, 200))
+
+def session_domain_id() -> str:
+    """One DDS domain per test session and per pytest-xdist worker of it, so concurrent runs
+    on a machine, and the workers of one run, don't see each other."""
+    workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+    worker = int(os.environ.get("PYTEST_XDIST_WORKER", "gw0").removeprefix("gw"))
+    run = os.environ.get("PYTEST_XDIST_TESTRUNUID") or str(os.getpid())
+    return str(random.Random(run).randrange(100, 201 - workers, workers) + worker)
+
+
+SESSION_DOMAIN_ID = session_domain_id()
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:

@@ -12,6 +12,8 @@ import math
 import pytest
 from conftest import spin_until
 
+pytestmark = pytest.mark.sim_time
+
 KP, KI = 7e-8, 7e-7  # GM 18.7 dB, PM 53 deg at 1e-4 s (above the 6 dB / 45 deg floors)
 DRIVER = "/sftb_test_driver"  # the ros_node fixture: the test plays the twin
 TS_NS = 100_000

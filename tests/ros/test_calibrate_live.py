@@ -14,7 +14,7 @@ from conftest import spin_until
 
 from sftb_sim.plant import PlantParameters, load_params_file, write_params_file
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.sim_time]
 
 #: The rig: the nominal twin with four parameters off by 8-15 %.
 TRUE = {"sensor_gain": 1.10, "b1": 115.0, "k12": 19_600.0, "b2": 880.0}

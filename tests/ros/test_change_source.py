@@ -8,7 +8,11 @@ import signal
 import socket
 import subprocess
 
+import pytest
+
 from sftb_optimizer.ros.live import LoopClient
+
+pytestmark = pytest.mark.sim_time
 
 
 def test_verdicts_are_logged_with_the_clients_declared_source(procs, ros_node, ros_env) -> None:

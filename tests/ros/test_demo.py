@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.sim_time]
 
 RUN = Path(__file__).resolve().parents[2] / "ros_ws" / "run"
 RUNS = ("thesis/controller", "thesis/integrated", "defaults/controller", "defaults/integrated")

@@ -7,7 +7,10 @@ from __future__ import annotations
 import json
 import subprocess
 
+import pytest
 from conftest import spin_until
+
+pytestmark = pytest.mark.sim_time
 
 PERIOD_S = 1e-3  # the RFTB's loop is slow: 1 ms keeps the 2.5-s nominal trial at 2501 samples
 

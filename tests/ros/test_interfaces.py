@@ -10,6 +10,8 @@ from ros_peer import fill, load_type  # tests/ is on sys.path (rootdir conftest)
 
 from sftb_sim.rosutil import dict_to_message, message_to_dict
 
+pytestmark = pytest.mark.sim_time
+
 MESSAGES = [
     "Setpoint",
     "ActuatorCommand",

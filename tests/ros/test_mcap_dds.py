@@ -4,6 +4,7 @@ mcap-ros2-support and rosbags."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from mcap.reader import make_reader
 from rosbags.highlevel import AnyReader
 from rosbags.rosbag2 import Reader as RosbagsReader
@@ -12,6 +13,8 @@ from sftb_optimizer.recording import mcap_format
 from sftb_optimizer.recording.mcap_io import TrialRecording
 from sftb_optimizer.recording.mcap_read import read_messages, read_metadata
 from sftb_sim.rosutil import message_to_dict
+
+pytestmark = pytest.mark.sim_time
 
 
 def sample_messages():

@@ -10,6 +10,8 @@ import subprocess
 import pytest
 from conftest import spin_until
 
+pytestmark = pytest.mark.sim_time
+
 #: The ROS client library's own parameters, not the node's.
 RCL_OWN = {"use_sim_time", "start_type_description_service"}
 #: A unit in brackets, the choices (a|b), or what a name or path parameter names.

@@ -13,6 +13,8 @@ from conftest import spin_until
 
 from sftb_optimizer.ros.live import wait_known_by
 
+pytestmark = pytest.mark.sim_time
+
 KP, KI = 7e-8, 7e-7  # GM 18.7 dB, PM 53 deg at 1e-4 s
 SEED = 3
 

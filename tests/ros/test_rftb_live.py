@@ -19,6 +19,8 @@ from sftb_sim.chain import (
     load_description,
 )
 
+pytestmark = pytest.mark.sim_time
+
 PERIOD_S = RFTB_PERIOD_S  # the RFTB's loop is slow ("tenths of a second")
 KP, KI = RFTB_GAINS  # the description's nominal gains, stable at this period
 SEED = 5

@@ -13,6 +13,8 @@ import pytest
 from conftest import LOOP_KI as KI
 from conftest import LOOP_KP as KP
 
+pytestmark = pytest.mark.sim_time
+
 SHORT = ("--duration", "0.2")  # a 0.2-s chirp: 2001 samples at the default 1e-4 s
 
 

@@ -10,6 +10,10 @@ import signal
 import subprocess
 import time
 
+import pytest
+
+pytestmark = pytest.mark.sim_time
+
 
 def pids_started(text: str) -> dict[str, int]:
     return {m[1]: int(m[2]) for m in re.finditer(r"started (\S+): .* \(pid (\d+), log", text)}
