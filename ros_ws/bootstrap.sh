@@ -87,7 +87,7 @@ if [ "$(cat "$STAMPS/build" 2>/dev/null)" != "$build_hash" ] || [ ! -d "$WS/inst
 fi
 
 # The project's modules byte-compiled next to their sources (git-ignored __pycache__): an
-# environment with PYTHONDONTWRITEBYTECODE set (as some CI images have) would otherwise
+# environment with PYTHONDONTWRITEBYTECODE set (as this development machine's is) would otherwise
 # compile them again in every process, 0.2-0.3 s of each node's and CLI's start. Only
 # changed files are compiled; a file edited later is still read from its source.
 "$PY" -m compileall -q "$ROOT/src" "$ROOT/tests/support"

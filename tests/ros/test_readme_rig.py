@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 from conftest import ROOT
+from scheduling import realtime_allowed
 
 pytestmark = pytest.mark.slow
 
@@ -26,17 +27,6 @@ def readme_commands() -> list[str]:
     block = re.search(r"\n\n((?:    \S.*\n)+)", section)
     assert block, "no command block in the README's Next to a rig section"
     return [line.strip() for line in block.group(1).splitlines()]
-
-
-def realtime_allowed() -> bool:
-    try:
-        param = os.sched_getparam(0)
-        policy = os.sched_getscheduler(0)
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
-        os.sched_setscheduler(0, policy, param)
-        return True
-    except PermissionError:
-        return False
 
 
 #: The rule for "not absurdly wide": each fitted parameter's 95 % interval within +-10 % of

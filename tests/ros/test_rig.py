@@ -22,8 +22,8 @@ import numpy as np
 import pytest
 from conftest import spin_until
 from rosbags.highlevel import AnyReader
+from scheduling import realtime, realtime_allowed
 from test_bridge_node import Lines, free_udp_port, wait_for
-from test_readme_rig import realtime_allowed
 
 from sftb_optimizer.recording.recorder import DEFAULT_DEPTH
 
@@ -46,11 +46,6 @@ def reference(t: np.ndarray, duration_s: float) -> np.ndarray:
     f0, f1 = CHIRP["f0"], CHIRP["f1"]
     phase = 2 * np.pi * (f0 * t + 0.5 * (f1 - f0) / duration_s * t**2)
     return CHIRP["offset"] + CHIRP["amplitude"] * np.sin(phase)
-
-
-def realtime() -> list[str]:
-    """``--rt-priority 50`` where SCHED_FIFO is permitted, as the README's loop processes."""
-    return ["--rt-priority", "50"] if realtime_allowed() else []
 
 
 def start_controller_and_optimizer(procs, ros_node, out_dir: Path, rt: bool = True):

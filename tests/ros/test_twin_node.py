@@ -7,7 +7,7 @@ import re
 import numpy as np
 import pytest
 from conftest import spin_until
-from test_rig import realtime
+from scheduling import realtime
 
 
 def set_params(node, target: str, **values):
