@@ -183,8 +183,8 @@ def plain_slsqp(config: CodesignConfig, max_iterations: int) -> dict:
 
     def constraints(u: np.ndarray) -> np.ndarray:
         params, kp, ki = design(u)
-        grid = margin_grid(params, "deployed", config.period_s)
-        clearance = margin_clearance(LoopResponse(params, kp, ki, "deployed")(grid)).min()
+        grid = margin_grid(params, config.loop_model)
+        clearance = margin_clearance(LoopResponse(params, kp, ki, config.loop_model)(grid)).min()
         sens = max_sensitivities(params, band=config.band).values
         return np.array([clearance, *(math.log(c / sens[n]) for n, c in ceilings.items())])
 
@@ -195,7 +195,7 @@ def plain_slsqp(config: CodesignConfig, max_iterations: int) -> dict:
         options={"maxiter": max_iterations, "ftol": 1e-10},
     )  # fmt: skip
     params, kp, ki = design(res.x)
-    margins = loop_margins(params, kp, ki, "deployed", config.period_s, config.delay)
+    margins = loop_margins(params, kp, ki, config.loop_model)
     sens = max_sensitivities(params, band=config.band).values
     feasible = bool(
         margins.stable

@@ -37,6 +37,7 @@ import numpy as np
 from scipy.integrate import solve_ivp
 from timing import best_time, machine_flop_rate
 
+from sftb_controller.analysis.loops import LoopModel
 from sftb_controller.chirp import thesis_chirp
 from sftb_optimizer.design.sensitivity import sensitivity_functions
 from sftb_optimizer.design.simulate import simulate_batch, simulate_trial
@@ -160,9 +161,10 @@ def control_iae(points_per_hold: int = 4) -> float:
 
 def bench_trial() -> None:
     print("1) one 1-s chirp trial, thesis continuous loop (nominal plant, thesis gains)")
-    ours = simulate_trial(NOMINAL, KP, KI, PROFILE, loop="continuous").metrics.iae
+    continuous = LoopModel("continuous")
+    ours = simulate_trial(NOMINAL, KP, KI, PROFILE, continuous).metrics.iae
     t_ours = best_time(
-        lambda: simulate_trial(NOMINAL, KP, KI, PROFILE, loop="continuous"), repeats=7, number=50
+        lambda: simulate_trial(NOMINAL, KP, KI, PROFILE, continuous), repeats=7, number=50
     )
     start = time.perf_counter()
     reference = ode_iae("DOP853", 1e-10, restart=True)
@@ -231,24 +233,21 @@ def numpy_deployed_trial(params: PlantParameters, kp: float, ki: float) -> float
     return float(np.trapezoid(np.abs(e), t))
 
 
-def bench_batch_case(
-    plants: list[PlantParameters], loop: str, kp: float, ki: float, delay: int | None
-) -> None:
+def bench_batch_case(plants: list[PlantParameters], loop: LoopModel, kp: float, ki: float) -> None:
     """Time one loop model's batch against 1000 single trials (and the numpy loop)."""
-    options = {"loop": loop, "delay": delay}
-    simulate_batch(plants[:8], kp, ki, PROFILE, **options)  # compile
-    t_batch = best_time(lambda: simulate_batch(plants, kp, ki, PROFILE, **options), repeats=3)
+    simulate_batch(plants[:8], kp, ki, PROFILE, loop)  # compile
+    t_batch = best_time(lambda: simulate_batch(plants, kp, ki, PROFILE, loop), repeats=3)
     t_single = best_time(
-        lambda: [simulate_trial(p, kp, ki, PROFILE, **options) for p in plants], repeats=1
+        lambda: [simulate_trial(p, kp, ki, PROFILE, loop) for p in plants], repeats=1
     )
     print(
-        f"   {loop}: simulate_batch {t_batch:.3f} s; anchor 1000 x simulate_trial "
+        f"   {loop.kind}: simulate_batch {t_batch:.3f} s; anchor 1000 x simulate_trial "
         f"{t_single:.3f} s, ratio {t_batch / t_single:.2f}"
     )
     steps = round(PROFILE.duration_s / HOLD_S)
-    per_step = CONTINUOUS_STEP_FLOPS if loop == "continuous" else DEPLOYED_SAMPLE_FLOPS
-    print(f"   {loop}: {floor_text(t_batch, len(plants) * steps * per_step, 2)}")
-    if loop == "deployed":
+    per_step = CONTINUOUS_STEP_FLOPS if loop.kind == "continuous" else DEPLOYED_SAMPLE_FLOPS
+    print(f"   {loop.kind}: {floor_text(t_batch, len(plants) * steps * per_step, 2)}")
+    if loop.kind == "deployed":
         t_numpy = best_time(lambda: numpy_deployed_trial(NOMINAL, kp, ki), repeats=2) * 1000
         print(
             f"   deployed: anchor 1000 x per-sample numpy loop (extrapolated from one) "
@@ -256,7 +255,7 @@ def bench_batch_case(
         )
     goal = 5e-5 * len(plants)
     print(
-        f"   -> {loop}: {t_batch / len(plants) * 1e3:.3f} ms per trial vs goal 0.05 ms: "
+        f"   -> {loop.kind}: {t_batch / len(plants) * 1e3:.3f} ms per trial vs goal 0.05 ms: "
         f"{verdict(t_batch, goal)}"
     )
 
@@ -264,9 +263,9 @@ def bench_batch_case(
 def bench_batch() -> None:
     print("2) batch of 1000 perturbed plants (+-5 %), 1-s trial each, 2 cores")
     plants = perturbed(1000)
-    bench_batch_case(plants, "continuous", KP, KI, None)
+    bench_batch_case(plants, LoopModel("continuous"), KP, KI)
     # The thesis gains are unstable in the deployed loop: use gains it can take.
-    bench_batch_case(plants, "deployed", 2e-7, 2e-6, 1)
+    bench_batch_case(plants, LoopModel("deployed", delay=1), 2e-7, 2e-6)
 
 
 # ------------------------------------------------------------------------------ sensitivities

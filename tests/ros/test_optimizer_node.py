@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from conftest import spin_until
 
+from sftb_controller.analysis.loops import LoopModel
 from sftb_optimizer.ros.live import wait_known_by
 
 pytestmark = pytest.mark.sim_time
@@ -315,7 +316,7 @@ def test_optimize_pushes_verified_gains(procs, ros_node, tmp_path):
     from sftb_sim.plant import PlantParameters
 
     pushed = loop_margins(PlantParameters(), res.final_gains.kp, res.final_gains.ki,
-                          "deployed", 1e-4, 1)  # fmt: skip
+                          LoopModel("deployed", 1e-4, 1))  # fmt: skip
     assert pushed.stable and pushed.gain_db >= MIN_GAIN_MARGIN_DB - 1e-6
     assert pushed.phase_deg >= MIN_PHASE_MARGIN_DEG - 1e-6
     assert feedback and any(f.phase == "searching" for f in feedback)

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from sftb_controller.analysis.loops import LoopModel
 from sftb_controller.chirp import ChirpProfile
 from sftb_optimizer.calibration.calibrate import TWIN_SETTINGS, calibrate, predict_load_cell
 from sftb_optimizer.calibration.recordings import CalibrationError, read_trial
@@ -52,7 +53,7 @@ def record(path: Path, params: PlantParameters, seed: int, **options) -> None:
 
     def simulate(noise_seed: int):
         profile = ChirpProfile(duration_s=DURATION_S, noise_seed=noise_seed)
-        sim = simulate_trial(params, KP, KI, profile, period_s=1e-4, delay=1)
+        sim = simulate_trial(params, KP, KI, profile, LoopModel("deployed", 1e-4, 1))
         assert sim.stable_run
         return sim
 

@@ -12,6 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from thesis_tables import TABLE3, TABLE7, TABLE8, TRUE_BAND, as_printed
 
+from sftb_controller.analysis.loops import LoopModel
 from sftb_controller.chirp import thesis_chirp
 from sftb_controller.pi import PIConfig, PIController
 from sftb_optimizer.design import sensitivity
@@ -129,7 +130,7 @@ def test_deployed_loop_iae_through_the_same_discretisation():
     np.testing.assert_array_equal(chain_of(p).plant_with_sensor().C[0], c_ref)
     # The chain twin (numpy arithmetic) in the deployed loop gives the optimizer's IAE.
     kp, ki, profile = 2e-7, 2e-6, thesis_chirp()
-    reference = simulate_trial(p, kp, ki, profile, period_s=period, delay=1)
+    reference = simulate_trial(p, kp, ki, profile, LoopModel("deployed", period, 1))
     twin = ChainTwin(chain_of(p), period, 1, profile.noise_seed)
     controller = PIController(PIConfig(kp, ki, period))
     n = last_sample_index(profile.duration_s, twin.period_ns) + 1

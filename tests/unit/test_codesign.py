@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from sftb_controller.analysis.loops import LoopResponse, closed_loop_poles
+from sftb_controller.analysis.loops import LoopModel, LoopResponse, closed_loop_poles
 from sftb_controller.analysis.margins import loop_margins, margin_grid
 from sftb_controller.chirp import thesis_chirp
 from sftb_optimizer.design.codesign import (
@@ -89,11 +89,11 @@ def test_final_design_meets_every_constraint_when_recomputed(results, ceilings, 
     again = evaluate_design(params, kp, ki, PROFILE)
     assert again["iae"] == pytest.approx(result.objective_final, rel=1e-12)
     assert again["stable"] and again["stable_run"]
-    margins = loop_margins(params, kp, ki, "deployed", 1e-4, 1)
+    margins = loop_margins(params, kp, ki, LoopModel("deployed", 1e-4, 1))
     assert margins.stable
     assert margins.gain_db >= 6.0
     assert margins.phase_deg >= 45.0
-    assert closed_loop_poles(params, kp, ki, "deployed", 1e-4, 1).spectral_radius < 1.0
+    assert closed_loop_poles(params, kp, ki, LoopModel("deployed", 1e-4, 1)).spectral_radius < 1.0
     sens = max_sensitivities(params, band=band).values
     for name, ceiling in sensitivity_ceilings(ceilings, band).items():
         assert sens[name] <= ceiling, name
@@ -161,7 +161,7 @@ def test_a_start_at_a_plausible_range_edge_is_differenced_one_sided():
 
 
 def test_thesis_gains_are_scaled_down_until_the_floor_holds():
-    assert not closed_loop_poles(NOMINAL, *THESIS_GAINS, "deployed").stable
+    assert not closed_loop_poles(NOMINAL, *THESIS_GAINS, LoopModel("deployed")).stable
     kp, ki, halvings = stabilise_gains(NOMINAL, *THESIS_GAINS)
     assert halvings > 0 and kp == THESIS_GAINS[0] * 0.5**halvings
     margins = loop_margins(NOMINAL, kp, ki)
@@ -196,7 +196,7 @@ def test_short_chirp_controller_only_reports_the_phase_margin_it_held():
     assert reported["phase_deg"] == pytest.approx(45.0, abs=0.01)
     assert reported["phase_deg"] >= config.min_pm_deg
     # The optimizer node's push check recomputes the margins at the controller's period/delay.
-    pushed = loop_margins(result.params, result.kp, result.ki, "deployed", 1e-4, 1)
+    pushed = loop_margins(result.params, result.kp, result.ki, LoopModel("deployed", 1e-4, 1))
     assert pushed.stable and pushed.gain_db >= 6.0 and pushed.phase_deg == reported["phase_deg"]
 
 
@@ -218,11 +218,13 @@ def test_margin_clearance_is_the_phase_margin_slack_on_the_unit_circle():
 
 
 def test_positive_clearance_implies_the_real_floor_on_a_gain_grid():
-    grid = margin_grid(NOMINAL, "deployed", 1e-4)
+    grid = margin_grid(NOMINAL, LoopModel("deployed", 1e-4))
     checked = 0
     for kp in np.geomspace(1e-8, 3e-7, 6):
         for ki in np.geomspace(1e-7, 3e-5, 6):
-            clearance = margin_clearance(LoopResponse(NOMINAL, kp, ki, "deployed")(grid)).min()
+            clearance = margin_clearance(
+                LoopResponse(NOMINAL, kp, ki, LoopModel("deployed"))(grid)
+            ).min()
             if clearance > 1e-3:
                 margins = loop_margins(NOMINAL, kp, ki)
                 assert margins.stable

@@ -90,6 +90,7 @@ def test_params_file_and_overrides(tmp_path):
         (["--params", "/nonexistent.yaml"], "--params /nonexistent.yaml"),
         (["--period", "0"], "period"),
         (["--delay", "-1"], "delay"),
+        (["--loop", "continuous", "--delay", "2"], "the continuous loop has no sample delay"),
     ],
 )
 def test_bad_input_exits_2_with_one_line(args, message):

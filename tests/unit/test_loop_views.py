@@ -9,6 +9,7 @@ import math
 import numpy as np
 import pytest
 
+from sftb_controller.analysis.loops import LoopModel
 from sftb_optimizer.views.loop_views import (
     LoopDesign,
     bode_figure,
@@ -57,7 +58,7 @@ def python_control_response(design: LoopDesign, grid: bytes) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def views():
-    return [loop_view(d, "deployed", PERIOD_S, 1) for d in (START, FINAL, THESIS)]
+    return [loop_view(d, LoopModel("deployed", PERIOD_S, 1)) for d in (START, FINAL, THESIS)]
 
 
 def marker(ax, label: str):
@@ -156,7 +157,7 @@ def test_write_loop_views_writes_every_view(tmp_path):
 
 
 def test_continuous_loop_views():
-    view = loop_view(LoopDesign("thesis", NOMINAL, 1.4e-6, 3.3e-5), "continuous")
+    view = loop_view(LoopDesign("thesis", NOMINAL, 1.4e-6, 3.3e-5), LoopModel("continuous"))
     assert view.margins.stable and view.step is not None and view.delay is None
     assert "continuous loop L(jw)" in bode_figure([view]).get_suptitle()
     assert 0.0 < view.step.final_value < 1.0  # the capacitive load cell does not see DC

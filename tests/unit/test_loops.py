@@ -12,6 +12,7 @@ from thesis_tables import TABLE7
 
 from sftb_controller.analysis import loops
 from sftb_controller.analysis.loops import (
+    LoopModel,
     LoopResponse,
     closed_loop_continuous,
     closed_loop_deployed,
@@ -58,7 +59,7 @@ def _siso(Phi, Gamma, C, D, z, inp, out):
 
 
 def test_continuous_nominal_poles():
-    result = closed_loop_poles(NOMINAL, KP, KI, "continuous")
+    result = closed_loop_poles(NOMINAL, KP, KI, LoopModel("continuous"))
     assert result.cancelled_modes == 1 and result.stable
     assert result.poles.size == 7 and result.spectral_radius is None
     pairs = result.poles[result.poles.imag > 0]
@@ -76,14 +77,14 @@ def test_continuous_full_loop_has_an_exact_zero_eigenvalue():
     k = np.argmin(np.abs(values))
     assert abs(values[k]) < 1e-9  # the other poles are >= 22 rad/s away
     remaining = np.delete(values, k)
-    reduced = closed_loop_poles(NOMINAL, KP, KI, "continuous").poles
+    reduced = closed_loop_poles(NOMINAL, KP, KI, LoopModel("continuous")).poles
     for pole in reduced:
         assert np.min(np.abs(remaining - pole)) < 1e-8 * abs(pole)
 
 
 def test_continuous_without_integrator_cancels_nothing():
     for ki in (0.0, 1e-17):
-        result = closed_loop_poles(NOMINAL, KP, ki, "continuous")
+        result = closed_loop_poles(NOMINAL, KP, ki, LoopModel("continuous"))
         assert result.cancelled_modes == 0 and result.poles.size == 7
         cl = closed_loop_continuous(NOMINAL, KP, ki)
         assert cl.n_states == 7
@@ -109,13 +110,13 @@ def test_continuous_closed_loop_transfer_functions():
 def test_continuous_loop_response_matches_direct_products():
     omega = np.geomspace(1e-3, 1e5, 41)
     np.testing.assert_allclose(
-        loop_frequency_response(NOMINAL, KP, KI, omega, "continuous"),
+        loop_frequency_response(NOMINAL, KP, KI, omega, LoopModel("continuous")),
         _reference_loop_continuous(NOMINAL, KP, KI, omega),
         rtol=1e-8,
     )
     # Finite at w = 0 (the sensor's zero cancels the integrator): K Ki G(0)/p.
     G0 = 60577.0 * 17512.0 / (60577.0 + 17512.0) / 0.001  # approx, springs in series
-    L0 = loop_frequency_response(NOMINAL, KP, KI, 0.0, "continuous")
+    L0 = loop_frequency_response(NOMINAL, KP, KI, 0.0, LoopModel("continuous"))
     assert L0.real == pytest.approx(KI * G0 / 0.1, rel=1e-3) and abs(L0.imag) < 1e-9 * L0.real
 
 
@@ -131,7 +132,7 @@ def test_deployed_full_loop_has_an_exact_unit_eigenvalue(delay):
     values = np.linalg.eigvals(Phi)
     k = np.argmin(np.abs(values - 1))
     assert abs(values[k] - 1) < 1e-12
-    result = closed_loop_poles(NOMINAL, KP, KI, "deployed", 1e-4, delay)
+    result = closed_loop_poles(NOMINAL, KP, KI, LoopModel("deployed", 1e-4, delay))
     assert result.cancelled_modes == 1 and result.poles.size == 7 + delay
     remaining = np.delete(values, k)
     for pole in result.poles:
@@ -143,16 +144,16 @@ def test_deployed_full_loop_has_an_exact_unit_eigenvalue(delay):
 @pytest.mark.parametrize("period_s", [1e-3, 5e-4, 2e-4, 1e-4])
 def test_thesis_gains_are_unstable_as_deployed(design, period_s):
     p, kp, ki = DESIGNS[design]
-    result = closed_loop_poles(p, kp, ki, "deployed", period_s, 1)
+    result = closed_loop_poles(p, kp, ki, LoopModel("deployed", period_s, 1))
     assert not result.stable
     assert result.spectral_radius > 1.02
     assert result.cancelled_modes == 1
     # The same gains are stable in the thesis's continuous loop.
-    assert closed_loop_poles(p, kp, ki, "continuous").stable
+    assert closed_loop_poles(p, kp, ki, LoopModel("continuous")).stable
 
 
 def test_nominal_without_delay_is_barely_stable():
-    result = closed_loop_poles(NOMINAL, KP, KI, "deployed", 1e-4, 0)
+    result = closed_loop_poles(NOMINAL, KP, KI, LoopModel("deployed", 1e-4, 0))
     assert result.stable and 0.99 < result.spectral_radius < 1.0
 
 
@@ -190,7 +191,7 @@ def test_zoh_keeps_the_zero_at_one_exactly():
         omega = np.linspace(0.5, math.pi / period_s, 13)
         direct = sensed_plant_response_zoh(NOMINAL, omega, period_s)
         # kp = 1, ki = 0, no delay: L(z) = (H G)_zoh(z).
-        form = loop_frequency_response(NOMINAL, 1.0, 0.0, omega, "deployed", period_s, 0)
+        form = loop_frequency_response(NOMINAL, 1.0, 0.0, omega, LoopModel("deployed", period_s, 0))
         np.testing.assert_allclose(form, direct, rtol=1e-8)
 
 
@@ -200,7 +201,7 @@ def test_deployed_loop_response_and_closed_loop_agree(delay):
     Phi, Gamma, Cout, Dout = closed_loop_deployed(NOMINAL, KP, KI, period_s, delay)
     for w in (3.0, 500.0, 2370.0, 2.0e4):
         z = np.exp(1j * w * period_s)
-        gain = loop_frequency_response(NOMINAL, KP, KI, w, "deployed", period_s, delay)
+        gain = loop_frequency_response(NOMINAL, KP, KI, w, LoopModel("deployed", period_s, delay))
         Cz = KP + KI * period_s * z / (z - 1)
         hg = sensed_plant_response_zoh(NOMINAL, w, period_s)
         assert gain == pytest.approx(Cz * z ** (-delay) * hg, rel=1e-7)
@@ -210,14 +211,18 @@ def test_deployed_loop_response_and_closed_loop_agree(delay):
 
 def test_direct_solve_fallback_matches_modal_evaluation(monkeypatch):
     omega = np.geomspace(0.1, math.pi / 1e-4, 50)
-    cases = [("continuous", 1e-4, 1), ("deployed", 1e-4, 1), ("deployed", 1e-3, 0)]
-    modal = [LoopResponse(NOMINAL, KP, KI, *case)(omega) for case in cases]
-    poles = [closed_loop_poles(NOMINAL, KP, KI, *case).poles for case in cases]
+    cases = [
+        LoopModel("continuous"),
+        LoopModel("deployed", 1e-4, 1),
+        LoopModel("deployed", 1e-3, 0),
+    ]
+    modal = [LoopResponse(NOMINAL, KP, KI, case)(omega) for case in cases]
+    poles = [closed_loop_poles(NOMINAL, KP, KI, case).poles for case in cases]
     monkeypatch.setattr(loops, "EIGENVECTOR_COND_LIMIT", 0.0)
     for case, expected, expected_poles in zip(cases, modal, poles, strict=True):
-        np.testing.assert_allclose(LoopResponse(NOMINAL, KP, KI, *case)(omega), expected, rtol=1e-8)
+        np.testing.assert_allclose(LoopResponse(NOMINAL, KP, KI, case)(omega), expected, rtol=1e-8)
         np.testing.assert_allclose(
-            np.sort_complex(closed_loop_poles(NOMINAL, KP, KI, *case).poles),
+            np.sort_complex(closed_loop_poles(NOMINAL, KP, KI, case).poles),
             np.sort_complex(expected_poles),
             rtol=1e-9,
             atol=1e-12,
@@ -227,16 +232,15 @@ def test_direct_solve_fallback_matches_modal_evaluation(monkeypatch):
 def test_modal_form_reproduces_the_response_solved_directly(monkeypatch):
     # L = x^-d sum_k w_k / (x - p_k), the form the co-design's compiled refinement evaluates.
     omega = np.geomspace(0.1, math.pi / 1e-4, 50)
-    cases = [("continuous", 1e-4, 1), ("deployed", 1e-4, 1), ("deployed", 1e-3, 2)]
+    cases = [("continuous", 1e-4, 0), ("deployed", 1e-4, 1), ("deployed", 1e-3, 2)]
     formula = []
-    for loop, period_s, delay in cases:
-        poles, weights = LoopResponse(NOMINAL, KP, KI, loop, period_s, delay).modal_form
-        x = 1j * omega if loop == "continuous" else np.exp(1j * omega * period_s)
-        d = 0 if loop == "continuous" else delay
-        formula.append((weights / (x[:, None] - poles)).sum(axis=1) * x ** (-d))
+    for kind, period_s, delay in cases:
+        poles, weights = LoopResponse(NOMINAL, KP, KI, LoopModel(kind, period_s, delay)).modal_form
+        x = 1j * omega if kind == "continuous" else np.exp(1j * omega * period_s)
+        formula.append((weights / (x[:, None] - poles)).sum(axis=1) * x ** (-delay))
     monkeypatch.setattr(loops, "EIGENVECTOR_COND_LIMIT", 0.0)  # direct solves
     for case, expected in zip(cases, formula, strict=True):
-        solved = LoopResponse(NOMINAL, KP, KI, *case)
+        solved = LoopResponse(NOMINAL, KP, KI, LoopModel(*case))
         assert solved.modal_form is None
         np.testing.assert_allclose(solved(omega), expected, rtol=1e-8)
 
@@ -249,9 +253,9 @@ def test_transition_matrix_matches_expm():
 
 
 def test_open_loop_modes_alias_in_the_deployed_loop():
-    centres, widths = open_loop_modes(NOMINAL, "continuous")
+    centres, widths = open_loop_modes(NOMINAL, LoopModel("continuous"))
     assert np.max(centres) == pytest.approx(66534.4, rel=1e-5)
-    aliased, _ = open_loop_modes(NOMINAL, "deployed", 1e-4)
+    aliased, _ = open_loop_modes(NOMINAL, LoopModel("deployed", 1e-4))
     assert np.all(aliased <= math.pi / 1e-4)
     assert np.min(np.abs(aliased - (66534.4 - 2 * math.pi / 1e-4))) < 1.0
     assert np.all(widths >= 0)
@@ -272,10 +276,13 @@ def test_open_loop_modes_alias_in_the_deployed_loop():
         ({"delay": -1}, "delay"),
         ({"delay": 1.5}, "delay"),
         ({"delay": True}, "delay"),
-        ({"loop": "hybrid"}, "loop"),
+        ({"kind": "hybrid"}, "loop"),
     ],
 )
 def test_bad_arguments_are_named(kwargs, name):
-    args = {"kp": KP, "ki": KI, "loop": "deployed", "period_s": 1e-4, "delay": 1, **kwargs}
+    gains = {"kp": KP, "ki": KI}
+    fields = {"kind": "deployed", "period_s": 1e-4, "delay": 1}
+    for key, value in kwargs.items():
+        (gains if key in gains else fields)[key] = value
     with pytest.raises(ValueError, match=rf"^{name}: "):
-        closed_loop_poles(NOMINAL, **args)
+        closed_loop_poles(NOMINAL, loop=LoopModel(**fields), **gains)

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 
-from sftb_controller.analysis.loops import closed_loop_poles
+from sftb_controller.analysis.loops import LoopModel, closed_loop_poles
 from sftb_optimizer.cli.up import RFTB_GAINS, RFTB_PERIOD_S
 from sftb_optimizer.design.disturbance import DisturbanceTrial
 from sftb_sim.chain import (
@@ -32,13 +32,13 @@ TRIAL = DisturbanceTrial(
 def test_chain_stability_check_matches_the_sftb_one_and_judges_the_rftb():
     sftb = load_description("sftb").model()
     for kp, ki in ((1e-7, 1e-6), (1.4e-6, 3.3e-5)):
-        chain = closed_loop_poles(sftb, kp, ki, "deployed", 1e-4, 1)
-        plant = closed_loop_poles(PlantParameters(), kp, ki, "deployed", 1e-4, 1)
+        chain = closed_loop_poles(sftb, kp, ki, LoopModel("deployed", 1e-4, 1))
+        plant = closed_loop_poles(PlantParameters(), kp, ki, LoopModel("deployed", 1e-4, 1))
         assert chain.stable == plant.stable
         assert chain.spectral_radius == pytest.approx(plant.spectral_radius, rel=1e-12)
     rftb = load_description("rftb").model()
-    assert closed_loop_poles(rftb, KP, KI, "deployed", PERIOD_S, 1).stable
-    assert not closed_loop_poles(rftb, 1e-4, 1e-3, "deployed", PERIOD_S, 1).stable
+    assert closed_loop_poles(rftb, KP, KI, LoopModel("deployed", PERIOD_S, 1)).stable
+    assert not closed_loop_poles(rftb, 1e-4, 1e-3, LoopModel("deployed", PERIOD_S, 1)).stable
 
 
 def test_trial_round_trips_through_its_message_and_zero_duration_means_nominal():

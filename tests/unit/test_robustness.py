@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 
+from sftb_controller.analysis.loops import LoopModel
 from sftb_controller.analysis.margins import loop_margins
 from sftb_controller.chirp import thesis_chirp
 from sftb_optimizer.design.codesign import CodesignConfig, optimize_design
@@ -22,6 +23,7 @@ from sftb_optimizer.design.robustness import (
 from sftb_sim.plant import PlantParameters
 
 PROFILE = thesis_chirp()
+SLOW_LOOP = LoopModel("deployed", 5e-4)
 # The controller-only optimum of the deployed loop at 1e-4 s (relative ceilings on hz).
 CONTROLLER_1E4 = (PlantParameters(), 4.967e-08, 1.3973e-05)
 # The integrated optimum at 1e-4 s (relative ceilings on hz).
@@ -128,13 +130,13 @@ def test_worst_phase_margin_is_the_crossover_s_not_a_lead_crossing_s():
 
 def test_a_fragile_design_at_5e4_s_loses_margin_under_one_percent_of_mass():
     params, kp, ki = FRAGILE_5E4
-    nominal = loop_margins(params, kp, ki, period_s=5e-4)
+    nominal = loop_margins(params, kp, ki, SLOW_LOOP)
     assert nominal.stable and nominal.phase_deg >= 44.9 and nominal.gain_db >= 5.99
-    report = robustness_report(params, kp, ki, PROFILE, period_s=5e-4, uncertainty=MASSES_1PCT,
+    report = robustness_report(params, kp, ki, PROFILE, SLOW_LOOP, uncertainty=MASSES_1PCT,
                                samples=32)  # fmt: skip
     assert report.pm_worst_deg < 44.0
     assert report.floor_held_fraction < 0.5
-    worse = robustness_report(params, kp, ki, PROFILE, period_s=5e-4, uncertainty=TOLERANCES,
+    worse = robustness_report(params, kp, ki, PROFILE, SLOW_LOOP, uncertainty=TOLERANCES,
                               samples=32)  # fmt: skip
     assert worse.pm_worst_deg < 38.0  # FINDINGS: +-5 % takes such designs to ~20-34 deg
 
@@ -153,7 +155,7 @@ def test_robust_gains_hold_the_floor_over_the_set_where_nominal_ones_do_not():
     assert len(held) == 3 and all(c["satisfied"] for c in held)
     for factors in TOLERANCES.members(8, 0)[::5]:
         margins = loop_margins(apply_factors(robust.params, factors), robust.kp, robust.ki,
-                               period_s=5e-4)  # fmt: skip
+                               SLOW_LOOP)  # fmt: skip
         assert margins.stable and margins.gain_db >= 6.0 and margins.phase_deg >= 45.0
     # Monte Carlo over the tolerances: the robust design keeps (almost all of) its margin.
     assert robust.tolerance_robustness["pm_worst_deg"] >= 44.0

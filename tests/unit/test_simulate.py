@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from sftb_controller.analysis.loops import closed_loop_continuous, closed_loop_deployed
+from sftb_controller.analysis.loops import LoopModel, closed_loop_continuous, closed_loop_deployed
 from sftb_controller.chirp import THESIS_IAE_NOMINAL, ChirpProfile, thesis_chirp
 from sftb_controller.pi import PIConfig, PIController
 from sftb_optimizer.design.metrics import error_metrics
@@ -27,6 +27,7 @@ from sftb_sim.sample_time import last_sample_index
 from sftb_sim.twin_core import DiscreteTwin, unit_noise
 
 NOMINAL = PlantParameters()
+CONTINUOUS = LoopModel("continuous")
 KP0, KI0 = 1.4e-6, 3.3e-5
 # Table 7.
 KP_CTRL, KI_CTRL = 1.465e-6, 3.256e-5
@@ -80,7 +81,7 @@ def reference_continuous(
 def test_continuous_loop_matches_reference_short():
     profile = dataclasses.replace(thesis_chirp(), duration_s=0.15)
     iae, ise = reference_continuous(NOMINAL, KP0, KI0, profile)
-    m = simulate_trial(NOMINAL, KP0, KI0, profile, loop="continuous").metrics
+    m = simulate_trial(NOMINAL, KP0, KI0, profile, loop=CONTINUOUS).metrics
     assert m.iae == pytest.approx(iae, rel=1e-6)  # requirement 5e-4; measured ~1e-8
     assert m.ise == pytest.approx(ise, rel=1e-6)
 
@@ -88,7 +89,7 @@ def test_continuous_loop_matches_reference_short():
 @pytest.mark.slow
 def test_continuous_loop_matches_reference_full_trial():
     iae, ise = reference_continuous(NOMINAL, KP0, KI0, thesis_chirp())
-    m = simulate_trial(NOMINAL, KP0, KI0, thesis_chirp(), loop="continuous").metrics
+    m = simulate_trial(NOMINAL, KP0, KI0, thesis_chirp(), loop=CONTINUOUS).metrics
     assert m.iae == pytest.approx(iae, rel=1e-6)
     assert m.ise == pytest.approx(ise, rel=1e-6)
 
@@ -97,12 +98,12 @@ def test_continuous_loop_matches_reference_full_trial():
 def test_continuous_loop_with_binding_saturation_matches_reference(u_max):
     profile = dataclasses.replace(thesis_chirp(), duration_s=0.12)
     iae, ise = reference_continuous(NOMINAL, KP0, KI0, profile, -u_max, u_max)
-    sim = simulate_trial(NOMINAL, KP0, KI0, profile, loop="continuous", u_min=-u_max, u_max=u_max)
+    sim = simulate_trial(NOMINAL, KP0, KI0, profile, loop=CONTINUOUS, u_min=-u_max, u_max=u_max)
     assert sim.saturated_samples > 100
     assert np.abs(sim.u_v).max() == pytest.approx(u_max)
     assert sim.metrics.iae == pytest.approx(iae, rel=1e-5)
     assert sim.metrics.ise == pytest.approx(ise, rel=1e-5)
-    free = simulate_trial(NOMINAL, KP0, KI0, profile, loop="continuous")
+    free = simulate_trial(NOMINAL, KP0, KI0, profile, loop=CONTINUOUS)
     assert free.saturated_samples == 0 and free.metrics.iae < 0.5 * iae
 
 
@@ -110,7 +111,7 @@ def test_continuous_anti_windup_reduces_windup_error():
     profile = dataclasses.replace(thesis_chirp(), duration_s=0.3)
     iae = {
         mode: simulate_trial(
-            NOMINAL, KP0, KI0, profile, loop="continuous", u_min=-1e-3, u_max=1e-3, anti_windup=mode
+            NOMINAL, KP0, KI0, profile, CONTINUOUS, u_min=-1e-3, u_max=1e-3, anti_windup=mode
         ).metrics.iae
         for mode in ("none", "conditional", "back_calculation")
     }
@@ -119,8 +120,8 @@ def test_continuous_anti_windup_reduces_windup_error():
 
 
 def test_substeps_converge():
-    one = simulate_trial(NOMINAL, KP0, KI0, loop="continuous").metrics.iae
-    four = simulate_trial(NOMINAL, KP0, KI0, loop="continuous", substeps=4).metrics.iae
+    one = simulate_trial(NOMINAL, KP0, KI0, loop=CONTINUOUS).metrics.iae
+    four = simulate_trial(NOMINAL, KP0, KI0, loop=CONTINUOUS, substeps=4).metrics.iae
     assert one == pytest.approx(four, rel=1e-7)
 
 
@@ -139,25 +140,25 @@ def test_continuous_closed_loop_agrees_with_loops_module():
 
 
 def test_thesis_nominal_iae_is_calibrated():
-    m = simulate_trial(NOMINAL, KP0, KI0, thesis_chirp(), loop="continuous").metrics
+    m = simulate_trial(NOMINAL, KP0, KI0, thesis_chirp(), loop=CONTINUOUS).metrics
     assert m.iae == pytest.approx(THESIS_IAE_NOMINAL, abs=0.05)  # 4 digits
 
 
 def test_thesis_controller_only_design():
-    iae = simulate_trial(NOMINAL, KP_CTRL, KI_CTRL, loop="continuous").metrics.iae
+    iae = simulate_trial(NOMINAL, KP_CTRL, KI_CTRL, loop=CONTINUOUS).metrics.iae
     assert iae == pytest.approx(1368.0, rel=0.01)  # thesis Table 7 / Chapter 4
     assert iae == pytest.approx(1362.0, rel=1e-3)  # FINDINGS
 
 
 def test_thesis_integrated_design():
-    iae = simulate_trial(INTEGRATED, KP_INT, KI_INT, loop="continuous").metrics.iae
+    iae = simulate_trial(INTEGRATED, KP_INT, KI_INT, loop=CONTINUOUS).metrics.iae
     assert iae == pytest.approx(937.0, rel=0.06)  # thesis
     assert iae == pytest.approx(891.0, rel=2e-3)  # FINDINGS
 
 
 def test_noise_seed_hardly_matters():
     values = [
-        simulate_trial(NOMINAL, KP0, KI0, thesis_chirp(seed), loop="continuous").metrics.iae
+        simulate_trial(NOMINAL, KP0, KI0, thesis_chirp(seed), loop=CONTINUOUS).metrics.iae
         for seed in range(4)
     ]
     assert max(values) - min(values) < 0.05
@@ -199,7 +200,9 @@ def test_deployed_trial_is_bit_identical_to_the_per_sample_loop(delay, period_s,
         kp, ki = 2e-7, 2e-6
     else:
         kp, ki = KP0, KI0
-    sim = simulate_trial(NOMINAL, kp, ki, profile, period_s=period_s, delay=delay, **options)
+    sim = simulate_trial(
+        NOMINAL, kp, ki, profile, LoopModel("deployed", period_s, delay), **options
+    )
     pi_options = {
         "u_min_v": options.get("u_min", -10.0),
         "u_max_v": options.get("u_max", 10.0),
@@ -224,7 +227,7 @@ def test_deployed_trial_matches_the_linear_closed_loop():
     """Independent check of delay and integrator semantics with loops.closed_loop_deployed."""
     profile = dataclasses.replace(thesis_chirp(), duration_s=0.2)
     kp, ki = 2e-7, 2e-6
-    sim = simulate_trial(NOMINAL, kp, ki, profile, delay=2)
+    sim = simulate_trial(NOMINAL, kp, ki, profile, LoopModel(delay=2))
     phi, gamma, c_out, d_out = closed_loop_deployed(NOMINAL, kp, ki, 1e-4, 2)
     noise = math.sqrt(3.0) * unit_noise(profile.noise_seed, sim.t_s.size)
     s = np.zeros(phi.shape[0])
@@ -237,7 +240,7 @@ def test_deployed_trial_matches_the_linear_closed_loop():
 
 
 def test_deployed_metrics_are_the_trapezoid_of_the_samples():
-    sim = simulate_trial(NOMINAL, KP0, KI0, delay=0)
+    sim = simulate_trial(NOMINAL, KP0, KI0, loop=LoopModel(delay=0))
     assert sim.stable_run  # FINDINGS: barely stable without delay at 1e-4 s
     assert sim.metrics == error_metrics(sim.t_s, sim.e_pa)
     assert sim.t_s.size == 10001 and sim.t_s[-1] == 1.0
@@ -250,34 +253,33 @@ def test_deployed_metrics_are_the_trapezoid_of_the_samples():
     [(NOMINAL, KP0, KI0), (NOMINAL, KP_CTRL, KI_CTRL), (INTEGRATED, KP_INT, KI_INT)],
 )
 def test_thesis_gains_diverge_in_the_deployed_loop(period_s, params, kp, ki):
-    sim = simulate_trial(params, kp, ki, period_s=period_s, delay=1)
+    sim_loop = LoopModel("deployed", period_s, 1)
+    sim = simulate_trial(params, kp, ki, loop=sim_loop)
     assert not sim.stable_run
     assert sim.diverged_at_s is not None and sim.diverged_at_s < 0.1
     assert sim.metrics.iae == math.inf and sim.t_s.size == sim.metrics.samples
     assert abs(sim.e_pa[-1]) > default_divergence_limit_pa(thesis_chirp())
     with pytest.raises(DivergenceError, match="diverged"):
-        simulate_trial(params, kp, ki, period_s=period_s, delay=1, on_divergence="raise")
+        simulate_trial(params, kp, ki, loop=sim_loop, on_divergence="raise")
 
 
 @pytest.mark.parametrize("loop", ["deployed", "continuous"])
 def test_overflow_is_reported_not_raised(loop):
     """Absurd gains and limits: the state overflows to inf/NaN inside numba; no exception."""
     sim = simulate_trial(
-        NOMINAL, 1e3, 1e3, loop=loop, u_min=-1e300, u_max=1e300, divergence_limit_pa=1e300
-    )
+        NOMINAL, 1e3, 1e3, loop=LoopModel(loop), u_min=-1e300, u_max=1e300,
+        divergence_limit_pa=1e300,
+    )  # fmt: skip
     assert not sim.stable_run and sim.metrics.iae == math.inf
 
 
 @pytest.mark.parametrize(
     ("kwargs", "match"),
     [
-        ({"loop": "hybrid"}, "loop"),
-        ({"loop": "continuous", "delay": 1}, "delay"),
-        ({"delay": -1}, "delay"),
         ({"substeps": 0}, "substeps"),
         ({"on_divergence": "ignore"}, "on_divergence"),
         ({"divergence_limit_pa": math.inf}, "divergence_limit_pa"),
-        ({"period_s": 2.0}, "period_s"),
+        ({"loop": LoopModel(period_s=2.0)}, "period_s"),  # longer than the 1-s trial
         ({"u_min": 1.0, "u_max": 0.0}, "u_min"),
         ({"anti_windup": "x"}, "anti_windup"),
     ],
@@ -287,8 +289,29 @@ def test_validation(kwargs, match):
         simulate_trial(NOMINAL, KP0, KI0, **kwargs)
 
 
+@pytest.mark.parametrize(
+    ("fields", "match"),
+    [
+        ({"kind": "hybrid"}, "loop"),
+        ({"kind": "continuous", "delay": 1}, "delay"),
+        ({"delay": -1}, "delay"),
+        ({"delay": True}, "delay"),
+        ({"period_s": 0.0}, "period_s"),
+        ({"period_s": math.nan}, "period_s"),
+    ],
+)
+def test_loop_model_validation(fields, match):
+    with pytest.raises(ValueError, match=match):
+        LoopModel(**fields)
+
+
+def test_a_loop_named_by_a_string_is_refused_with_what_to_pass():
+    with pytest.raises(TypeError, match=r"LoopModel\('continuous'\)"):
+        simulate_trial(NOMINAL, KP0, KI0, loop="continuous")
+
+
 def test_summary_json():
-    sim = simulate_trial(NOMINAL, KP0, KI0, loop="continuous")
+    sim = simulate_trial(NOMINAL, KP0, KI0, loop=CONTINUOUS)
     summary = json.loads(sim.to_json())
     assert summary["loop"] == {"model": "continuous", "period_s": 1e-4, "delay": 0}
     assert summary["metrics"]["iae"] == pytest.approx(1418.0, abs=0.05)
@@ -300,7 +323,7 @@ def test_summary_json():
 
 
 def test_records_of_the_continuous_loop():
-    sim = simulate_trial(NOMINAL, KP0, KI0, loop="continuous")
+    sim = simulate_trial(NOMINAL, KP0, KI0, loop=CONTINUOUS)
     np.testing.assert_array_equal(sim.e_pa, sim.r_pa - sim.y_measured_pa)
     assert np.abs(sim.u_v).max() < 0.005  # FINDINGS: saturation never binds
     assert sim.r_pa[0] == 0.0 and sim.t_s[-1] == 1.0
@@ -324,10 +347,10 @@ def perturbed(count: int, spread: float = 0.05, seed: int = 0) -> list[PlantPara
 def test_batch_equals_single_trials(loop):
     plants = perturbed(6)
     kp, ki = (KP0, KI0) if loop == "continuous" else (2e-7, 2e-6)
-    batch = simulate_batch(plants, kp, ki, loop=loop)
+    batch = simulate_batch(plants, kp, ki, loop=LoopModel(loop))
     assert len(batch) == 6 and batch.samples == 10001 and batch.loop["model"] == loop
     for i, p in enumerate(plants):
-        single = simulate_trial(p, kp, ki, loop=loop).metrics
+        single = simulate_trial(p, kp, ki, loop=LoopModel(loop)).metrics
         if loop == "deployed":
             assert batch.metrics(i) == single  # same kernels, same matrices: bit for bit
         else:
@@ -339,10 +362,10 @@ def test_batch_equals_single_trials(loop):
 def test_batch_gain_pairs_on_one_plant_and_divergence():
     kp = np.array([KP0, 2e-7, KP_CTRL])
     ki = np.array([KI0, 2e-6, KI_CTRL])
-    batch = simulate_batch(NOMINAL, kp, ki, loop="deployed")
+    batch = simulate_batch(NOMINAL, kp, ki, loop=LoopModel("deployed"))
     np.testing.assert_array_equal(batch.stable_run, [False, True, False])
     assert batch.iae[0] == math.inf and math.isfinite(batch.iae[1])
-    cont = simulate_batch([NOMINAL], kp, ki, loop="continuous")
+    cont = simulate_batch([NOMINAL], kp, ki, loop=CONTINUOUS)
     assert cont.stable_run.all()
     assert cont.iae[0] == pytest.approx(1418.0, abs=0.05)
 
@@ -353,16 +376,10 @@ def test_batch_from_array_and_saturation_fallback():
     values[1, 0] *= 1.1
     profile = dataclasses.replace(thesis_chirp(), duration_s=0.1)
     batch = simulate_batch(
-        values, KP0, KI0, profile, loop="continuous", u_min=-2e-3, u_max=2e-3, base=base
+        values, KP0, KI0, profile, loop=CONTINUOUS, u_min=-2e-3, u_max=2e-3, base=base
     )
     single = simulate_trial(
-        base.replace(m1=base.m1 * 1.1),
-        KP0,
-        KI0,
-        profile,
-        loop="continuous",
-        u_min=-2e-3,
-        u_max=2e-3,
+        base.replace(m1=base.m1 * 1.1), KP0, KI0, profile, CONTINUOUS, u_min=-2e-3, u_max=2e-3
     )
     assert batch.iae[1] == pytest.approx(single.metrics.iae, rel=1e-11)
     assert (batch.saturated_samples > 0).all() and batch.stable_run.all()
@@ -371,7 +388,7 @@ def test_batch_from_array_and_saturation_fallback():
 
 def test_batch_with_different_noise_variances():
     plants = [NOMINAL, NOMINAL.replace(noise_variance=30.0)]
-    batch = simulate_batch(plants, 2e-7, 2e-6, loop="deployed")
+    batch = simulate_batch(plants, 2e-7, 2e-6, loop=LoopModel("deployed"))
     for i, p in enumerate(plants):
         assert batch.metrics(i) == simulate_trial(p, 2e-7, 2e-6).metrics
 
@@ -412,7 +429,7 @@ def test_intersample_samples_are_bit_identical(monkeypatch):
         return original(t, e)
 
     trial = simulate_trial(
-        NOMINAL, 2e-7, 2e-6, dataclasses.replace(thesis_chirp(), duration_s=0.1), delay=2
+        NOMINAL, 2e-7, 2e-6, dataclasses.replace(thesis_chirp(), duration_s=0.1), LoopModel(delay=2)
     )
     monkeypatch.setattr(sim_module, "trapezoid_metrics", spy)
     intersample_metrics(trial, points_per_sample=4)
@@ -421,7 +438,7 @@ def test_intersample_samples_are_bit_identical(monkeypatch):
 
 def test_intersample_validation_and_divergence():
     with pytest.raises(ValueError, match="deployed"):
-        intersample_metrics(simulate_trial(NOMINAL, KP0, KI0, loop="continuous"))
+        intersample_metrics(simulate_trial(NOMINAL, KP0, KI0, loop=CONTINUOUS))
     trial = simulate_trial(
         NOMINAL, 2e-7, 2e-6, dataclasses.replace(thesis_chirp(), duration_s=0.01)
     )

@@ -10,6 +10,7 @@ from control_oracle import control_margins
 from hypothesis import given
 from hypothesis import strategies as st
 
+from sftb_controller.analysis.loops import LoopModel
 from sftb_controller.pi import PIConfig
 from sftb_controller.supervisor import (
     ENVELOPE_ONLY,
@@ -245,7 +246,7 @@ def test_a_spectral_radius_of_0_9999_is_refused_for_want_of_margin():
 
     def radius(scale: float) -> float:
         return closed_loop_poles(
-            plant, 1e-6 * scale, 1e-5 * scale, "deployed", TS, 1
+            plant, 1e-6 * scale, 1e-5 * scale, LoopModel("deployed", TS, 1)
         ).spectral_radius
 
     lo, hi = 0.1, 1.0  # 0.99942 at 0.1 (1e-7, 1e-6), 1.011 at 1 (1e-6, 1e-5)
@@ -268,7 +269,7 @@ def test_chain_channel_margins_match_python_control():
     model = load_description("rftb").model()
     kp, ki, period = 5e-6, 4.8e-4, 1e-3  # the README's RFTB example
     gm, pm = control_margins(model, kp, ki, period)
-    m = loop_margins(model, kp, ki, "deployed", period, 1)
+    m = loop_margins(model, kp, ki, LoopModel("deployed", period, 1))
     assert m.stable and m.gain_db == pytest.approx(gm, abs=1e-3)
     assert m.phase_deg == pytest.approx(pm, abs=1e-2)
     assert "stable at period 0.001 s" in check_gains(kp, ki, GainEnvelope(), model, period, 1)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from sftb_controller.analysis.loops import LoopModel
 from sftb_controller.analysis.margins import loop_margins
 from sftb_controller.chirp import thesis_chirp
 from sftb_optimizer.design.simulate import simulate_trial
@@ -31,7 +32,7 @@ SAFE_GAINS = (5e-8, 5e-7)  # GM 21.7 dB, PM 83 deg on the deployed loop
 
 def _deployed(kp: float, ki: float):
     return simulate_trial(
-        PlantParameters(), kp, ki, thesis_chirp(), loop="deployed", period_s=1e-4, delay=1,
+        PlantParameters(), kp, ki, thesis_chirp(), loop=LoopModel("deployed", 1e-4, 1),
         divergence_limit_pa=1e300,
     )  # fmt: skip
 
@@ -39,7 +40,7 @@ def _deployed(kp: float, ki: float):
 def test_the_thesis_gains_on_the_deployed_loop_are_unstable_not_ok():
     # Oracle: the closed loop's poles (loop_margins) say unstable; the samples come from the
     # offline simulation of the deployed loop, saturated where the command was clipped.
-    assert not loop_margins(PlantParameters(), *THESIS_GAINS, "deployed", 1e-4, 1).stable
+    assert not loop_margins(PlantParameters(), *THESIS_GAINS, LoopModel("deployed", 1e-4, 1)).stable
     run = _deployed(*THESIS_GAINS)
     saturated = np.abs(run.u_v) >= 10.0 * (1 - 1e-12)
     assert saturated.sum() == run.saturated_samples
@@ -50,7 +51,7 @@ def test_the_thesis_gains_on_the_deployed_loop_are_unstable_not_ok():
 
 
 def test_a_stable_loop_is_ok():
-    assert loop_margins(PlantParameters(), *SAFE_GAINS, "deployed", 1e-4, 1).stable
+    assert loop_margins(PlantParameters(), *SAFE_GAINS, LoopModel("deployed", 1e-4, 1)).stable
     run = _deployed(*SAFE_GAINS)
     verdict = trial_verdict(thesis_chirp(), run.e_pa, np.abs(run.u_v) >= 10.0)
     assert (verdict.status, verdict.reason, verdict.diverged) == ("ok", "", False)
@@ -136,12 +137,16 @@ def test_second_and_foreign_publishers_are_named():
 def test_a_start_that_violates_a_constraint_is_explained_with_the_amount():
     from sftb_optimizer.design.evaluate import evaluate_design
 
-    initial = evaluate_design(PlantParameters(), 1e-6, 1e-5, thesis_chirp(), "deployed", 1e-4, 1)
+    initial = evaluate_design(
+        PlantParameters(), 1e-6, 1e-5, thesis_chirp(), LoopModel("deployed", 1e-4, 1)
+    )
     gm = initial["margins"]["gain_db"]
     assert gm is not None and gm < 0  # the --help example of old (GM -4.4 dB)
     found = start_violations(initial, 6.0, 45.0, {}, "hz")
     assert any(f"by {6.0 - gm:.3g} dB" in v for v in found)
-    good = evaluate_design(PlantParameters(), *SAFE_GAINS, thesis_chirp(), "deployed", 1e-4, 1)
+    good = evaluate_design(
+        PlantParameters(), *SAFE_GAINS, thesis_chirp(), LoopModel("deployed", 1e-4, 1)
+    )
     assert start_violations(good, 6.0, 45.0, {}, "hz") == []
 
 

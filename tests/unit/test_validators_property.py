@@ -15,7 +15,7 @@ from control_oracle import control_margins
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from sftb_controller.analysis.loops import closed_loop_poles
+from sftb_controller.analysis.loops import LoopModel, closed_loop_poles
 from sftb_controller.analysis.margins import MIN_GAIN_MARGIN_DB, MIN_PHASE_MARGIN_DEG
 from sftb_controller.chirp import ChirpError, ChirpProfile
 from sftb_controller.pi import PIConfig, PIConfigError, PIController
@@ -138,7 +138,7 @@ def test_a_pair_with_one_bad_gain_is_refused_naming_that_gain(good, bad, which):
 @given(kp=st.floats(1e-9, 2e-6), ki=st.floats(1e-8, 1e-4), period=st.sampled_from([1e-4, 1e-3]))
 def test_gains_are_accepted_exactly_when_the_deployed_loop_is_stable_with_margin(kp, ki, period):
     """Oracle: the closed-loop poles for stability, python-control for the margins."""
-    stable = closed_loop_poles(NOMINAL, kp, ki, "deployed", period, 1).stable
+    stable = closed_loop_poles(NOMINAL, kp, ki, LoopModel("deployed", period, 1)).stable
     gm, pm = control_margins(NOMINAL, kp, ki, period)
     if stable:  # no verdict asked of the checks within a hair of a floor
         assume(abs(gm - MIN_GAIN_MARGIN_DB) > 0.01 and abs(pm - MIN_PHASE_MARGIN_DEG) > 0.05)
@@ -235,7 +235,7 @@ def test_plant_values_are_accepted_exactly_within_their_plausible_range(name, ex
         assert str(exc).startswith(f"{name}: must lie in [{low:g}, {high:g}]"), exc
     else:
         assert low <= value <= high
-        poles = closed_loop_poles(p, 5e-8, 5e-7, "deployed", TS, 1).poles
+        poles = closed_loop_poles(p, 5e-8, 5e-7, LoopModel("deployed", TS, 1)).poles
         assert np.all(np.isfinite(poles))
 
 

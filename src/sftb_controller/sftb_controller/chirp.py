@@ -55,8 +55,8 @@ THESIS_IAE_NOMINAL: float = 1418.0
 #: Chirp amplitude [Pa] of the thesis trial (linear 1 -> 50 Hz over 1 s, zero offset).
 #:
 #: Calibrated by solving ``IAE(A) = 1418`` (the thesis's nominal figure) with a secant
-#: iteration on ``sftb_optimizer.design.simulate.simulate_trial(..., loop="continuous")``, whose
-#: exact closed-loop discretisation agrees with a DOP853 reference (rtol 1e-10, restarted
+#: iteration on ``sftb_optimizer.design.simulate.simulate_trial`` on the continuous loop,
+#: whose exact closed-loop discretisation agrees with a DOP853 reference (rtol 1e-10, restarted
 #: at every noise hold) to 1e-8 in IAE.  Setting: nominal plant (Table 1), continuous PI
 #: ``Kp = 1.4e-6 V/Pa``, ``Ki = 3.3e-5 V/(Pa*s)``, saturation +-10 V (never reached),
 #: error on the sensed signal ``e = r - (H*y + n)``, noise variance 3 Pa^2 held over 1e-4 s

@@ -26,6 +26,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from sftb_controller.analysis.loops import LoopModel
 from sftb_controller.analysis.margins import MIN_GAIN_MARGIN_DB, MIN_PHASE_MARGIN_DEG, loop_margins
 from sftb_controller.pi import PIConfig, PIController
 from sftb_sim.contracts import LOCKSTEP_MAX_IN_FLIGHT, SAFE_COMMAND_V
@@ -147,7 +148,7 @@ def check_gains(
         )
     if plant is None:
         return ENVELOPE_ONLY
-    m = loop_margins(plant, kp, ki, "deployed", period_s, delay)
+    m = loop_margins(plant, kp, ki, LoopModel("deployed", period_s, delay))
     figures = (
         f"GM {_db(m.gain_db)} dB (floor {min_gain_margin_db:g} dB), PM {_db(m.phase_deg)} deg "
         f"(floor {min_phase_margin_deg:g} deg)"

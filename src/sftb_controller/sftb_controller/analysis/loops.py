@@ -113,9 +113,61 @@ def check_timing(period_s: float, delay: int) -> tuple[float, int]:
     return float(period_s), int(delay)
 
 
-def _check_loop(loop: str) -> None:
-    if loop not in LOOPS:
-        raise ValueError(f"loop: must be one of {', '.join(LOOPS)} (got {loop!r})")
+@dataclass(frozen=True)
+class LoopModel:
+    """The loop an analysis or a simulation closes: its model, sample period and delay.
+
+    Parameters
+    ----------
+    kind
+        ``"deployed"`` (sampled PI, zero-order hold, ``delay`` samples) or ``"continuous"``
+        (the thesis's continuous-time PI).
+    period_s
+        Sample period [s], finite and > 0 (continuous loop: the simulation's noise hold).
+    delay
+        Samples between a measurement and the application of its command, integer >= 0;
+        None: ``DEFAULT_DELAY`` on the deployed loop, 0 on the continuous one (which has no
+        sample delay and refuses any other value).
+
+    Raises
+    ------
+    ValueError
+        Naming the invalid field (``loop`` for the kind, ``period_s``, ``delay``).
+    """
+
+    kind: str = "deployed"
+    period_s: float = DEFAULT_PERIOD_S
+    delay: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.kind not in LOOPS:
+            raise ValueError(f"loop: must be one of {', '.join(LOOPS)} (got {self.kind!r})")
+        delay = DEFAULT_DELAY if self.delay is None else self.delay
+        if self.kind == "continuous":
+            if self.delay is not None and (isinstance(self.delay, bool) or self.delay != 0):
+                raise ValueError(
+                    f"delay: the continuous loop has no sample delay (got {self.delay!r})"
+                )
+            delay = 0
+        period_s, delay = check_timing(self.period_s, delay)
+        object.__setattr__(self, "period_s", period_s)
+        object.__setattr__(self, "delay", delay)
+
+    @property
+    def description(self) -> dict[str, str | float | int]:
+        """``{"model", "period_s", "delay"}``: the loop as results and reports name it."""
+        return {"model": self.kind, "period_s": self.period_s, "delay": self.delay}
+
+
+DEPLOYED_LOOP = LoopModel()
+"""The deployed loop at the default period and delay (the default of every analysis)."""
+
+
+def checked_loop(loop: LoopModel) -> LoopModel:
+    """``loop`` if it is a :class:`LoopModel`, else a TypeError that says what to pass."""
+    if not isinstance(loop, LoopModel):
+        raise TypeError(f"loop: must be a LoopModel, e.g. LoopModel('continuous') (got {loop!r})")
+    return loop
 
 
 def has_integrator(ki: float) -> bool:
@@ -308,12 +360,14 @@ def _resistive(p: Plant) -> bool:
     return p.sensor_kind != "capacitive"
 
 
-def _check_loop_of(p: Plant, loop: str) -> None:
+def _check_loop_of(p: Plant, loop: LoopModel) -> None:
     """The cancellation-free forms need the capacitive cell's zero: a resistive cell (nothing
     cancelled) has the deployed loop only."""
-    _check_loop(loop)
-    if _resistive(p) and loop != "deployed":
-        raise ValueError(f"loop: a resistive load cell has the deployed loop only (got {loop!r})")
+    checked_loop(loop)
+    if _resistive(p) and loop.kind != "deployed":
+        raise ValueError(
+            f"loop: a resistive load cell has the deployed loop only (got {loop.kind!r})"
+        )
 
 
 def eigendecomposition(A: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
@@ -401,27 +455,17 @@ class LoopResponse:
     kp, ki
         PI gains [V/Pa], [V/(Pa*s)].
     loop
-        ``"continuous"`` or ``"deployed"``.
-    period_s, delay
-        Controller period [s] and command delay [samples] (deployed loop only).
+        The loop model, period and delay (the period and delay count on the deployed loop only).
     """
 
-    def __init__(
-        self,
-        p: Plant,
-        kp: float,
-        ki: float,
-        loop: str,
-        period_s: float = DEFAULT_PERIOD_S,
-        delay: int = DEFAULT_DELAY,
-    ) -> None:
+    def __init__(self, p: Plant, kp: float, ki: float, loop: LoopModel = DEPLOYED_LOOP) -> None:
         kp, ki = _effective_gains(kp, ki)
         _check_loop_of(p, loop)
-        self.loop = loop
-        if loop == "continuous":
+        self.loop = loop.kind
+        if loop.kind == "continuous":
             self.period_s, self.delay = None, None
         else:
-            self.period_s, self.delay = check_timing(period_s, delay)
+            self.period_s, self.delay = loop.period_s, loop.delay
         self._integrating = None
         if _resistive(p):
             ps = p.plant_with_sensor()
@@ -439,7 +483,7 @@ class LoopResponse:
         # c1 = kp + ki Ts (the direct term c1 C_F B vanishes too).
         if eig is not None:
             values = eig[0]
-            if loop == "continuous":
+            if self.loop == "continuous":
                 self._poles = values
                 factor = kp * values + ki
             else:
@@ -448,7 +492,7 @@ class LoopResponse:
             self._weights = left * factor * right
             return
         self._poles = None
-        if loop == "continuous":
+        if self.loop == "continuous":
             self._matrix = real.A
             self._rows = real.C_F @ (kp * real.A + ki * np.eye(real.A.shape[0]))
         else:
@@ -495,9 +539,7 @@ def loop_frequency_response(
     kp: float,
     ki: float,
     omega_rad_s: np.ndarray,
-    loop: str,
-    period_s: float = DEFAULT_PERIOD_S,
-    delay: int = DEFAULT_DELAY,
+    loop: LoopModel = DEPLOYED_LOOP,
 ) -> np.ndarray:
     """Open-loop frequency response L of the continuous or the deployed loop.
 
@@ -511,16 +553,15 @@ def loop_frequency_response(
         Angular frequencies [rad/s] (>= 0; for the deployed loop meaningful up to pi/Ts).
     loop
         ``"continuous"``: ``L = C(jw) H(jw) G(jw)``; ``"deployed"``:
-        ``L = C(z) z^{-d} (H G)_zoh(z)`` at ``z = exp(j w Ts)``.
-    period_s, delay
-        Controller period [s] and command delay [samples] (deployed loop only).
+        ``L = C(z) z^{-d} (H G)_zoh(z)`` at ``z = exp(j w Ts)``, with the model's period Ts and
+        delay d.
 
     Returns
     -------
     numpy.ndarray
         Complex L, same shape as ``omega_rad_s`` (finite at w = 0: the cancellation is exact).
     """
-    return LoopResponse(p, kp, ki, loop, period_s, delay)(omega_rad_s)
+    return LoopResponse(p, kp, ki, loop)(omega_rad_s)
 
 
 def sensed_plant_response_zoh(p: Plant, omega_rad_s: np.ndarray, period_s: float) -> np.ndarray:
@@ -550,9 +591,7 @@ def sensed_plant_response_zoh(p: Plant, omega_rad_s: np.ndarray, period_s: float
     return _resolvent_rows(Ad, Bd, ps.C, z)[:, 0].reshape(omega.shape)
 
 
-def open_loop_modes(
-    p: Plant, loop: str, period_s: float = DEFAULT_PERIOD_S
-) -> tuple[np.ndarray, np.ndarray]:
+def open_loop_modes(p: Plant, loop: LoopModel = DEPLOYED_LOOP) -> tuple[np.ndarray, np.ndarray]:
     """Frequencies and half-bandwidths of the plant-and-sensor modes as the loop sees them.
 
     Parameters
@@ -561,20 +600,18 @@ def open_loop_modes(
         Plant parameters.
     loop
         ``"continuous"`` (w = |Im s|, half-bandwidth |Re s|) or ``"deployed"`` (aliased:
-        w = |arg z|/Ts, half-bandwidth |ln|z||/Ts, with z = exp(s Ts)).
-    period_s
-        Sample period [s] (deployed loop).
+        w = |arg z|/Ts, half-bandwidth |ln|z||/Ts, with z = exp(s Ts) at the model's period).
 
     Returns
     -------
     omega_rad_s, half_bandwidth_rad_s
         One entry per mode (complex pairs counted once).
     """
-    _check_loop(loop)
+    period_s = checked_loop(loop).period_s
     A = p.plant_with_sensor().A
     values = np.linalg.eigvals(A)
     values = values[values.imag >= 0.0]
-    if loop == "continuous":
+    if loop.kind == "continuous":
         return np.abs(values.imag), np.abs(values.real)
     z = np.exp(values * period_s)
     return np.abs(np.angle(z)) / period_s, np.abs(np.log(np.abs(z))) / period_s
@@ -622,9 +659,7 @@ def closed_loop_poles(
     p: Plant,
     kp: float,
     ki: float,
-    loop: str,
-    period_s: float = DEFAULT_PERIOD_S,
-    delay: int = DEFAULT_DELAY,
+    loop: LoopModel = DEPLOYED_LOOP,
 ) -> ClosedLoopPoles:
     """Closed-loop poles without the cancelled integrator mode, and the stability verdict.
 
@@ -635,9 +670,7 @@ def closed_loop_poles(
     kp, ki
         PI gains [V/Pa], [V/(Pa*s)].
     loop
-        ``"continuous"`` or ``"deployed"`` (a resistive load cell: ``"deployed"`` only).
-    period_s, delay
-        Controller period [s] and command delay [samples] (deployed loop only).
+        The loop model, period and delay (a resistive load cell: the deployed loop only).
 
     Returns
     -------
@@ -649,8 +682,8 @@ def closed_loop_poles(
     """
     kp, ki = _effective_gains(kp, ki)
     _check_loop_of(p, loop)
+    period_s, delay = loop.period_s, loop.delay
     if _resistive(p):
-        period_s, delay = check_timing(period_s, delay)
         poles = np.linalg.eigvals(_deployed_loop(p.plant_with_sensor(), kp, ki, period_s, delay)[0])
         radius = float(np.max(np.abs(poles)))
         return ClosedLoopPoles(
@@ -665,13 +698,13 @@ def closed_loop_poles(
         )
     real = _realisation(p)
     cancelled = 1 if ki > 0.0 else 0
-    if loop == "continuous":
+    if loop.kind == "continuous":
         # Remaining loop: L = (kp s + ki) F(s), unity negative feedback.
         rows = kp * real.C_F @ real.A + ki * real.C_F
         poles = np.linalg.eigvals(real.A - real.B @ rows)
         max_real = float(np.max(poles.real))
         return ClosedLoopPoles(
-            loop=loop,
+            loop=loop.kind,
             poles=poles,
             cancelled_modes=cancelled,
             stable=max_real < 0.0,
@@ -680,7 +713,7 @@ def closed_loop_poles(
             period_s=None,
             delay=None,
         )
-    return _deployed_poles(real, kp, ki, *check_timing(period_s, delay), cancelled)
+    return _deployed_poles(real, kp, ki, period_s, delay, cancelled)
 
 
 def _deployed_poles(

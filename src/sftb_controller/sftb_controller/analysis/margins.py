@@ -44,12 +44,13 @@ from typing import Any
 import numpy as np
 
 from sftb_controller.analysis.loops import (
+    DEPLOYED_LOOP,
+    LoopModel,
     LoopResponse,
     closed_loop_poles,
     lowest_frequency_rad_s,
     open_loop_modes,
 )
-from sftb_sim.contracts import DEFAULT_DELAY, DEFAULT_PERIOD_S
 from sftb_sim.plant import Plant
 
 MIN_GAIN_MARGIN_DB = 6.0
@@ -139,10 +140,7 @@ class Margins:
 
 
 def margin_grid(
-    p: Plant,
-    loop: str,
-    period_s: float = DEFAULT_PERIOD_S,
-    points: int = MARGIN_GRID_POINTS,
+    p: Plant, loop: LoopModel = DEPLOYED_LOOP, points: int = MARGIN_GRID_POINTS
 ) -> np.ndarray:
     """Angular-frequency grid [rad/s] on which the margins are searched.
 
@@ -151,9 +149,7 @@ def margin_grid(
     p
         Plant parameters.
     loop
-        ``"continuous"`` or ``"deployed"``.
-    period_s
-        Controller period [s] (deployed: the grid ends at pi/Ts).
+        The loop model and period (deployed: the grid ends at pi/Ts).
     points
         Log-spaced base points.
 
@@ -162,10 +158,10 @@ def margin_grid(
     numpy.ndarray
         Sorted, unique frequencies in ``(0, w_max]``.
     """
-    centres, half_widths = open_loop_modes(p, loop, period_s)
+    centres, half_widths = open_loop_modes(p, loop)
     top = (
-        math.pi / period_s
-        if loop == "deployed"
+        math.pi / loop.period_s
+        if loop.kind == "deployed"
         else 10.0 * float(np.max(np.hypot(centres, half_widths)))
     )
     bottom = lowest_frequency_rad_s(p)
@@ -189,9 +185,7 @@ def loop_margins(
     p: Plant,
     kp: float,
     ki: float,
-    loop: str = "deployed",
-    period_s: float = DEFAULT_PERIOD_S,
-    delay: int = DEFAULT_DELAY,
+    loop: LoopModel = DEPLOYED_LOOP,
 ) -> Margins:
     """Gain and phase margins, peak sensitivity and closed-loop stability of a PI loop.
 
@@ -203,18 +197,16 @@ def loop_margins(
     kp, ki
         PI gains [V/Pa], [V/(Pa*s)].
     loop
-        ``"deployed"`` (sampled PI, hold, ``delay`` samples) or ``"continuous"`` (thesis).
-    period_s, delay
-        Controller period [s] and command delay [samples] (deployed loop only).
+        The deployed loop (sampled PI, hold, the model's delay) or the continuous one (thesis).
 
     Returns
     -------
     Margins
         See the module docstring for the conventions.
     """
-    response = LoopResponse(p, kp, ki, loop, period_s, delay)
-    poles = closed_loop_poles(p, kp, ki, loop, period_s, delay)
-    grid = margin_grid(p, loop, period_s)
+    response = LoopResponse(p, kp, ki, loop)
+    poles = closed_loop_poles(p, kp, ki, loop)
+    grid = margin_grid(p, loop)
     L = response(grid)
 
     def log_gain(w: float) -> float:
@@ -230,7 +222,7 @@ def loop_margins(
         gain_crossings.append((w, 180.0 - abs(math.degrees(cmath.phase(complex(response(w)))))))
     # Phase crossings: Im L changes sign on the negative real axis. At the Nyquist frequency of
     # the deployed loop (z = -1) L is real: a crossing there if Re L < 0.
-    scan = L[:-1] if loop == "deployed" else L
+    scan = L[:-1] if loop.kind == "deployed" else L
     negative = np.signbit(scan.imag)
     phase_crossings = []
     for i in np.flatnonzero(negative[:-1] != negative[1:]):
@@ -240,7 +232,7 @@ def loop_margins(
         value = complex(response(w))
         if value.real < 0.0:
             phase_crossings.append((w, -20.0 * math.log10(abs(value))))
-    if loop == "deployed" and L[-1].real < 0.0:
+    if loop.kind == "deployed" and L[-1].real < 0.0:
         phase_crossings.append((grid[-1], -20.0 * math.log10(abs(L[-1]))))
     sensitivity = np.abs(1.0 / (1.0 + L))
     peak = int(np.argmax(sensitivity))
@@ -260,7 +252,7 @@ def loop_margins(
     gm_w, gm = min(phase_crossings, key=lambda c: c[1], default=(None, math.inf))
     pm_w, pm = min(gain_crossings, key=lambda c: c[1], default=(None, math.inf))
     return Margins(
-        loop=loop,
+        loop=loop.kind,
         period_s=poles.period_s,
         delay=poles.delay,
         gain_db=float(gm),

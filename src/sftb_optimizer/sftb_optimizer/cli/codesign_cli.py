@@ -25,6 +25,7 @@ import time
 from pathlib import Path
 from typing import Any, NoReturn, TextIO
 
+from sftb_controller.analysis.loops import LoopModel
 from sftb_controller.analysis.margins import MIN_GAIN_MARGIN_DB, MIN_PHASE_MARGIN_DEG
 from sftb_controller.chirp import THESIS_AMPLITUDE_PA, ChirpError, ChirpProfile, thesis_chirp
 from sftb_sim.contracts import DEFAULT_PERIOD_S
@@ -88,8 +89,9 @@ def _add_start_options(parser: argparse.ArgumentParser, set_prefix: str, params_
         help="controller period [s] (default 1e-4)",
     )  # fmt: skip
     parser.add_argument(
-        "--delay", type=int, default=1, metavar="N", help="command delay [samples] (default 1)"
-    )
+        "--delay", type=int, metavar="N",
+        help="command delay [samples] of the deployed loop (default 1; continuous: none)",
+    )  # fmt: skip
     parser.add_argument(
         "--amplitude", type=float, default=THESIS_AMPLITUDE_PA, metavar="PA",
         help=f"chirp amplitude [Pa] (default {THESIS_AMPLITUDE_PA:g}, the thesis calibration)",
@@ -227,9 +229,7 @@ class _Start:
     kp: float
     ki: float
     profile: ChirpProfile
-    loop: str
-    period_s: float
-    delay: int
+    loop: LoopModel
 
 
 def _read_start_options(args: argparse.Namespace) -> _Start:
@@ -263,7 +263,8 @@ def _read_start_options(args: argparse.Namespace) -> _Start:
     gains.update({k: overrides.pop(k) for k in GAIN_NAMES if k in overrides})
     params = params.replace(**overrides)
     profile = dataclasses.replace(thesis_chirp(args.seed), amplitude_pa=args.amplitude)
-    return _Start(params, gains["kp"], gains["ki"], profile, args.loop, args.period, args.delay)
+    loop = LoopModel(args.loop, args.period, args.delay)
+    return _Start(params, gains["kp"], gains["ki"], profile, loop)
 
 
 def _fmt(value: Any) -> str:
@@ -325,10 +326,7 @@ def main(argv: list[str] | None = None) -> int:
             config = _optimize_config(args, start)
         else:
             _check_evaluate_files(args, start)  # before the (slow) evaluation
-            result = evaluate_design(
-                start.params, start.kp, start.ki, start.profile,
-                start.loop, start.period_s, start.delay,
-            )  # fmt: skip
+            result = evaluate_design(start.params, start.kp, start.ki, start.profile, start.loop)
     except (UsageError, ParameterError, ChirpError, ValueError) as exc:
         print(f"sftb-codesign: error: {exc}", file=sys.stderr)
         return 2
@@ -363,7 +361,7 @@ def _check_evaluate_files(args: argparse.Namespace, start: _Start) -> None:
     if args.export:
         from sftb_optimizer.views.loop_export import check_export_path
 
-        if start.loop != "deployed":
+        if start.loop.kind != "deployed":
             raise UsageError("--export: only the deployed loop (the loop the nodes run)")
         check_export_path(args.export)
 
@@ -376,14 +374,13 @@ def _evaluate_files(args: argparse.Namespace, start: _Start) -> dict[str, str]:
     if args.export:
         from sftb_optimizer.views.loop_export import export_loop
 
+        loop = start.loop
         files["export"] = str(
-            export_loop(args.export, start.params, start.kp, start.ki, start.period_s, start.delay)
+            export_loop(args.export, start.params, start.kp, start.ki, loop.period_s, loop.delay)
         )
     if args.plot:
         design = LoopDesign("design", start.params, start.kp, start.ki)
-        paths, _ = write_loop_views(
-            _plot_folder(args.plot), [design], start.loop, start.period_s, start.delay
-        )
+        paths, _ = write_loop_views(_plot_folder(args.plot), [design], start.loop)
         files.update({f"{name} view": str(path) for name, path in paths.items()})
     return files
 
@@ -403,9 +400,9 @@ def _optimize_config(args: argparse.Namespace, start: _Start) -> Any:
         objective=args.objective,
         ceilings=args.ceilings,
         band=args.band,
-        loop=start.loop,
-        period_s=start.period_s,
-        delay=start.delay,
+        loop=start.loop.kind,
+        period_s=start.loop.period_s,
+        delay=start.loop.delay,
         min_gm_db=args.min_gm,
         min_pm_deg=args.min_pm,
         starts=args.starts,
@@ -503,8 +500,9 @@ def _optimize(args: argparse.Namespace, start: _Start, config: Any) -> int:
         from sftb_optimizer.views.loop_views import codesign_designs, write_loop_views
 
         cfg = result.config
-        paths, _ = write_loop_views(_plot_folder(args.plot), codesign_designs(result),
-                                    cfg.loop, cfg.period_s, cfg.margin_delay)  # fmt: skip
+        paths, _ = write_loop_views(
+            _plot_folder(args.plot), codesign_designs(result), cfg.loop_model
+        )
         files.update({f"{name} view": str(path) for name, path in paths.items()})
     if args.json:
         print(document)
@@ -520,7 +518,7 @@ def _optimize_summary(result: Any) -> str:
     cfg = result.config
     unit = _UNITS[cfg.objective]
     loop = (
-        f"deployed loop (Ts = {cfg.period_s:g} s, {cfg.margin_delay} sample(s) of delay)"
+        f"deployed loop (Ts = {cfg.period_s:g} s, {cfg.loop_model.delay} sample(s) of delay)"
         if cfg.loop == "deployed"
         else "continuous loop (the thesis's PI)"
     )

@@ -28,6 +28,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from sftb_controller.analysis.loops import LoopModel
 from sftb_controller.chirp import thesis_chirp
 from sftb_optimizer.cli.up import loop_commands, start_loop
 from sftb_optimizer.ros.live import wait_known_by
@@ -163,8 +164,8 @@ def offline_thesis_table() -> list[str]:
         "Table 7 integrated": (*TABLE7_INTEGRATED, "integrated"),
     }
     for label, (params, kp, ki, key) in designs.items():
-        cont = evaluate_design(params, kp, ki, thesis_chirp(), "continuous")
-        dep = evaluate_design(params, kp, ki, thesis_chirp(), "deployed", 1e-4, 1)
+        cont = evaluate_design(params, kp, ki, thesis_chirp(), LoopModel("continuous"))
+        dep = evaluate_design(params, kp, ki, thesis_chirp(), LoopModel("deployed", 1e-4, 1))
         deployed_iae = _fmt(dep["iae"], ".1f") if dep["stable"] else "unstable"
         rows.append(
             f"  {label:<24}{THESIS_IAE[key]:>11.0f}{_fmt(cont['iae'], '.1f'):>16}"
@@ -183,7 +184,7 @@ def nominal_offline() -> str:
     stability and margins (:func:`sftb_controller.analysis.margins.loop_margins`)."""
     from sftb_controller.analysis.margins import loop_margins
 
-    m = loop_margins(PlantParameters(), *NOMINAL_GAINS, "deployed", 1e-4, 1)
+    m = loop_margins(PlantParameters(), *NOMINAL_GAINS, LoopModel("deployed", 1e-4, 1))
     verdict = "stable" if m.stable else "unstable"
     return f"{verdict} on the deployed loop (GM {m.gain_db:.2f} dB, PM {m.phase_deg:.1f} deg)"
 

@@ -9,12 +9,11 @@ from __future__ import annotations
 
 from typing import Any
 
-from sftb_controller.analysis.loops import closed_loop_poles
+from sftb_controller.analysis.loops import DEPLOYED_LOOP, LoopModel, closed_loop_poles
 from sftb_controller.analysis.margins import loop_margins
 from sftb_controller.chirp import ChirpProfile
 from sftb_optimizer.design.sensitivity import BANDS, max_sensitivities
 from sftb_optimizer.design.simulate import simulate_trial
-from sftb_sim.contracts import DEFAULT_DELAY, DEFAULT_PERIOD_S
 from sftb_sim.plant import PlantParameters
 from sftb_sim.validation import finite_or_none
 
@@ -24,9 +23,7 @@ def evaluate_design(
     kp: float,
     ki: float,
     profile: ChirpProfile,
-    loop: str = "deployed",
-    period_s: float = DEFAULT_PERIOD_S,
-    delay: int = DEFAULT_DELAY,
+    loop: LoopModel = DEPLOYED_LOOP,
 ) -> dict[str, Any]:
     """Evaluate a design and return a JSON-ready dict.
 
@@ -39,11 +36,8 @@ def evaluate_design(
     profile
         The chirp trial (amplitude, sweep, noise seed).
     loop
-        ``"deployed"`` (sampled PI at ``period_s`` with ``delay`` samples of delay, ZOH
-        plant: the loop the nodes run) or ``"continuous"`` (the thesis's loop).
-    period_s, delay
-        Controller period [s] and command delay [samples]; the continuous loop uses
-        ``period_s`` only as the noise hold and has no delay.
+        The deployed loop (sampled PI at the model's period and delay, ZOH plant: the loop the
+        nodes run) or the continuous one (the thesis's loop; its period is the noise hold).
 
     Returns
     -------
@@ -54,14 +48,10 @@ def evaluate_design(
         describing them, ``margins`` (dB, deg; None when infinite), ``poles``,
         ``parameters`` (every plant parameter and the gains), ``loop`` and ``profile``.
     """
-    delay = 0 if loop == "continuous" else delay
-    sim = simulate_trial(
-        params, kp, ki, profile, loop=loop, period_s=period_s,
-        delay=None if loop == "continuous" else delay,
-    )  # fmt: skip
+    sim = simulate_trial(params, kp, ki, profile, loop=loop)
     sens = {band: max_sensitivities(params, band=band) for band in BANDS}
-    margins = loop_margins(params, kp, ki, loop=loop, period_s=period_s, delay=delay)
-    poles = closed_loop_poles(params, kp, ki, loop, period_s, delay)
+    margins = loop_margins(params, kp, ki, loop)
+    poles = closed_loop_poles(params, kp, ki, loop)
     m = sim.metrics
     return {
         "iae": finite_or_none(m.iae),
@@ -86,6 +76,6 @@ def evaluate_design(
             "max_real_part_rad_s": poles.max_real_part_rad_s,
         },
         "parameters": {**params.as_dict(), "kp": kp, "ki": ki},
-        "loop": {"model": loop, "period_s": period_s, "delay": delay},
+        "loop": loop.description,
         "profile": sim.summary()["profile"],
     }

@@ -20,10 +20,10 @@ from typing import Any
 
 import numpy as np
 
+from sftb_controller.analysis.loops import DEPLOYED_LOOP, LoopModel
 from sftb_controller.analysis.margins import MIN_GAIN_MARGIN_DB, MIN_PHASE_MARGIN_DEG, loop_margins
 from sftb_controller.chirp import ChirpProfile
 from sftb_optimizer.design.simulate import simulate_batch
-from sftb_sim.contracts import DEFAULT_DELAY, DEFAULT_PERIOD_S
 from sftb_sim.plant import PlantParameters
 from sftb_sim.validation import finite_or_none
 
@@ -269,10 +269,8 @@ def robustness_report(
     kp: float,
     ki: float,
     profile: ChirpProfile,
+    loop: LoopModel = DEPLOYED_LOOP,
     *,
-    loop: str = "deployed",
-    period_s: float = DEFAULT_PERIOD_S,
-    delay: int = DEFAULT_DELAY,
     uncertainty: UncertaintySet = THESIS_UNCERTAINTY,
     samples: int = 64,
     seed: int = 0,
@@ -289,9 +287,9 @@ def robustness_report(
         PI gains [V/Pa], [V/(Pa*s)].
     profile : ChirpProfile
         The chirp trial.
-    loop, period_s, delay
-        Loop model, controller period [s] and command delay [samples], as in
-        :func:`sftb_optimizer.design.simulate.simulate_trial` (the continuous loop has no delay).
+    loop : LoopModel
+        The loop, its period and delay, as in
+        :func:`sftb_optimizer.design.simulate.simulate_trial`.
     uncertainty : UncertaintySet
         Spreads to sample.
     samples : int
@@ -313,12 +311,9 @@ def robustness_report(
     """
     if isinstance(samples, bool) or int(samples) != samples or samples < 1:
         raise ValueError(f"samples: must be an integer >= 1 (got {samples!r})")
-    delay = 0 if loop == "continuous" else int(delay)
     plants = [apply_factors(params, f) for f in uncertainty.draw(int(samples), seed)]
-    sim_delay = None if loop == "continuous" else delay
-    options = {"loop": loop, "period_s": period_s, "delay": sim_delay}
-    batch = simulate_batch([params, *plants], kp, ki, profile, **options)
-    margins = [loop_margins(p, kp, ki, loop, period_s, delay) for p in plants]
+    batch = simulate_batch([params, *plants], kp, ki, profile, loop=loop)
+    margins = [loop_margins(p, kp, ki, loop) for p in plants]
     stable = np.array([m.stable for m in margins])
     gm = np.array([m.gain_db for m in margins])
     pm = np.array([m.phase_deg for m in margins])
@@ -336,7 +331,7 @@ def robustness_report(
         uncertainty=uncertainty,
         samples=int(samples),
         seed=int(seed),
-        loop={"model": loop, "period_s": float(period_s), "delay": delay},
+        loop=loop.description,
         floor={"min_gm_db": float(min_gm_db), "min_pm_deg": float(min_pm_deg)},
         nominal={name: finite_or_none(float(getattr(batch, name)[0])) for name in INDEX_NAMES},
         indices=indices,

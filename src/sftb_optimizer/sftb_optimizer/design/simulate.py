@@ -50,6 +50,7 @@ from typing import Any
 
 import numpy as np
 
+from sftb_controller.analysis.loops import DEPLOYED_LOOP, LoopModel, checked_loop
 from sftb_controller.chirp import ChirpProfile, thesis_chirp
 from sftb_controller.pi import PIConfig, initial_state
 from sftb_optimizer.design.continuous_loop import plant_arrays, saturation_arrays, step_arrays
@@ -65,7 +66,6 @@ from sftb_optimizer.design.loop_kernels import (
     intersample_core,
 )
 from sftb_optimizer.design.metrics import ErrorMetrics, trapezoid_metrics
-from sftb_sim.contracts import DEFAULT_PERIOD_S
 from sftb_sim.plant import PARAMETER_NAMES, PlantParameters, discretize_zoh
 from sftb_sim.sample_time import (
     last_sample_index,
@@ -76,7 +76,6 @@ from sftb_sim.sample_time import (
 from sftb_sim.twin_core import discrete_matrices, noise_std_pa, unit_noise
 
 __all__ = [
-    "LOOP_MODELS",
     "BatchSimulation",
     "DivergenceError",
     "TrialSimulation",
@@ -85,9 +84,6 @@ __all__ = [
     "simulate_batch",
     "simulate_trial",
 ]
-
-#: Loop models of :func:`simulate_trial`.
-LOOP_MODELS: tuple[str, ...] = ("deployed", "continuous")
 
 
 class DivergenceError(RuntimeError):
@@ -300,25 +296,15 @@ class _Setup:
 
 
 def _setup(
-    loop: str,
+    loop: LoopModel,
     profile: ChirpProfile | None,
-    period_s: float,
-    delay: int | None,
     substeps: int,
     divergence_limit_pa: float | None,
 ) -> _Setup:
-    if loop not in LOOP_MODELS:
-        raise ValueError(f"loop: must be one of {LOOP_MODELS} (got {loop!r})")
+    period_s = checked_loop(loop).period_s
     profile = thesis_chirp() if profile is None else profile
     period_ns = period_ns_from_s(period_s)
-    if loop == "continuous":
-        if delay not in (None, 0):
-            raise ValueError(f"delay: the continuous loop has no sample delay (got {delay!r})")
-        delay = 0
-    elif delay is None:
-        delay = 1
-    if isinstance(delay, bool) or int(delay) != delay or delay < 0:
-        raise ValueError(f"delay: must be an integer >= 0 samples (got {delay!r})")
+    continuous = loop.kind == "continuous"
     if isinstance(substeps, bool) or int(substeps) != substeps or substeps < 1:
         raise ValueError(f"substeps: must be an integer >= 1 (got {substeps!r})")
     if last_sample_index(profile.duration_s, period_ns) < 1:
@@ -330,9 +316,9 @@ def _setup(
     )
     if not 0.0 < limit < math.inf:
         raise ValueError(f"divergence_limit_pa: must be finite and > 0 (got {limit!r})")
-    substeps = int(substeps) if loop == "continuous" else 1
-    signals = _signals(profile, period_ns, substeps, loop == "continuous")
-    return _Setup(loop, profile, period_ns, int(delay), substeps, float(limit), *signals)
+    substeps = int(substeps) if continuous else 1
+    signals = _signals(profile, period_ns, substeps, continuous)
+    return _Setup(loop.kind, profile, period_ns, loop.delay, substeps, float(limit), *signals)
 
 
 def _pi_configs(
@@ -373,10 +359,8 @@ def simulate_trial(
     kp: float,
     ki: float,
     profile: ChirpProfile | None = None,
+    loop: LoopModel = DEPLOYED_LOOP,
     *,
-    loop: str = "deployed",
-    period_s: float = DEFAULT_PERIOD_S,
-    delay: int | None = None,
     u_min: float = -10.0,
     u_max: float = 10.0,
     anti_windup: str = "none",
@@ -397,12 +381,10 @@ def simulate_trial(
         Integral gain [V/(Pa*s)].
     profile : ChirpProfile, optional
         Reference and noise seed; default :func:`~sftb_controller.chirp.thesis_chirp`.
-    loop : {"deployed", "continuous"}
-        Loop model (see the module docstring).
-    period_s : float
-        Deployed: controller period [s].  Continuous: noise hold and record period [s].
-    delay : int, optional
-        Deployed: command delay [samples], default 1.  Continuous: must be None or 0.
+    loop : LoopModel
+        Loop model (see the module docstring).  Its period is the controller's on the
+        deployed loop and the noise hold and record period on the continuous one; its delay
+        counts on the deployed loop.
     u_min, u_max : float
         Command limits [V].
     anti_windup : str
@@ -433,7 +415,7 @@ def simulate_trial(
     """
     if on_divergence not in ("flag", "raise"):
         raise ValueError(f"on_divergence: must be 'flag' or 'raise' (got {on_divergence!r})")
-    setup = _setup(loop, profile, period_s, delay, substeps, divergence_limit_pa)
+    setup = _setup(loop, profile, substeps, divergence_limit_pa)
     options = {"u_min_v": u_min, "u_max_v": u_max, "anti_windup": anti_windup}
     (cfg,) = _pi_configs([kp], [ki], setup, {**options, "tracking_time_s": tracking_time_s})
     size = setup.t.size
@@ -580,10 +562,8 @@ def simulate_batch(
     kp: float | np.ndarray,
     ki: float | np.ndarray,
     profile: ChirpProfile | None = None,
+    loop: LoopModel = DEPLOYED_LOOP,
     *,
-    loop: str = "deployed",
-    period_s: float = DEFAULT_PERIOD_S,
-    delay: int | None = None,
     u_min: float = -10.0,
     u_max: float = 10.0,
     anti_windup: str = "none",
@@ -606,8 +586,7 @@ def simulate_batch(
         plant is paired with every gain pair.
     kp, ki : float or numpy.ndarray
         Gains [V/Pa], [V/(Pa*s)]: scalars or one value per trial.
-    profile, loop, period_s, delay, u_min, u_max, anti_windup, tracking_time_s, substeps, \
-divergence_limit_pa
+    profile, loop, u_min, u_max, anti_windup, tracking_time_s, substeps, divergence_limit_pa
         As in :func:`simulate_trial`.
     base : PlantParameters, optional
         Source of the fields not in an array ``params`` (default nominal).
@@ -622,7 +601,7 @@ divergence_limit_pa
     ValueError, sftb_controller.pi.PIConfigError
         On invalid options or mismatched sizes.
     """
-    setup = _setup(loop, profile, period_s, delay, substeps, divergence_limit_pa)
+    setup = _setup(loop, profile, substeps, divergence_limit_pa)
     plants, kp_arr, ki_arr = _broadcast_gains(_as_parameter_list(params, base), kp, ki)
     options = {"u_min_v": u_min, "u_max_v": u_max, "anti_windup": anti_windup}
     cfgs = _pi_configs(kp_arr, ki_arr, setup, {**options, "tracking_time_s": tracking_time_s})

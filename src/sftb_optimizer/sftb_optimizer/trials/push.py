@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
+from sftb_controller.analysis.loops import LoopModel
 from sftb_controller.analysis.margins import loop_margins
 
 #: Relative difference allowed between a live lockstep trial and the prediction [1]. The
@@ -147,14 +148,8 @@ def push_reasons(
     """
     cfg = design.config
     reasons = []
-    margins = loop_margins(
-        design.params,
-        design.kp,
-        design.ki,
-        "deployed",
-        float(controller_period_s),
-        int(controller_delay),
-    )
+    at_controller = LoopModel("deployed", float(controller_period_s), int(controller_delay))
+    margins = loop_margins(design.params, design.kp, design.ki, at_controller)
     if not (
         margins.stable and margins.gain_db >= cfg.min_gm_db and margins.phase_deg >= cfg.min_pm_deg
     ):

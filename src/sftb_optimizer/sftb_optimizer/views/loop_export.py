@@ -39,6 +39,7 @@ from typing import Any
 
 import numpy as np
 
+from sftb_controller.analysis.loops import LoopModel
 from sftb_controller.analysis.margins import loop_margins
 from sftb_sim.contracts import DEFAULT_DELAY, DEFAULT_PERIOD_S
 from sftb_sim.plant import (
@@ -160,7 +161,7 @@ def deployed_loop_systems(
 
 
 def _figures(params: PlantParameters, kp: float, ki: float, period_s: float, delay: int) -> dict:
-    m = loop_margins(params, kp, ki, "deployed", period_s, delay)
+    m = loop_margins(params, kp, ki, LoopModel("deployed", period_s, delay))
 
     def plain(value: float | None) -> float:
         return math.nan if value is None else float(value)

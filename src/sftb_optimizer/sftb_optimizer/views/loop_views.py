@@ -35,13 +35,14 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from sftb_controller.analysis.loops import (
+    DEPLOYED_LOOP,
+    LoopModel,
     LoopResponse,
     closed_loop_continuous,
     closed_loop_deployed,
 )
 from sftb_controller.analysis.margins import Margins, loop_margins, margin_grid
 from sftb_optimizer.views.plots import PlotError, _save
-from sftb_sim.contracts import DEFAULT_DELAY, DEFAULT_PERIOD_S
 from sftb_sim.plant import PlantParameters, discretize_zoh
 from sftb_sim.validation import finite_or_none
 
@@ -198,22 +199,21 @@ def _where(view: LoopView) -> str:
 
 
 def _step_response(
-    design: LoopDesign, loop: str, period_s: float, delay: int, margins: Margins
+    design: LoopDesign, loop: LoopModel, margins: Margins
 ) -> tuple[np.ndarray, np.ndarray]:
     """Step of the reference to the sensed pressure ``r - e`` (exact at the samples)."""
-    if loop == "deployed":
+    dt = loop.period_s
+    if loop.kind == "deployed":
         phi, gamma, c_out, d_out = closed_loop_deployed(
-            design.params, design.kp, design.ki, period_s, delay
+            design.params, design.kp, design.ki, dt, loop.delay
         )
-        dt = period_s
     else:
         cl = closed_loop_continuous(design.params, design.kp, design.ki)
-        dt = period_s
         phi, gamma = discretize_zoh(cl, dt)
         c_out, d_out = cl.C, cl.D
     # Horizon: HORIZON_TIME_CONSTANTS of the slowest non-cancelled closed-loop pole.
     if margins.stable:
-        if loop == "deployed":
+        if loop.kind == "deployed":
             rate = -math.log(max(margins.spectral_radius, 1e-300)) / dt
         else:
             rate = -margins.max_real_part_rad_s
@@ -239,12 +239,7 @@ def _step_response(
     return np.arange(points) * stride * dt, y
 
 
-def loop_view(
-    design: LoopDesign,
-    loop: str = "deployed",
-    period_s: float = DEFAULT_PERIOD_S,
-    delay: int = DEFAULT_DELAY,
-) -> LoopView:
+def loop_view(design: LoopDesign, loop: LoopModel = DEPLOYED_LOOP) -> LoopView:
     """Frequency response, margins and step response of one design.
 
     Parameters
@@ -252,31 +247,28 @@ def loop_view(
     design
         The design.
     loop
-        ``"deployed"`` or ``"continuous"``.
-    period_s, delay
-        Controller period [s] and command delay [samples] (deployed loop; the continuous
-        step response is sampled at ``period_s``).
+        The deployed or the continuous loop (the continuous step response is sampled at the
+        model's period).
 
     Returns
     -------
     LoopView
     """
-    delay = 0 if loop == "continuous" else int(delay)
     p, kp, ki = design.params, design.kp, design.ki
-    margins = loop_margins(p, kp, ki, loop=loop, period_s=period_s, delay=delay)
-    response = LoopResponse(p, kp, ki, loop, period_s, delay)
-    omega = margin_grid(p, loop, period_s)
+    margins = loop_margins(p, kp, ki, loop)
+    response = LoopResponse(p, kp, ki, loop)
+    omega = margin_grid(p, loop)
     open_loop = response(omega)
     t_mag = np.abs(open_loop / (1.0 + open_loop))
     peak = int(np.argmax(t_mag))
-    t_s, y = _step_response(design, loop, period_s, delay, margins)
+    t_s, y = _step_response(design, loop, margins)
     step = None
     if margins.stable:
         l0 = complex(response(0.0)).real
         step = step_figures(t_s, y, l0 / (1.0 + l0))
     return LoopView(
         design=design,
-        loop=loop,
+        loop=loop.kind,
         period_s=margins.period_s,
         delay=margins.delay,
         omega_rad_s=omega,
@@ -636,9 +628,7 @@ VIEWS = {
 def write_loop_views(
     out_dir: str | os.PathLike[str],
     designs: Sequence[LoopDesign],
-    loop: str = "deployed",
-    period_s: float = DEFAULT_PERIOD_S,
-    delay: int = DEFAULT_DELAY,
+    loop: LoopModel = DEPLOYED_LOOP,
     prefix: str = "",
 ) -> tuple[dict[str, Path], list[LoopView]]:
     """Draw every loop view of the designs, side by side, into ``out_dir``.
@@ -650,9 +640,7 @@ def write_loop_views(
     designs
         The designs (e.g. the start design then the final one).
     loop
-        ``"deployed"`` or ``"continuous"``.
-    period_s, delay
-        Controller period [s] and command delay [samples].
+        The deployed or the continuous loop, with its period and delay.
     prefix
         Put before each file name (e.g. ``"run-3-"``).
 
@@ -672,7 +660,7 @@ def write_loop_views(
     folder = Path(out_dir).resolve()
     if not folder.is_dir():
         raise PlotError(f"{folder}: not a folder")
-    views = [loop_view(d, loop, period_s, delay) for d in designs]
+    views = [loop_view(d, loop) for d in designs]
     paths = {
         name: _save(figure(views), folder / f"{prefix}{name}.png") for name, figure in VIEWS.items()
     }

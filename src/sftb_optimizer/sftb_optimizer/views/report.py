@@ -228,7 +228,7 @@ def codesign_report(
             )
         )
     loop = (
-        f"deployed loop (Ts = {cfg.period_s:g} s, {cfg.margin_delay} sample(s) of delay)"
+        f"deployed loop (Ts = {cfg.period_s:g} s, {cfg.loop_model.delay} sample(s) of delay)"
         if cfg.loop == "deployed"
         else "continuous loop (the thesis's PI)"
     )
@@ -312,8 +312,9 @@ def write_run_views_and_report(
     from sftb_optimizer.views.loop_views import codesign_designs, write_loop_views
 
     cfg = design.config
-    paths, views = write_loop_views(out_dir, codesign_designs(design), cfg.loop, cfg.period_s,
-                                    cfg.margin_delay, prefix=f"{run_id}-")  # fmt: skip
+    paths, views = write_loop_views(
+        out_dir, codesign_designs(design), cfg.loop_model, prefix=f"{run_id}-"
+    )
     images = {f"{name} (given, start, final)": p for name, p in paths.items()}
     verification = None
     if result.mcap_path:

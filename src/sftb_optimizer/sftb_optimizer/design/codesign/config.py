@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from sftb_controller.analysis.loops import LOOPS
+from sftb_controller.analysis.loops import LOOPS, LoopModel
 from sftb_controller.analysis.margins import MIN_GAIN_MARGIN_DB, MIN_PHASE_MARGIN_DEG
 from sftb_optimizer.design.robustness import THESIS_UNCERTAINTY, TOLERANCES, UncertaintySet
 from sftb_optimizer.design.sensitivity import BANDS
@@ -297,14 +297,11 @@ class CodesignConfig:
         return DESIGN_VARIABLES[self.mode]
 
     @property
-    def sim_delay(self) -> int | None:
-        """Delay argument of the simulation (None for the continuous loop)."""
-        return None if self.loop == "continuous" else int(self.delay)
-
-    @property
-    def margin_delay(self) -> int:
-        """Delay argument of the margins (0 for the continuous loop)."""
-        return 0 if self.loop == "continuous" else int(self.delay)
+    def loop_model(self) -> LoopModel:
+        """The loop the designs are simulated and analysed on (``delay`` counts on the
+        deployed loop only: the continuous loop has none)."""
+        delay = None if self.loop == "continuous" else int(self.delay)
+        return LoopModel(self.loop, self.period_s, delay)
 
     def table4(self) -> dict[str, tuple[float, float]]:
         """Table 4 bounds with the overrides applied, per design variable of the mode."""
@@ -346,7 +343,7 @@ class CodesignConfig:
             "objective": self.objective,
             "ceiling_scheme": self.ceilings,
             "band": self.band,
-            "loop": {"model": self.loop, "period_s": self.period_s, "delay": self.margin_delay},
+            "loop": self.loop_model.description,
             "margin_floor": {"min_gm_db": self.min_gm_db, "min_pm_deg": self.min_pm_deg},
             "bounds_table4": {k: [plain(lo), plain(hi)] for k, (lo, hi) in self.table4().items()},
             "search_box": {k: list(v) for k, v in self.search_box().items()},

@@ -12,7 +12,7 @@ import numpy as np
 import scipy.optimize
 from numba import njit
 
-from sftb_controller.analysis.loops import LoopResponse
+from sftb_controller.analysis.loops import DEPLOYED_LOOP, LoopModel, LoopResponse
 from sftb_controller.analysis.margins import MIN_GAIN_MARGIN_DB, MIN_PHASE_MARGIN_DEG, margin_grid
 from sftb_controller.chirp import ChirpProfile
 from sftb_optimizer.design.codesign.config import (
@@ -27,7 +27,6 @@ from sftb_optimizer.design.codesign.config import (
 from sftb_optimizer.design.robustness import apply_factors
 from sftb_optimizer.design.sensitivity import max_sensitivities, sensitivities_at
 from sftb_optimizer.design.simulate import simulate_batch
-from sftb_sim.contracts import DEFAULT_DELAY, DEFAULT_PERIOD_S
 from sftb_sim.plant import PLAUSIBLE_RANGES, SENSITIVITY_NAMES, PlantParameters
 
 DIVERGED = 1e3  # normalised index of a diverged trial
@@ -118,14 +117,14 @@ def margin_clearance(
     return np.where(clearance < 0.0, clearance * (1.0 + np.maximum(r - 1.0, 0.0)), clearance)
 
 
-def _margin_grid(params: PlantParameters, loop: str, period_s: float) -> np.ndarray:
+def _margin_grid(params: PlantParameters, loop: LoopModel) -> np.ndarray:
     """:func:`sftb_controller.analysis.margins.margin_grid`, quiet about modes too fast to alias.
 
     A mode with ``|exp(s Ts)|`` below the smallest float (heavily overdamped designs met in
     the search) makes ``open_loop_modes`` take ``log(0)``; its points are dropped anyway.
     """
     with np.errstate(divide="ignore", invalid="ignore"):
-        return margin_grid(params, loop, period_s)
+        return margin_grid(params, loop)
 
 
 @njit(cache=True)
@@ -358,9 +357,7 @@ class Problem:
             np.array([d[1] for d in designs]),
             np.array([d[2] for d in designs]),
             self.profile,
-            loop=self.config.loop,
-            period_s=self.config.period_s,
-            delay=self.config.sim_delay,
+            loop=self.config.loop_model,
         )
         self.counters.simulations += len(designs)
         return getattr(batch, self.config.objective)
@@ -414,7 +411,7 @@ class Problem:
     def _response(self, params: PlantParameters, kp: float, ki: float) -> LoopResponse:
         cfg = self.config
         self.counters.responses += 1
-        return LoopResponse(params, kp, ki, cfg.loop, cfg.period_s, cfg.margin_delay)
+        return LoopResponse(params, kp, ki, cfg.loop_model)
 
     def _refine(self, response: LoopResponse, lo: float, hi: float) -> tuple[float, float]:
         """Minimum clearance of ``response`` over ``[lo, hi]`` rad/s (bounded Brent), and where.
@@ -449,7 +446,7 @@ class Problem:
         ``[lo, hi]`` the grid interval around it [rad/s].
         """
         cfg = self.config
-        grid = _margin_grid(params, cfg.loop, cfg.period_s)
+        grid = _margin_grid(params, cfg.loop_model)
         response = self._response(params, kp, ki)
         values = margin_clearance(response(grid), cfg.min_gm_db, cfg.min_pm_deg)
         padded = np.concatenate([[np.inf], values, [np.inf]])
@@ -573,10 +570,8 @@ def stabilise_gains(
     params: PlantParameters,
     kp: float,
     ki: float,
+    loop: LoopModel = DEPLOYED_LOOP,
     *,
-    loop: str = "deployed",
-    period_s: float = DEFAULT_PERIOD_S,
-    delay: int = DEFAULT_DELAY,
     min_gm_db: float = MIN_GAIN_MARGIN_DB,
     min_pm_deg: float = MIN_PHASE_MARGIN_DEG,
     members: Sequence[Mapping[str, float]] = ({},),
@@ -591,8 +586,8 @@ def stabilise_gains(
         Plant.
     kp, ki : float
         Gains to start from [V/Pa], [V/(Pa*s)].
-    loop, period_s, delay
-        Loop model.
+    loop : LoopModel
+        The loop, its period and delay.
     min_gm_db, min_pm_deg : float
         Margin floor.
     members : sequence of dict
@@ -612,14 +607,13 @@ def stabilise_gains(
     ValueError
         If the floor still fails after ``max_halvings``.
     """
-    delay = 0 if loop == "continuous" else delay
     for halvings in range(max_halvings + 1):
         scale = 0.5**halvings
         worst = math.inf
         for factors in members:
             plant = apply_factors(params, dict(factors))
-            grid = _margin_grid(plant, loop, period_s)
-            L = LoopResponse(plant, kp * scale, ki * scale, loop, period_s, delay)(grid)
+            grid = _margin_grid(plant, loop)
+            L = LoopResponse(plant, kp * scale, ki * scale, loop)(grid)
             worst = min(worst, float(np.min(margin_clearance(L, min_gm_db, min_pm_deg))))
             if worst < safety:
                 break

@@ -276,12 +276,12 @@ def verify_constraints(
         )  # fmt: skip
         if ratio >= _CEILING_BIND_RATIO * relaxation:
             binding.append(f"ceiling {name}")
-    loop = (config.loop, config.period_s, config.margin_delay)
     groups = {"": [{}]}
     if config.robust_search:
         groups[f" over the robust set ({len(members)} members)"] = members
+    loop = config.loop_model
     for suffix, plants in groups.items():
-        results = [loop_margins(apply_factors(params, f), kp, ki, *loop) for f in plants]
+        results = [loop_margins(apply_factors(params, f), kp, ki, loop) for f in plants]
         stable = all(m.stable for m in results)
         gm = min(m.gain_db for m in results)
         pm = min(m.phase_deg for m in results)
@@ -312,10 +312,9 @@ def finish_result(
     cfg = problem.config
     counters = problem.counters
     profile = problem.profile
-    loop_args = {"loop": cfg.loop, "period_s": cfg.period_s, "delay": cfg.margin_delay}
     floor = {"min_gm_db": cfg.min_gm_db, "min_pm_deg": cfg.min_pm_deg}
     params, kp, ki = problem.design(u)
-    final = evaluate_design(params, kp, ki, profile, **loop_args)
+    final = evaluate_design(params, kp, ki, profile, cfg.loop_model)
     counters.simulations += 1
     checks, binding, worst_ratio = verify_constraints(
         cfg, params, kp, ki, ceilings, relaxation, problem.candidates
@@ -325,7 +324,7 @@ def finish_result(
         status = "failed"
     reports: list[dict[str, Any] | None] = [None, None]
     if cfg.report_samples:
-        common = {**loop_args, **floor, "samples": cfg.report_samples, "seed": cfg.seed}
+        common = {"loop": cfg.loop_model, **floor, "samples": cfg.report_samples, "seed": cfg.seed}
         reports = [
             robustness_report(params, kp, ki, profile, uncertainty=u_set, **common).to_json()
             for u_set in (cfg.report_set, cfg.robust_set)
@@ -335,8 +334,7 @@ def finish_result(
     f_initial, f_final = (math.inf if v is None else float(v) for v in values)
     intersample = None
     if cfg.loop == "deployed" and math.isfinite(f_final):
-        trial = simulate_trial(params, kp, ki, profile, loop="deployed", period_s=cfg.period_s,
-                               delay=cfg.sim_delay)  # fmt: skip
+        trial = simulate_trial(params, kp, ki, profile, loop=cfg.loop_model)
         fine = intersample_metrics(trial)
         difference = abs(fine.iae - trial.metrics.iae) / trial.metrics.iae
         intersample = {"iae_samples": trial.metrics.iae, "iae_intersample": fine.iae,

@@ -315,8 +315,8 @@ def _stabilised(problem: Problem, u: np.ndarray) -> np.ndarray | None:
     plant, kp, ki = problem.design(u)
     try:
         kp, ki, _ = stabilise_gains(
-            plant, kp, ki, loop=cfg.loop, period_s=cfg.period_s, delay=cfg.margin_delay,
-            min_gm_db=cfg.min_gm_db, min_pm_deg=cfg.min_pm_deg, members=problem.members,
+            plant, kp, ki, cfg.loop_model, min_gm_db=cfg.min_gm_db, min_pm_deg=cfg.min_pm_deg,
+            members=problem.members,
         )  # fmt: skip
     except ValueError:
         return None
@@ -483,11 +483,10 @@ def optimize_design(
     cfg = config or CodesignConfig()
     profile = profile or thesis_chirp()
     counters = Counters()
-    loop_args = {"loop": cfg.loop, "period_s": cfg.period_s, "delay": cfg.margin_delay}
     ceilings = sensitivity_ceilings(cfg.ceilings, cfg.band, cfg.reference)
     problem = Problem(cfg, params, profile, ceilings, counters)
 
-    initial = evaluate_design(params, kp, ki, profile, **loop_args)
+    initial = evaluate_design(params, kp, ki, profile, cfg.loop_model)
     counters.simulations += 1
     first = _stabilised(problem, problem.to_u(params, kp, ki))
     if first is None:
