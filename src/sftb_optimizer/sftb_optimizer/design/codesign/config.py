@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -296,7 +297,7 @@ class CodesignConfig:
         """Design variables of the mode."""
         return DESIGN_VARIABLES[self.mode]
 
-    @property
+    @functools.cached_property
     def loop_model(self) -> LoopModel:
         """The loop the designs are simulated and analysed on (``delay`` counts on the
         deployed loop only: the continuous loop has none)."""
