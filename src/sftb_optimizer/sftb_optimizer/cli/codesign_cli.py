@@ -132,6 +132,19 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _goal_starts(text: str) -> int:
+    """``--starts`` of a goal: an integer from 1 to the optimizer's limit ``MAX_STARTS``."""
+    from sftb_optimizer.trials.checks import MAX_STARTS
+
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"invalid int value: {text!r}") from None
+    if not 1 <= value <= MAX_STARTS:
+        raise argparse.ArgumentTypeError(f"must be 1 to {MAX_STARTS} (got {value})")
+    return value
+
+
 def add_codesign_options(parser: argparse.ArgumentParser, *, goal: bool = False) -> None:
     """Add the co-design options that ``sftb-codesign optimize`` and ``sftb-optimize`` share.
 
@@ -170,8 +183,9 @@ def add_codesign_options(parser: argparse.ArgumentParser, *, goal: bool = False)
         parser.add_argument(option, choices=choices, default=default, help=text)
     limit = f", 1 to {MAX_STARTS}" if goal else ""
     parser.add_argument(
-        "--starts", type=int, default=8, metavar="N", help=f"local searches{limit} (default 8)"
-    )
+        "--starts", type=_goal_starts if goal else int, default=8, metavar="N",
+        help=f"local searches{limit} (default 8)",
+    )  # fmt: skip
     parser.add_argument(
         "--global", dest="global_search", action="store_true",
         help="run differential evolution before the local searches",

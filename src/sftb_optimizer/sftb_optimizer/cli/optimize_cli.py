@@ -33,7 +33,6 @@ from sftb_optimizer.ros.optimizer_client import (
     print_json,
     wait_for_optimizer,
 )
-from sftb_optimizer.trials.checks import MAX_STARTS
 from sftb_sim.contracts import OPTIMIZE_ACTION
 
 PROG = "sftb-optimize"
@@ -342,8 +341,6 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     profile = chirp_profile(parser, args)
-    if not 1 <= args.starts <= MAX_STARTS:
-        parser.error(f"--starts: must be 1 to {MAX_STARTS} (got {args.starts})")
     node_name = node_path(args.optimizer)
     from rclpy.action import ActionClient
 
