@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from sftb_controller.analysis.loops import LOOPS, LoopModel
+from sftb_controller.analysis.loops import LOOPS, LoopModel, check_timing
 from sftb_controller.analysis.margins import MIN_GAIN_MARGIN_DB, MIN_PHASE_MARGIN_DEG
 from sftb_optimizer.design.robustness import THESIS_UNCERTAINTY, TOLERANCES, UncertaintySet
 from sftb_optimizer.design.sensitivity import BANDS
@@ -205,10 +205,7 @@ class CodesignConfig:
                 raise ValueError(
                     f"{name}: must be one of {', '.join(allowed)} (got {getattr(self, name)!r})"
                 )
-        if not (math.isfinite(self.period_s) and self.period_s > 0.0):
-            raise ValueError(f"period_s: must be finite and > 0 s (got {self.period_s!r})")
-        if isinstance(self.delay, bool) or int(self.delay) != self.delay or self.delay < 0:
-            raise ValueError(f"delay: must be an integer >= 0 samples (got {self.delay!r})")
+        check_timing(self.period_s, self.delay)
         if not 0.0 <= self.min_gm_db < 40.0:
             raise ValueError(f"min_gm_db: must be in [0, 40) dB (got {self.min_gm_db!r})")
         if not 0.0 <= self.min_pm_deg < 90.0:
