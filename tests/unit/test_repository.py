@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import shutil
 import subprocess
+import sys
 import time
 from configparser import ConfigParser
 
@@ -73,3 +74,61 @@ def test_bootstrap_again_is_quick_and_leaves_nothing_git_sees():
     assert again.returncode == 0, again.stdout[-3000:] + again.stderr[-3000:]
     assert time.monotonic() - t0 < 10, "a second bootstrap with nothing changed must be quick"
     assert git_status() == before, "bootstrap left files git sees"
+
+
+HUNG_TESTS = """
+import time
+import pytest
+
+@pytest.fixture
+def process_of_the_test(tmp_path_factory):
+    yield
+    (tmp_path_factory.getbasetemp() / "torn_down").write_text("yes")
+
+def test_hangs_in_python(process_of_the_test):
+    time.sleep(120)
+
+def test_after_the_hung_one():
+    pass
+"""
+
+STUCK_TEST = """
+import signal, time
+
+def test_hangs_where_the_alarm_cannot_reach():
+    signal.pthread_sigmask(signal.SIG_BLOCK, [signal.SIGALRM])
+    time.sleep(120)
+"""
+
+
+def test_a_hung_test_fails_naming_itself_and_the_run_goes_on(tmp_path):
+    """The suite's own timeouts (pyproject.toml), shortened here: a test stuck in Python
+    fails with its stack after ``timeout``, its fixtures are torn down (where the tests end
+    their processes) and the next test runs; one whose alarm cannot get through ends the run
+    ``faulthandler_timeout`` later with every thread's stack, instead of hanging CI."""
+    base = tmp_path / "base"
+
+    def pytest_run(source: str) -> tuple[subprocess.CompletedProcess, float]:
+        test = tmp_path / "test_hung.py"
+        test.write_text(source)
+        t0 = time.monotonic()
+        out = subprocess.run(
+            [sys.executable, "-m", "pytest", "-c", str(ROOT / "pyproject.toml"),
+             "--rootdir", str(tmp_path), "-p", "no:cacheprovider", "-o", "timeout=2",
+             "-o", "faulthandler_timeout=4", "--basetemp", str(base), str(test)],
+            capture_output=True, text=True, timeout=90,
+        )  # fmt: skip
+        return out, time.monotonic() - t0
+
+    out, took = pytest_run(HUNG_TESTS)
+    assert out.returncode == 1, out.stdout[-3000:]
+    assert "1 failed, 1 passed" in out.stdout, out.stdout[-3000:]
+    assert "Timeout" in out.stdout and "test_hangs_in_python" in out.stdout
+    assert (base / "torn_down").read_text() == "yes"
+    assert took < 60
+
+    out, took = pytest_run(STUCK_TEST)
+    assert out.returncode != 0
+    assert "Timeout (0:00:04)!" in out.stderr, out.stderr[-3000:]
+    assert "test_hangs_where_the_alarm_cannot_reach" in out.stderr
+    assert took < 60
