@@ -122,6 +122,48 @@ def test_unstable_gains_never_end_ok_and_a_second_twin_exits(procs, ros_node, tm
     assert first.poll() is None, "the running twin was stopped by the newcomer"
 
 
+#: A live process that publishes a load_cell and never answers (its node is not spun): what a
+#: twin on a loaded machine looks like to a newcomer's probe, made certain.
+SILENT_PUBLISHER = """
+import time
+from sftb_sim.rosutil import apply_network_defaults
+apply_network_defaults()
+import rclpy
+from sensor_msgs.msg import FluidPressure
+rclpy.init()
+node = rclpy.create_node("silent", namespace="/sftb")
+pub = node.create_publisher(FluidPressure, "/sftb/load_cell", 10)
+print("ready", flush=True)
+time.sleep(600)
+"""
+
+
+def test_a_twin_refuses_a_live_publisher_that_cannot_answer_and_starts_once_it_is_killed(
+    procs, ros_node
+):
+    """The newcomer's probe gets no answer from a publisher whose process runs: a live loop
+    all the same, so the twin refuses, naming it (it used to start beside it, taking the
+    silence for a killed process). Once it is killed, the twin starts."""
+    silent = procs.python("-c", SILENT_PUBLISHER)
+    assert silent.stdout.readline().strip() == "ready", silent.stderr.read()
+    spin_until(
+        ros_node,
+        lambda: ros_node.get_publishers_info_by_topic("/sftb/load_cell"),
+        what="the silent publisher's load_cell",
+    )
+    refused = procs.start(*TWIN)
+    _, err = refused.communicate(timeout=60)
+    assert refused.returncode == 1, err
+    assert "another node publishes /sftb/load_cell: /sftb/silent, whose process is alive" in err
+
+    silent.kill()
+    silent.wait(timeout=10)
+    twin = procs.start(*TWIN)
+    lines = Lines(twin.stderr)
+    wait_for(lambda: "twin up" in lines.text(), 60, "the twin's start after the kill")
+    assert twin.poll() is None
+
+
 def test_a_rogue_command_writer_is_named_and_the_loop_put_to_rest(procs, ros_node, tmp_path):
     import rclpy
     from sensor_msgs.msg import FluidPressure

@@ -2,6 +2,12 @@
 
 from __future__ import annotations
 
+import os
+import signal
+import subprocess
+import sys
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 
@@ -24,7 +30,7 @@ from sftb_optimizer.trials.checks import (
     validate_trial_id,
 )
 from sftb_sim.plant import PlantParameters
-from sftb_sim.rosutil import publisher_problem
+from sftb_sim.rosutil import process_alive, publisher_problem, publisher_processes
 
 THESIS_GAINS = (1.4e-6, 3.3e-5)
 SAFE_GAINS = (5e-8, 5e-7)  # GM 21.7 dB, PM 83 deg on the deployed loop
@@ -235,3 +241,51 @@ def test_sftb_trial_states_a_long_trials_wall_time_and_refuses_a_shorter_timeout
     assert wall_time_plan(60.0, 1e-4, "rig", 100.0) == (
         "a 60-s trial is on the rig's wall clock: about 60 s (--timeout 100 s)"
     )
+
+
+def fastdds_gid(host: int, pid: int, entity: int = 0x1303) -> bytes:
+    """An endpoint GUID as Fast DDS 2.x lays it out (``GuidUtils``): vendor 01.0f, host id,
+    the pid's low 16 bits little-endian, two random bytes, the participant id, the entity."""
+    return (bytes((0x01, 0x0F)) + host.to_bytes(2, "little") + (pid & 0xFFFF).to_bytes(2, "little")
+            + b"\x5a\xa5" + (1).to_bytes(4, "little") + entity.to_bytes(4, "big"))  # fmt: skip
+
+
+def test_publisher_processes_name_the_other_processes_on_this_host():
+    def info(name: str, gid: bytes, ns: str = "/sftb"):
+        return SimpleNamespace(node_name=name, node_namespace=ns, endpoint_gid=list(gid))
+
+    me = os.getpid()
+    infos = [
+        info("twin", fastdds_gid(0x78FD, me)),  # this process's own publisher
+        info("twin", fastdds_gid(0x78FD, 4242)),  # a namesake in another process
+        info("silent", fastdds_gid(0x78FD, 0x12345)),  # only the low 16 bits travel
+        info("remote", fastdds_gid(0x0001, 4242)),  # another host
+        info("other_vendor", bytes((0x01, 0x10)) + fastdds_gid(0x78FD, 7)[2:]),
+        info("_NODE_NAME_UNKNOWN_", fastdds_gid(0x78FD, 99), "_NODE_NAMESPACE_UNKNOWN_"),
+    ]
+    node = SimpleNamespace(
+        get_publishers_info_by_topic=lambda topic: infos, resolve_topic_name=lambda t: t
+    )
+    assert publisher_processes(node, "/sftb/load_cell") == {
+        "/sftb/twin": {4242},
+        "/sftb/silent": {0x2345},
+        "/sftb/remote": {None},
+        "/sftb/other_vendor": {None},
+    }
+
+
+def test_process_alive_until_killed_a_zombie_counts_as_gone(tmp_path):
+    child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    only_child = tmp_path / "proc"  # /proc with the child alone: no other process's low bits
+    only_child.mkdir()
+    (only_child / str(child.pid)).symlink_to(f"/proc/{child.pid}")
+    try:
+        assert process_alive(child.pid & 0xFFFF)
+        assert process_alive(child.pid & 0xFFFF, only_child)
+        os.kill(child.pid, signal.SIGKILL)
+        os.waitid(os.P_PID, child.pid, os.WEXITED | os.WNOWAIT)  # dead, not reaped: a zombie
+        assert not process_alive(child.pid & 0xFFFF, only_child)
+    finally:
+        child.kill()
+        child.wait()
+    assert not process_alive(child.pid & 0xFFFF, only_child)

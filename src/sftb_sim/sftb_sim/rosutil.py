@@ -318,6 +318,7 @@ NODE_NAME_DISCOVERY_S = 2.0
 #: What :func:`publisher_nodes` lists for an endpoint whose node discovery has not named yet.
 UNKNOWN_NODE = "(a node not yet named)"
 _RMW_UNKNOWN_NODE = "_NODE_NAME_UNKNOWN_"
+_FASTDDS_VENDOR = bytes((0x01, 0x0F))
 
 
 def publisher_nodes(node: Any, topic: str) -> list[str]:
@@ -341,6 +342,57 @@ def publisher_nodes(node: Any, topic: str) -> list[str]:
         else qualified_name(i.node_namespace, i.node_name)
         for i in infos
     )
+
+
+def publisher_processes(node: Any, topic: str) -> dict[str, set[int | None]]:
+    """Node name -> the processes of its publishers of ``topic``, from their endpoint GUIDs.
+
+    A Fast DDS GUID (vendor 01.0f) carries its host's id in bytes 2-3 and the low 16 bits of
+    its process id in bytes 4-5 (little-endian; Fast DDS 2.x, ``GuidUtils``). A publisher on
+    this host gives those 16 bits; one of another vendor or host gives None (unknown). This
+    process's own publishers are left out. ``node`` and ``topic`` as for
+    :func:`publisher_nodes`.
+    """
+    infos = node.get_publishers_info_by_topic(node.resolve_topic_name(topic))
+    mine = os.getpid() & 0xFFFF
+    gids = [bytes(i.endpoint_gid) for i in infos]
+    ours = [
+        g for g in gids if g[:2] == _FASTDDS_VENDOR and int.from_bytes(g[4:6], "little") == mine
+    ]
+    host = ours[0][2:4] if ours else None
+    found: dict[str, set[int | None]] = {}
+    for info, gid in zip(infos, gids, strict=True):
+        if _RMW_UNKNOWN_NODE in info.node_name + info.node_namespace:
+            continue
+        pid16 = (
+            int.from_bytes(gid[4:6], "little")
+            if gid[:2] == _FASTDDS_VENDOR and host is not None and gid[2:4] == host
+            else None
+        )
+        if gid not in ours:
+            found.setdefault(qualified_name(info.node_namespace, info.node_name), set()).add(pid16)
+    return found
+
+
+def process_alive(pid16: int, proc: Path = Path("/proc")) -> bool:
+    """Whether a live process (not a zombie) of this host has ``pid16`` as its pid's low 16 bits.
+
+    Parameters
+    ----------
+    pid16
+        Low 16 bits of a process id, as :func:`publisher_processes` gives them.
+    proc
+        The proc file system.
+    """
+    for entry in proc.iterdir():
+        if entry.name.isdigit() and int(entry.name) & 0xFFFF == pid16:
+            try:
+                state = (entry / "stat").read_text().rsplit(")", 1)[1].split()[0]
+            except (OSError, IndexError):  # ended meanwhile
+                continue
+            if state not in ("Z", "X"):
+                return True
+    return False
 
 
 def publisher_problem(

@@ -93,7 +93,9 @@ from sftb_sim.rosutil import (
     declare_parameters,
     latched_qos,
     node_parser,
+    process_alive,
     publisher_nodes,
+    publisher_processes,
     reject_unknown_parameters,
     run_node,
     sample_qos,
@@ -111,7 +113,8 @@ _INVALID = (ParameterError, DescriptionError, TypeError, ValueError)
 #: before it publishes [s] (discovery on the loopback takes well under this).
 ONE_LOOP_DISCOVERY_S = 1.0
 #: How long a live publisher of our load_cell has to answer the starting twin's probe [s]
-#: (a node answers its parameter service from its executor: milliseconds when idle).
+#: (a node answers its parameter service from its executor: milliseconds when idle); one
+#: whose process runs but does not answer in time still counts as a live loop.
 PROBE_S = 2.0
 #: How long after its start a twin still exits when another live node publishes its
 #: load_cell [s] (later it is the newcomer's job: an established loop is never stopped).
@@ -409,8 +412,10 @@ class TwinNode:
     def _refuse_second_loop(self) -> None:
         """Exit (SystemExit naming it) if another live node publishes a load_cell of this twin.
 
-        DDS lists a killed process for ~20 s: a listed publisher counts only if its node
-        answers a parameter probe (:meth:`_probe`), so a twin restarted after a kill starts.
+        DDS lists a killed process for ~20 s: a listed publisher whose process is gone (its
+        endpoint's GUID names it) does not count, so a twin restarted after a kill starts; one
+        whose process runs counts, whether or not it answers a parameter probe
+        (:meth:`_probe`) in time on a loaded machine.
         """
         deadline = time.monotonic() + ONE_LOOP_DISCOVERY_S
         for channel in self.channels:  # while discovery runs: not on the first sample
@@ -440,11 +445,23 @@ class TwinNode:
             if other in self._probed:
                 continue
             self._probed.add(other)
-            answered, other_start_ns = self._probe(other)
+            pids = publisher_processes(self.node, topic).get(other, set())
+            if not pids:  # only this process's own publishers (a namesake of ours): not listed
+                continue
+            gone = None not in pids and not any(process_alive(pid) for pid in pids)
+            answered, other_start_ns = (False, None) if gone else self._probe(other)
+            if not answered and not gone and None not in pids:
+                # Its process runs (a loaded machine, or stopped): a live loop all the same.
+                raise SystemExit(
+                    f"sftb-twin: another node publishes {topic}: {other}, whose process is "
+                    f"alive but did not answer within {PROBE_S:g} s; one loop per namespace "
+                    "(stop it, or start this twin in another namespace with --namespace)"
+                )
             if not answered:
                 self.node.get_logger().warning(
-                    f"{other} is listed as a publisher of {topic} but does not answer (a "
-                    "process that was killed: DDS lists it for ~20 s); starting"
+                    f"{other} is listed as a publisher of {topic} but "
+                    f"{'its process is gone' if gone else 'does not answer'} (a process that "
+                    "was killed: DDS lists it for ~20 s); starting"
                 )
             elif other_start_ns is not None and other_start_ns > self.start_time_ns:
                 self.node.get_logger().warning(
