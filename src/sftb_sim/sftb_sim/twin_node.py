@@ -444,13 +444,14 @@ class TwinNode:
         for other, topic in self._suspects.items():
             if other in self._probed:
                 continue
-            self._probed.add(other)
             pids = publisher_processes(self.node, topic).get(other, set())
-            if not pids:  # only this process's own publishers (a namesake of ours): not listed
+            if not pids:  # only this process's own publishers (a namesake of ours) so far
                 continue
-            gone = None not in pids and not any(process_alive(pid) for pid in pids)
+            self._probed.add(other)
+            alive = any(pid is not None and process_alive(pid) for pid in pids)
+            gone = not alive and None not in pids
             answered, other_start_ns = (False, None) if gone else self._probe(other)
-            if not answered and not gone and None not in pids:
+            if not answered and alive:
                 # Its process runs (a loaded machine, or stopped): a live loop all the same.
                 raise SystemExit(
                     f"sftb-twin: another node publishes {topic}: {other}, whose process is "
