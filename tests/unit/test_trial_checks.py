@@ -30,7 +30,7 @@ from sftb_optimizer.trials.checks import (
     validate_trial_id,
 )
 from sftb_sim.plant import PlantParameters
-from sftb_sim.rosutil import process_alive, publisher_problem, publisher_processes
+from sftb_sim.rosutil import process_start_ticks, publisher_problem, publisher_processes
 
 THESIS_GAINS = (1.4e-6, 3.3e-5)
 SAFE_GAINS = (5e-8, 5e-7)  # GM 21.7 dB, PM 83 deg on the deployed loop
@@ -274,18 +274,19 @@ def test_publisher_processes_name_the_other_processes_on_this_host():
     }
 
 
-def test_process_alive_until_killed_a_zombie_counts_as_gone(tmp_path):
+def test_a_process_has_a_start_until_killed_a_zombie_counts_as_gone(tmp_path):
     child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
     only_child = tmp_path / "proc"  # /proc with the child alone: no other process's low bits
     only_child.mkdir()
     (only_child / str(child.pid)).symlink_to(f"/proc/{child.pid}")
     try:
-        assert process_alive(child.pid & 0xFFFF)
-        assert process_alive(child.pid & 0xFFFF, only_child)
+        mine = process_start_ticks(os.getpid() & 0xFFFF)
+        started = process_start_ticks(child.pid & 0xFFFF, only_child)
+        assert mine is not None and started is not None and started >= mine  # started later
         os.kill(child.pid, signal.SIGKILL)
         os.waitid(os.P_PID, child.pid, os.WEXITED | os.WNOWAIT)  # dead, not reaped: a zombie
-        assert not process_alive(child.pid & 0xFFFF, only_child)
+        assert process_start_ticks(child.pid & 0xFFFF, only_child) is None
     finally:
         child.kill()
         child.wait()
-    assert not process_alive(child.pid & 0xFFFF, only_child)
+    assert process_start_ticks(child.pid & 0xFFFF, only_child) is None

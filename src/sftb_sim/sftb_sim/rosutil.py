@@ -335,13 +335,21 @@ def publisher_nodes(node: Any, topic: str) -> list[str]:
     topic
         Topic name, relative to the node's namespace or absolute.
     """
-    infos = node.get_publishers_info_by_topic(node.resolve_topic_name(topic))
-    return sorted(
-        UNKNOWN_NODE
-        if _RMW_UNKNOWN_NODE in i.node_name + i.node_namespace
-        else qualified_name(i.node_namespace, i.node_name)
-        for i in infos
-    )
+    return sorted(name for name, _ in _publishers(node, topic))
+
+
+def _publishers(node: Any, topic: str) -> list[tuple[str, bytes]]:
+    """``(node name, endpoint GUID)`` per publisher of ``topic`` (name as in
+    :func:`publisher_nodes`)."""
+    return [
+        (
+            UNKNOWN_NODE
+            if _RMW_UNKNOWN_NODE in i.node_name + i.node_namespace
+            else qualified_name(i.node_namespace, i.node_name),
+            bytes(i.endpoint_gid),
+        )
+        for i in node.get_publishers_info_by_topic(node.resolve_topic_name(topic))
+    ]
 
 
 def publisher_processes(node: Any, topic: str) -> dict[str, set[int | None]]:
@@ -353,29 +361,26 @@ def publisher_processes(node: Any, topic: str) -> dict[str, set[int | None]]:
     process's own publishers are left out. ``node`` and ``topic`` as for
     :func:`publisher_nodes`.
     """
-    infos = node.get_publishers_info_by_topic(node.resolve_topic_name(topic))
+    publishers = _publishers(node, topic)
     mine = os.getpid() & 0xFFFF
-    gids = [bytes(i.endpoint_gid) for i in infos]
-    ours = [
-        g for g in gids if g[:2] == _FASTDDS_VENDOR and int.from_bytes(g[4:6], "little") == mine
-    ]
-    host = ours[0][2:4] if ours else None
+    ours = {g for _, g in publishers if g[:2] == _FASTDDS_VENDOR and _pid16(g) == mine}
+    hosts = {g[2:4] for g in ours}
     found: dict[str, set[int | None]] = {}
-    for info, gid in zip(infos, gids, strict=True):
-        if _RMW_UNKNOWN_NODE in info.node_name + info.node_namespace:
-            continue
-        pid16 = (
-            int.from_bytes(gid[4:6], "little")
-            if gid[:2] == _FASTDDS_VENDOR and host is not None and gid[2:4] == host
-            else None
-        )
-        if gid not in ours:
-            found.setdefault(qualified_name(info.node_namespace, info.node_name), set()).add(pid16)
+    for name, gid in publishers:
+        if name != UNKNOWN_NODE and gid not in ours:
+            same_host = gid[:2] == _FASTDDS_VENDOR and gid[2:4] in hosts
+            found.setdefault(name, set()).add(_pid16(gid) if same_host else None)
     return found
 
 
-def process_alive(pid16: int, proc: Path = Path("/proc")) -> bool:
-    """Whether a live process (not a zombie) of this host has ``pid16`` as its pid's low 16 bits.
+def _pid16(gid: bytes) -> int:
+    """The low 16 bits of the process id in a Fast DDS GUID (bytes 4-5, little-endian)."""
+    return int.from_bytes(gid[4:6], "little")
+
+
+def process_start_ticks(pid16: int, proc: Path = Path("/proc")) -> int | None:
+    """When the live process (not a zombie) of this host whose pid has the low 16 bits
+    ``pid16`` started [clock ticks since boot]; the earliest of several, None for none.
 
     Parameters
     ----------
@@ -384,15 +389,16 @@ def process_alive(pid16: int, proc: Path = Path("/proc")) -> bool:
     proc
         The proc file system.
     """
+    starts = []
     for entry in proc.iterdir():
         if entry.name.isdigit() and int(entry.name) & 0xFFFF == pid16:
-            try:
-                state = (entry / "stat").read_text().rsplit(")", 1)[1].split()[0]
-            except (OSError, IndexError):  # ended meanwhile
+            try:  # fields after "(comm)": state is the 1st, starttime the 20th
+                fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:  # ended meanwhile
                 continue
-            if state not in ("Z", "X"):
-                return True
-    return False
+            if fields[0] not in ("Z", "X"):
+                starts.append(int(fields[19]))
+    return min(starts, default=None)
 
 
 def publisher_problem(

@@ -93,7 +93,7 @@ from sftb_sim.rosutil import (
     declare_parameters,
     latched_qos,
     node_parser,
-    process_alive,
+    process_start_ticks,
     publisher_nodes,
     publisher_processes,
     reject_unknown_parameters,
@@ -264,6 +264,7 @@ class TwinNode:
             "start_time_ns", time.time_ns(), fixed, ignore_override=True
         ).value
         self._suspects: dict[str, str] = {}  # other node -> the load_cell topic it publishes
+        self._process_start = process_start_ticks(os.getpid() & 0xFFFF)
         self._probed: set[str] = set()
         self._last_reset: tuple[int, tuple[bool, str]] = (0, (False, ""))  # id, answer
         self._refuse_second_loop()
@@ -439,8 +440,9 @@ class TwinNode:
                     self._suspects.setdefault(name, topic)
 
     def _refuse_live_others(self) -> None:
-        """SystemExit naming the first suspect that answers a probe and started before this
-        twin (each suspect probed once): of two twins, the newcomer refuses."""
+        """SystemExit naming the first live suspect that started before this twin (by its
+        answer to a probe, else by its process's start; each suspect looked at once): of two
+        twins, the newcomer refuses."""
         for other, topic in self._suspects.items():
             if other in self._probed:
                 continue
@@ -448,17 +450,25 @@ class TwinNode:
             if not pids:  # only this process's own publishers (a namesake of ours) so far
                 continue
             self._probed.add(other)
-            alive = any(pid is not None and process_alive(pid) for pid in pids)
-            gone = not alive and None not in pids
+            starts = [process_start_ticks(pid) for pid in pids if pid is not None]
+            started = min((t for t in starts if t is not None), default=None)
+            gone = started is None and None not in pids
             answered, other_start_ns = (False, None) if gone else self._probe(other)
-            if not answered and alive:
-                # Its process runs (a loaded machine, or stopped): a live loop all the same.
-                raise SystemExit(
-                    f"sftb-twin: another node publishes {topic}: {other}, whose process is "
-                    f"alive but did not answer within {PROBE_S:g} s; one loop per namespace "
-                    "(stop it, or start this twin in another namespace with --namespace)"
+            if not answered and started is not None:
+                # Its process runs (a loaded machine, or stopped): a live loop all the same,
+                # and of two, the one whose process started later refuses.
+                if started <= self._process_start:
+                    raise SystemExit(
+                        f"sftb-twin: another node publishes {topic}: {other}, whose process "
+                        f"is alive but did not answer within {PROBE_S:g} s; one loop per "
+                        "namespace (stop it, or start this twin in another namespace with "
+                        "--namespace)"
+                    )
+                self.node.get_logger().warning(
+                    f"{other} also publishes {topic} and does not answer; its process started "
+                    "after this twin's, so it is the one that refuses"
                 )
-            if not answered:
+            elif not answered:
                 self.node.get_logger().warning(
                     f"{other} is listed as a publisher of {topic} but "
                     f"{'its process is gone' if gone else 'does not answer'} (a process that "
