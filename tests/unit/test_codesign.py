@@ -22,6 +22,7 @@ from sftb_optimizer.design.codesign import (
     sensitivity_ceilings,
     stabilise_gains,
 )
+from sftb_optimizer.design.codesign.config import STALL_ITERATIONS
 from sftb_optimizer.design.evaluate import evaluate_design
 from sftb_optimizer.design.sensitivity import max_sensitivities
 from sftb_sim.plant import SENSITIVITY_NAMES, PlantParameters
@@ -253,6 +254,22 @@ def test_progress_reports_and_cancellation_return_the_best_design_so_far():
     assert all(0.0 <= p.fraction <= 1.0 and p.max_violation >= 0.0 for p in reports)
     assert reports[-1].fraction == 1.0
     assert any(p.best_objective is not None for p in reports)
+
+
+def test_restoring_the_ceilings_ends_once_it_stops_gaining():
+    # The third start of the default co-design breaks the b1, kt and bt ceilings by a factor
+    # ~1.9 on a plateau of their maxima that no step in the plant variables lowers: the
+    # restoring search once ran all its 200 iterations there (2.5 s, a quarter of the run)
+    # and ended where it began. It now ends after STALL_ITERATIONS without gain.
+    reports: list[CodesignProgress] = []
+    config = CodesignConfig(starts=3, max_iterations=2, report_samples=0)
+    result = optimize_design(NOMINAL, *THESIS_GAINS, PROFILE, config, progress=reports.append)
+    stages = [p.stage for p in reports]
+    restoring = stages.count("start 3/3: restoring the ceilings")
+    assert 0 < restoring <= 3 * STALL_ITERATIONS
+    assert "start 3/3" in stages[len(stages) - stages[::-1].index("start 3/3: restoring the "
+                                                                  "ceilings"):]  # fmt: skip
+    assert result.status == "optimal"
 
 
 def test_result_json_has_the_documented_fields():

@@ -239,8 +239,16 @@ def _min_violation(
     def worst(v: np.ndarray) -> float:
         return float(np.max(-problem.ceiling_values(v)[0]))
 
+    history: list[float] = []  # t per iteration
+
     def callback(intermediate_result: scipy.optimize.OptimizeResult) -> None:
-        if stop_at is not None and worst(lift(intermediate_result.x)) <= stop_at:
+        history.append(worst(lift(intermediate_result.x)))
+        if stop_at is not None and history[-1] <= stop_at:
+            raise StopIteration
+        # Stalled (t is a log ratio: an absolute step is a relative one of the ratio); on a
+        # plateau of max |S| SLSQP otherwise runs to its iteration limit at ~10 ms each.
+        recent = history[-STALL_ITERATIONS - 1 :]
+        if len(recent) > STALL_ITERATIONS and min(recent[1:]) >= recent[0] - STALL_TOLERANCE:
             raise StopIteration
         run.report(None, 0.0)
 
