@@ -222,6 +222,16 @@ def test_sensitivities_at_are_each_parameters_function_at_its_own_frequency():
         sensitivities_at(NOMINAL, omega[:3])
 
 
+def test_sensitivities_at_of_many_plants_are_each_plants_own():
+    # A gradient's stencil in one call: row q is plant q's figures, as if asked alone.
+    omega = 2 * math.pi * np.array([1.0, 3.0, 7.0, 12.0, 20.0, 31.0, 44.0, 50.0])
+    plants = [NOMINAL, TABLE7, NOMINAL.replace(b1=0.0, m2=3.4), TABLE7.replace(kt=2e6)]
+    rows = sensitivities_at(plants, omega)
+    assert rows.shape == (len(plants), len(SENSITIVITY_NAMES))
+    for row, p in zip(rows, plants, strict=True):
+        np.testing.assert_allclose(row, np.diag(_direct_sensitivities(p, omega)), rtol=1e-8)
+
+
 def test_direct_solve_fallback(monkeypatch):
     omega = 2 * math.pi * np.geomspace(1.0, 50.0, 200)
     expected = sensitivity_functions(TABLE7, omega)

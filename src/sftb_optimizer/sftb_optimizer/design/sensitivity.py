@@ -283,19 +283,85 @@ def sensitivity_functions(
     return (dG * (values / (right @ ss.C[0])[:, np.newaxis])).T
 
 
+@njit(cache=True)
+def _direct_sensitivities_at(A, B, C, dA, dB, dC, values, omega, out):
+    """:func:`sensitivities_at` of plant ``q`` per slice of the stacks, each name ``r`` at
+    ``s = j omega[r]``: one LU factorisation of ``sI - A`` (partial pivoting) solves both
+    ``(sI - A) x = B`` and ``(sI - A)^T y = C^T``, then ``dG = y dA x + dC x + y dB``."""
+    n = A.shape[1]
+    M = np.empty((n, n), dtype=np.complex128)
+    perm = np.empty(n, dtype=np.int64)
+    x = np.empty(n, dtype=np.complex128)
+    y = np.empty(n, dtype=np.complex128)
+    left = np.empty(n, dtype=np.complex128)  # C R = y in the original row order
+    for q in range(A.shape[0]):
+        for r in range(omega.shape[0]):
+            s = 1j * omega[r]
+            for a in range(n):
+                perm[a] = a
+                for b in range(n):
+                    M[a, b] = -A[q, a, b]
+                M[a, a] += s
+            for col in range(n):  # M = P^T L U, rows swapped in place
+                pivot = col
+                for a in range(col + 1, n):
+                    if abs(M[a, col]) > abs(M[pivot, col]):
+                        pivot = a
+                if pivot != col:
+                    for b in range(n):
+                        M[col, b], M[pivot, b] = M[pivot, b], M[col, b]
+                    perm[col], perm[pivot] = perm[pivot], perm[col]
+                for a in range(col + 1, n):
+                    M[a, col] /= M[col, col]
+                    for b in range(col + 1, n):
+                        M[a, b] -= M[a, col] * M[col, b]
+            for a in range(n):  # x = U^-1 L^-1 P B
+                acc = B[q, perm[a]] + 0j
+                for b in range(a):
+                    acc -= M[a, b] * x[b]
+                x[a] = acc
+            for a in range(n - 1, -1, -1):
+                acc = x[a]
+                for b in range(a + 1, n):
+                    acc -= M[a, b] * x[b]
+                x[a] = acc / M[a, a]
+            for a in range(n):  # z = U^-T C^T, then y = P^T L^-T z
+                acc = C[q, a] + 0j
+                for b in range(a):
+                    acc -= M[b, a] * y[b]
+                y[a] = acc / M[a, a]
+            for a in range(n - 1, -1, -1):
+                acc = y[a]
+                for b in range(a + 1, n):
+                    acc -= M[b, a] * y[b]
+                y[a] = acc
+            for a in range(n):
+                left[perm[a]] = y[a]
+            G = 0j
+            dG = 0j
+            for a in range(n):
+                G += C[q, a] * x[a]
+                dG += dC[q, r, a] * x[a] + left[a] * dB[q, r, a]
+                for b in range(n):
+                    dG += left[a] * dA[q, r, a, b] * x[b]
+            out[q, r] = dG * (values[q, r] / G)
+
+
 def sensitivities_at(
-    p: PlantParameters, omega_rad_s: np.ndarray, names: Sequence[str] = SENSITIVITY_NAMES
+    p: PlantParameters | Sequence[PlantParameters],
+    omega_rad_s: np.ndarray,
+    names: Sequence[str] = SENSITIVITY_NAMES,
 ) -> np.ndarray:
     """``S_{names[k]}(j omega[k])``: each parameter's sensitivity at its own frequency.
 
     The figures of :func:`sensitivity_functions` at one point per parameter (e.g. where each
     maximum lies, for Danskin gradients), by direct solves: no eigen-decomposition, as for a
-    plant met once.
+    plant met once. Given several plants (a gradient's stencil), all in one compiled call.
 
     Parameters
     ----------
     p
-        Plant parameters.
+        Plant parameters, or a sequence of them.
     omega_rad_s
         One angular frequency [rad/s] per name.
     names
@@ -304,22 +370,26 @@ def sensitivities_at(
     Returns
     -------
     numpy.ndarray
-        Shape (len(names),), complex, dimensionless.
+        Shape (len(names),), complex, dimensionless; (len(p), len(names)) for a sequence.
     """
     names = _check_names(names)
     omega = np.asarray(omega_rad_s, dtype=float).ravel()
     if omega.size != len(names):
         raise ValueError(f"omega_rad_s: one frequency per name ({len(names)}, got {omega.size})")
-    ss = p.plant_state_space()
-    left, right = _resolvent_products(ss.A, ss.B, ss.C, 1j * omega)
-    dA, dB, dC = _derivative_stacks(p, ss, names)
-    dG = (
-        np.einsum("ki,kij,kj->k", left, dA, right)
-        + np.einsum("kj,kj->k", right, dC)
-        + np.einsum("ki,ki->k", left, dB)
+    plants = [p] if isinstance(p, PlantParameters) else list(p)
+    models = [q.plant_state_space() for q in plants]
+    stacks = [_derivative_stacks(q, ss, names) for q, ss in zip(plants, models, strict=True)]
+    out = np.empty((len(plants), len(names)), dtype=complex)
+    _direct_sensitivities_at(
+        np.stack([ss.A for ss in models]),
+        np.stack([ss.B[:, 0] for ss in models]),
+        np.stack([ss.C[0] for ss in models]),
+        *(np.stack([stack[k] for stack in stacks]) for k in range(3)),
+        np.array([[getattr(q, name) for name in names] for q in plants]),
+        omega,
+        out,
     )
-    values = np.array([getattr(p, name) for name in names])
-    return dG * (values / (right @ ss.C[0]))
+    return out[0] if isinstance(p, PlantParameters) else out
 
 
 def sensitivity_magnitudes(

@@ -524,7 +524,7 @@ class Problem:
         names = list(self.ceilings)
         jac = np.zeros((len(names), self.size))
         stencil, widths = self._stencil(u, self.plant_index)
-        values = [-np.log(np.abs(sensitivities_at(self.design(v)[0], at, names))) for v in stencil]
+        values = -np.log(np.abs(sensitivities_at([self.design(v)[0] for v in stencil], at, names)))
         for n, i in enumerate(self.plant_index):
             jac[:, i] = (values[2 * n + 1] - values[2 * n]) / widths[n]
         return jac
