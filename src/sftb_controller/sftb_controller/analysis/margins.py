@@ -36,6 +36,7 @@ meaningful for a stable loop. ``Ms <= 2`` guarantees ``GM >= 6 dB`` and ``PM >= 
 from __future__ import annotations
 
 import cmath
+import functools
 import math
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -67,6 +68,8 @@ MODE_POINTS = 401
 """Extra grid points clustered around each open-loop mode."""
 
 _MODE_SPAN = 50.0  # half-bandwidths on each side of a mode
+_MODE_OFFSETS = np.tan(np.linspace(-1.0, 1.0, MODE_POINTS) * math.atan(_MODE_SPAN))
+_MODE_OFFSETS.flags.writeable = False
 _TWO_PI = 2.0 * math.pi
 
 
@@ -165,13 +168,21 @@ def margin_grid(
         else 10.0 * float(np.max(np.hypot(centres, half_widths)))
     )
     bottom = lowest_frequency_rad_s(p)
-    parts = [np.geomspace(bottom, top, points)]
-    offsets = np.tan(np.linspace(-1.0, 1.0, MODE_POINTS) * math.atan(_MODE_SPAN))
+    parts = [_base_grid(bottom, top, points)]
     for centre, width in zip(centres, half_widths, strict=True):
         if centre > 0.0:
-            parts.append(centre + max(width, 1e-9 * centre) * offsets)
+            parts.append(centre + max(width, 1e-9 * centre) * _MODE_OFFSETS)
     grid = np.unique(np.concatenate(parts))
     return grid[(grid >= bottom) & (grid <= top)]
+
+
+@functools.lru_cache(maxsize=16)
+def _base_grid(bottom: float, top: float, points: int) -> np.ndarray:
+    """The grid's log-spaced part, read-only: a search asks for the same one per plant, and
+    it costs a third of the grid."""
+    grid = np.geomspace(bottom, top, points)
+    grid.flags.writeable = False
+    return grid
 
 
 def _refine(function: Callable[[float], float], a: float, b: float) -> float:

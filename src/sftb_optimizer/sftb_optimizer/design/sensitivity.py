@@ -197,7 +197,9 @@ def _modal_sensitivities(omega, eig, cv, wb, V, W, c, k, i, j, a_ij, dB, dC, val
     a dozen temporaries per name and point and took ten times as long).
 
     ``C R = ((C V) / (s - eig)) V^{-1}`` and ``R B = V ((V^{-1} B) / (s - eig))`` at
-    ``s = j omega``; ``dA`` as its non-zeros ``a_ij`` at ``(i, j)`` of name ``k``.
+    ``s = j omega``; ``dA`` as its non-zeros ``a_ij`` at ``(i, j)`` of name ``k``, ``dB`` and
+    ``dC`` as ``(name, index, value)`` of theirs (at most one each per name, and no name has
+    both: the same sums as the dense products, the zero terms left out).
     """
     n = eig.shape[0]
     left = np.empty(n, dtype=np.complex128)
@@ -221,11 +223,11 @@ def _modal_sensitivities(omega, eig, cv, wb, V, W, c, k, i, j, a_ij, dB, dC, val
             left[col] = lc
             right[col] = rc
             G += rc * c[col]
-        for r in range(values.shape[0]):
-            acc = 0.0j
-            for col in range(n):
-                acc += right[col] * dC[r, col] + left[col] * dB[r, col]
-            dG[r] = acc
+        dG[:] = 0.0j
+        for t in range(dC[0].shape[0]):
+            dG[dC[0][t]] += right[dC[1][t]] * dC[2][t]
+        for t in range(dB[0].shape[0]):
+            dG[dB[0][t]] += left[dB[1][t]] * dB[2][t]
         for t in range(k.shape[0]):
             dG[k[t]] += a_ij[t] * left[i[t]] * right[j[t]]
         for r in range(values.shape[0]):
@@ -273,7 +275,8 @@ def sensitivity_functions(
         modes, V, W = eig
         out = np.empty((len(names), omega.size), dtype=complex)
         cv, wb = (ss.C @ V)[0], (W @ ss.B)[:, 0]
-        _modal_sensitivities(omega, modes, cv, wb, V, W, ss.C[0], k, i, j, dA[k, i, j], dB, dC,
+        sparse = [(*np.nonzero(d), d[np.nonzero(d)]) for d in (dB, dC)]
+        _modal_sensitivities(omega, modes, cv, wb, V, W, ss.C[0], k, i, j, dA[k, i, j], *sparse,
                              values, out)  # fmt: skip
         return out
     left, right = _resolvent_products(ss.A, ss.B, ss.C, 1j * omega)
