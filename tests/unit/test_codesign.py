@@ -143,7 +143,9 @@ def test_table5_on_the_true_band_is_infeasible_with_the_least_violating_design()
 
 
 def test_controller_only_cannot_change_the_ceilings_verdict():
-    result = run("controller", "table5", "hz", starts=2, report_samples=0)
+    # The default starts: the gains have two local optima on the phase-margin floor (14 476
+    # and 14 692), and which one two starts reach turns on the last bits of the margins.
+    result = run("controller", "table5", "hz", report_samples=0)
     assert result.status == "infeasible"
     assert result.worst_ceiling_ratio == pytest.approx(211.4, rel=1e-3)  # b1 on the true band
     assert result.objective_final == pytest.approx(14476.0, rel=2e-3)

@@ -12,6 +12,10 @@ from sftb_optimizer.cli.codesign_cli import ProgressBar, build_parser
 from sftb_optimizer.design.codesign import CodesignProgress
 
 FAST = ["--mode", "controller", "--starts", "2"]
+# The default starts where a figure is checked: the gains have two local optima on the
+# phase-margin floor (IAE 14 476 and 14 692), and which one two starts reach turns on the
+# last bits of the margins.
+FIGURES = ["--mode", "controller"]
 
 
 def optimize(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
@@ -25,7 +29,7 @@ def controller_run(tmp_path_factory):
     """One controller-only co-design through the CLI, its JSON and its output."""
     folder = tmp_path_factory.mktemp("optimize")
     path = folder / "result.json"
-    out = optimize(*FAST, "--out", str(path), "--plot", str(folder / "views"))
+    out = optimize(*FIGURES, "--out", str(path), "--plot", str(folder / "views"))
     return out, json.loads(path.read_text())
 
 

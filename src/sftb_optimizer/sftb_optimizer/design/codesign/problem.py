@@ -140,14 +140,32 @@ def _scalar_clearance(value: complex, g: float, pm: float) -> float:
 @njit(cache=True)
 def _modal_clearance(w, poles, weights, period_s, delay, g, pm):
     """Clearance at ``w`` [rad/s] of ``L`` in :attr:`LoopResponse.modal_form`
-    (``period_s`` 0: continuous)."""
-    x = cmath.exp(1j * w * period_s) if period_s > 0.0 else 1j * w
-    total = 0j
+    (``period_s`` 0: continuous, no delay). In real arithmetic: the complex division and
+    power took two thirds of a margin grid's time."""
+    if period_s > 0.0:
+        xr, xi = math.cos(w * period_s), math.sin(w * period_s)
+    else:
+        xr, xi = 0.0, w
+    tr = ti = 0.0
     for k in range(poles.shape[0]):
-        total += weights[k] / (x - poles[k])
-    if delay:
-        total = total / x**delay
+        dr, di = xr - poles[k].real, xi - poles[k].imag
+        inverse = 1.0 / (dr * dr + di * di)
+        wr, wi = weights[k].real, weights[k].imag
+        tr += (wr * dr + wi * di) * inverse
+        ti += (wi * dr - wr * di) * inverse
+    total = complex(tr, ti)
+    for _ in range(delay):  # x^-1 = conj(x) on the unit circle
+        total *= complex(xr, -xi)
     return _scalar_clearance(total, g, pm)
+
+
+@njit(cache=True)
+def _modal_grid_clearance(grid, poles, weights, period_s, delay, g, pm):
+    """:func:`_modal_clearance` at every point of ``grid`` [rad/s]."""
+    out = np.empty(grid.shape[0])
+    for q in range(grid.shape[0]):
+        out[q] = _modal_clearance(grid[q], poles, weights, period_s, delay, g, pm)
+    return out
 
 
 @njit(cache=True)
@@ -413,6 +431,21 @@ class Problem:
         self.counters.responses += 1
         return LoopResponse(params, kp, ki, cfg.loop_model)
 
+    @property
+    def _floor(self) -> tuple[float, float]:
+        """The margin floor as :func:`_scalar_clearance` takes it: GM as a gain, PM [rad]."""
+        return 10.0 ** (-self.config.min_gm_db / 20.0), math.radians(self.config.min_pm_deg)
+
+    @staticmethod
+    def _modal(response: LoopResponse) -> tuple | None:
+        """``(poles, weights, period_s, delay)`` of the compiled clearance (None: no modal
+        form; period 0: continuous)."""
+        if response.modal_form is None:
+            return None
+        if response.loop == "deployed":
+            return (*response.modal_form, response.period_s, response.delay)
+        return (*response.modal_form, 0.0, 0)
+
     def _refine(self, response: LoopResponse, lo: float, hi: float) -> tuple[float, float]:
         """Minimum clearance of ``response`` over ``[lo, hi]`` rad/s (bounded Brent), and where.
 
@@ -420,14 +453,10 @@ class Problem:
         refined minimum is taken by differences of refined minima, never by Danskin.
         Compiled on the response's modal form when it has one.
         """
-        cfg = self.config
-        g = 10.0 ** (-cfg.min_gm_db / 20.0)
-        pm = math.radians(cfg.min_pm_deg)
-        modal = response.modal_form
+        g, pm = self._floor
+        modal = self._modal(response)
         if modal is not None:
-            period = response.period_s if response.loop == "deployed" else 0.0
-            delay = response.delay if response.loop == "deployed" else 0
-            return _modal_refine(*modal, period, delay, g, pm, lo, hi, 1e-10 * hi)
+            return _modal_refine(*modal, g, pm, lo, hi, 1e-10 * hi)
 
         def clearance(w: float) -> float:
             return _scalar_clearance(complex(response(w)), g, pm)
@@ -448,7 +477,11 @@ class Problem:
         cfg = self.config
         grid = _margin_grid(params, cfg.loop_model)
         response = self._response(params, kp, ki)
-        values = margin_clearance(response(grid), cfg.min_gm_db, cfg.min_pm_deg)
+        modal = self._modal(response)
+        if modal is not None:
+            values = _modal_grid_clearance(grid, *modal, *self._floor)
+        else:
+            values = margin_clearance(response(grid), cfg.min_gm_db, cfg.min_pm_deg)
         padded = np.concatenate([[np.inf], values, [np.inf]])
         minima = np.flatnonzero((values <= padded[:-2]) & (values <= padded[2:]))
         last = grid.size - 1
