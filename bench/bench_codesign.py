@@ -46,7 +46,10 @@ level on its way to the better one). Then (2026-12-24) the plant models were
 built once per plant and the band's sensitivities compiled: per call 1.8x (maxima) and 1.7x
 (model building) cheaper, but the search's path moved with the last bits (6 239 simulations
 instead of 5 179), so the wall time stayed the same; ``--parts`` shows the split, and
-``bench/README.md`` has the figures.
+``bench/README.md`` has the figures. Then (2026-12-25) the restoring of a start's ceilings
+stops once it stalls (it ran 200 iterations on a plateau, a quarter of the run), the ceiling
+Jacobian's stencil goes through one compiled call, and the margin grid's clearance is
+compiled and its log-spaced part built once: 10.0 s to 4.9 s on a quiet machine.
 
 BLAS threads: small matrix products (7x7 eigen-decompositions, expm) slow down by up to 20x
 when OpenBLAS threads compete with numba's threads or other processes; the value of
@@ -105,6 +108,7 @@ PARTS = (
     (codesign_problem, "_margin_grid"),
     (codesign_problem, "margin_clearance"),
     (codesign_problem, "_modal_refine"),
+    (codesign_problem, "_modal_grid_clearance"),
     (LoopResponse, "__init__"),
     (LoopResponse, "__call__"),
     (loops, "_cached_loop_modes"),

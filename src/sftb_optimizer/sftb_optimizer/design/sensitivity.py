@@ -240,9 +240,12 @@ def _derivative_stacks(
     """``dA, dB, dC`` of :func:`~sftb_sim.plant.state_space_derivatives` per name, in the scaled
     states of ``ss``, stacked: shapes (k, n, n), (k, n), (k, n)."""
     T = ss.state_scale
-    terms = [state_space_derivatives(p, name) for name in names]
-    dA, dB, dC = (np.stack([t[k] for t in terms]) for k in range(3))
-    return dA * (T[np.newaxis, :] / T[:, np.newaxis]), dB[:, :, 0] / T, dC[:, 0, :] * T
+    n = T.size
+    dA, dB, dC = np.empty((len(names), n, n)), np.empty((len(names), n)), np.empty((len(names), n))
+    for k, name in enumerate(names):  # filled in place: np.stack took half of the time
+        dA[k], b, c = state_space_derivatives(p, name)
+        dB[k], dC[k] = b[:, 0], c[0]
+    return dA * (T[np.newaxis, :] / T[:, np.newaxis]), dB / T, dC * T
 
 
 def sensitivity_functions(
