@@ -55,14 +55,19 @@ Numerics.
   one batch per generation. A search also ends when it stalls, joins an optimum an earlier
   one found (the same index, near where that one ended), or stays infeasible
   (:data:`STALL_ITERATIONS`, :data:`JOIN_TOLERANCE`, :data:`JOIN_DISTANCE`,
-  :data:`INFEASIBLE_ITERATIONS`). The optima do not hang on the last bit: with 1e-9
-  (relative) of noise on the constraint Jacobians every configuration of the tests ends at
-  the same index to 1e-6; a final iterate a hair outside the constraints is
-  projected back onto them (no simulation needed).
-- When no design within the bounds meets the ceilings (e.g. Table 5 on the true band), the
-  least-violating plant is found first (minimise the worst ``ln(S_p / ceiling_p)``), the
-  index is then minimised with every ceiling relaxed to that worst ratio, and the status is
-  ``"infeasible"``.
+  :data:`INFEASIBLE_ITERATIONS`). With the default starts the optimum does not hang on the
+  last bit: with 1e-9 (relative) of noise on the constraint Jacobians every configuration of
+  the tests ends at the same index to 1e-6. Fewer starts may: controller-only, the gains
+  have two local optima on the phase-margin floor (IAE 14 476 and 14 692 on the deployed
+  loop), and which one two starts reach turns on the last bits of the margins. A final
+  iterate a hair outside the constraints is projected back onto them (no simulation needed).
+- A start that breaks a ceiling is first moved to meet them (minimise the worst
+  ``ln(S_p / ceiling_p)`` over the plant variables); that search also ends when it stalls
+  (the worst ratio gains less than :data:`STALL_TOLERANCE` in :data:`STALL_ITERATIONS`
+  iterations: on a plateau of the maxima no step lowers it). When no design within the
+  bounds meets the ceilings (e.g. Table 5 on the true band), the least-violating plant is
+  found first the same way, the index is then minimised with every ceiling relaxed to that
+  worst ratio, and the status is ``"infeasible"``.
 
 Robustness. :func:`sftb_optimizer.design.robustness.robustness_report` (seeded Monte Carlo over
 the thesis's uncertainty set, and over the tolerances) is reported with every result. With

@@ -216,8 +216,9 @@ def _min_violation(
     """Minimise ``t = max_p ln(S_p / ceiling_p)`` over the plant variables from ``u``.
 
     No chirp simulation is needed (the gains do not enter the sensitivities). With
-    ``stop_at`` the search ends as soon as ``t <= stop_at``. Returns the smallest ``t``
-    reached and the full ``u`` (gains unchanged) that reaches it.
+    ``stop_at`` the search ends as soon as ``t <= stop_at``; it also ends when ``t`` gains
+    less than ``STALL_TOLERANCE`` in ``STALL_ITERATIONS`` iterations. Returns the smallest
+    ``t`` reached and the full ``u`` (gains unchanged) that reaches it.
     """
     problem = run.problem
     idx = problem.plant_index
@@ -245,8 +246,8 @@ def _min_violation(
         history.append(worst(lift(intermediate_result.x)))
         if stop_at is not None and history[-1] <= stop_at:
             raise StopIteration
-        # Stalled (t is a log ratio: an absolute step is a relative one of the ratio); on a
-        # plateau of max |S| SLSQP otherwise runs to its iteration limit at ~10 ms each.
+        # t is a log ratio: an absolute gain is a relative one of the ratio. On a plateau of
+        # max |S| SLSQP otherwise runs to its iteration limit, ~10 ms an iteration.
         recent = history[-STALL_ITERATIONS - 1 :]
         if len(recent) > STALL_ITERATIONS and min(recent[1:]) >= recent[0] - STALL_TOLERANCE:
             raise StopIteration
