@@ -60,7 +60,7 @@ from sftb_optimizer.recording.mcap_read import read_messages, read_metadata, sum
 from sftb_optimizer.ros.live import wait_known_by
 from sftb_sim.contracts import LOCKSTEP_MAX_IN_FLIGHT
 from sftb_sim.plant import PlantParameters
-from sftb_sim.rosutil import FASTDDS_PROFILES, sample_qos, watchdog_check_period
+from sftb_sim.rosutil import FASTDDS_PROFILES, UNKNOWN_NODE, sample_qos, watchdog_check_period
 
 LOCKSTEP_PERIOD_NS = 100_000  # 1e-4 s, the default period
 LOOP_TOPICS = ("/clock", "/sftb/load_cell", "/sftb/command", "/sftb/controller_state")
@@ -484,7 +484,10 @@ def test_controller_restarted_mid_trial_the_trial_is_aborted_not_misreported(
     # Either the new controller's states differ from the profile, or its first state went
     # out before the optimizer's subscription had matched it (volatile: lost), which ends
     # as a stall at that sample, or the new controller holds its safe value until it has
-    # judged the gains on the twin's model (a fault the trial names). Never "ok".
+    # judged the gains on the twin's model (a fault the trial names), or the trial's guard
+    # sees the new controller's command publisher before the graph has its node's name,
+    # beside the killed one that DDS still lists: a second publisher, as a rogue node
+    # would be until named. Never "ok".
     assert (
         (
             "reference differs from the trial's profile" in result.message
@@ -492,6 +495,9 @@ def test_controller_restarted_mid_trial_the_trial_is_aborted_not_misreported(
         )
         or "the loop stalled" in result.message
         or "controller fault FAULT_GAINS_UNSAFE" in result.message
+        or result.message.startswith(
+            f"second publisher on /sftb/command: {UNKNOWN_NODE} (besides /sftb/controller)"
+        )
     ), result.message
     check_mcap(result.mcap_path)  # still a complete recording of what happened
 
