@@ -278,7 +278,10 @@ def sensitivity_functions(
         modes, V, W = eig
         out = np.empty((len(names), omega.size), dtype=complex)
         cv, wb = (ss.C @ V)[0], (W @ ss.B)[:, 0]
-        sparse = [(*np.nonzero(d), d[np.nonzero(d)]) for d in (dB, dC)]
+        sparse = []  # (name, index, value) of the non-zeros of dB, then of dC
+        for d in (dB, dC):
+            at = np.nonzero(d)
+            sparse.append((*at, d[at]))
         _modal_sensitivities(omega, modes, cv, wb, V, W, ss.C[0], k, i, j, dA[k, i, j], *sparse,
                              values, out)  # fmt: skip
         return out

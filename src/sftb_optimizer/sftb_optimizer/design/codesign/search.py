@@ -106,6 +106,17 @@ class _Run:
             raise _StopRequestedError
 
 
+def _stalled(history: list[float], relative: bool) -> bool:
+    """The last :data:`STALL_ITERATIONS` values of ``history`` (one per iteration, to be
+    lowered) all stay within :data:`STALL_TOLERANCE` (relative or absolute) below the value
+    before them; never while one of them is :data:`DIVERGED` or more."""
+    recent = history[-STALL_ITERATIONS - 1 :]
+    if len(recent) <= STALL_ITERATIONS or max(recent) >= DIVERGED:
+        return False
+    floor = recent[0] * (1.0 - STALL_TOLERANCE) if relative else recent[0] - STALL_TOLERANCE
+    return min(recent[1:]) >= floor
+
+
 def _local(run: _Run, u0: np.ndarray, stage: str) -> dict[str, Any]:
     """One local search from ``u0``; every iterate is offered to ``run``."""
     problem = run.problem
@@ -126,12 +137,7 @@ def _local(run: _Run, u0: np.ndarray, stage: str) -> dict[str, Any]:
         violation = problem.violation(x)
         infeasible_streak = 0 if violation <= ABANDON_VIOLATION else infeasible_streak + 1
         history.append(problem.objective(x) if violation <= STALL_VIOLATION else math.inf)
-        recent = history[-STALL_ITERATIONS - 1 :]
-        if (
-            len(recent) > STALL_ITERATIONS
-            and max(recent) < DIVERGED
-            and min(recent[1:]) >= recent[0] * (1.0 - STALL_TOLERANCE)
-        ):
+        if _stalled(history, relative=True):
             outcome = f"stalled: < {STALL_TOLERANCE:g} gain in {STALL_ITERATIONS} iterations"
             raise StopIteration
         if violation <= JOIN_TOLERANCE:
@@ -248,8 +254,7 @@ def _min_violation(
             raise StopIteration
         # t is a log ratio: an absolute gain is a relative one of the ratio. On a plateau of
         # max |S| SLSQP otherwise runs to its iteration limit, ~10 ms an iteration.
-        recent = history[-STALL_ITERATIONS - 1 :]
-        if len(recent) > STALL_ITERATIONS and min(recent[1:]) >= recent[0] - STALL_TOLERANCE:
+        if _stalled(history, relative=False):
             raise StopIteration
         run.report(None, 0.0)
 
